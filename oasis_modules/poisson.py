@@ -1,0 +1,211 @@
+"""The Poisson pseudo-depth prior: follow a guide's gradients, with sparse depth as hard constraints."""
+
+from __future__ import annotations
+
+import warnings
+from typing import NamedTuple
+
+import torch
+
+from oasis_modules._checks import (
+    check_depth_map,
+    check_finite,
+    check_mask,
+    check_same_shape_device,
+    compute_dtype,
+)
+from oasis_modules._multigrid import MultigridHierarchy, pcg_solve
+
+__all__ = ["DEFAULT_MAX_ITER", "PoissonInfo", "poisson_prior"]
+
+DEFAULT_MAX_ITER = 500
+"""Default iteration cap of :func:`poisson_prior`; the multigrid-preconditioned solver needs 10-30 iterations."""
+
+
+class PoissonInfo(NamedTuple):
+    """Per-sample convergence report of :func:`poisson_prior`.
+
+    Attributes:
+        iterations: ``(B,)`` int64, conjugate-gradient iterations each sample took.
+        residual: ``(B,)`` the true relative residual ``||b - A x|| / ||b||`` of the returned solution, recomputed
+            after the iterations (0 for a sample with nothing to solve).
+        converged: ``(B,)`` bool, whether the sample reached ``tol`` within ``max_iter`` iterations.
+
+    """
+
+    iterations: torch.Tensor
+    residual: torch.Tensor
+    converged: torch.Tensor
+
+
+def _neighbour_sum(x: torch.Tensor) -> torch.Tensor:
+    """Sum of the 4 neighbours of every pixel of ``(B, 1, H, W)``, with zeros outside the image."""
+    p = torch.nn.functional.pad(x, (1, 1, 1, 1))
+    return p[..., :-2, 1:-1] + p[..., 2:, 1:-1] + p[..., 1:-1, :-2] + p[..., 1:-1, 2:]
+
+
+def _border_mask(h: int, w: int, device: torch.device) -> torch.Tensor:
+    border = torch.ones(h, w, dtype=torch.bool, device=device)
+    border[1:-1, 1:-1] = False
+    return border
+
+
+def _check_every(device: torch.device) -> int:
+    # On the CPU reading a flag costs nothing; elsewhere it stalls the queue, so look every few iterations.
+    return 1 if device.type == "cpu" else 8
+
+
+class _MaskedPoissonSolve(torch.autograd.Function):
+    """``x = A_UU^{-1} rhs_U`` (zero off ``U``) by multigrid PCG; self-adjoint, so backward is the same solve."""
+
+    @staticmethod
+    def forward(rhs, hierarchy, tol, max_iter, check_every):  # type: ignore[override]
+        res = pcg_solve(hierarchy, rhs[:, 0], tol, max_iter, check_every)
+        return res.x.unsqueeze(1).contiguous(), res.iterations, res.residual, res.converged
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):  # type: ignore[override]
+        _, hierarchy, tol, max_iter, check_every = inputs
+        ctx.hierarchy, ctx.tol, ctx.max_iter, ctx.check_every = hierarchy, tol, max_iter, check_every
+        ctx.mark_non_differentiable(output[1], output[2], output[3])
+
+    @staticmethod
+    def backward(ctx, grad_x, *_):  # type: ignore[override]
+        if grad_x is None:
+            return None, None, None, None, None
+        # The adjoint of x = U A^{-1} U rhs is the same map: A is symmetric.
+        grad, _, _, converged = _MaskedPoissonSolve.apply(grad_x, ctx.hierarchy, ctx.tol, ctx.max_iter, ctx.check_every)
+        if not bool(converged.all()):
+            warnings.warn(
+                f"poisson_prior backward: the adjoint solve did not reach tol={ctx.tol} in max_iter={ctx.max_iter} "
+                "iterations for some samples; the gradient is approximate.",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+        return grad, None, None, None, None
+
+
+def _check_solver_options(tol: float, max_iter: int | None) -> int:
+    if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not 0 < tol < 1:
+        raise ValueError(f"tol must be a number in (0, 1), got {tol!r}.")
+    if max_iter is None:
+        return DEFAULT_MAX_ITER
+    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
+        raise ValueError(f"max_iter must be a positive integer or None, got {max_iter!r}.")
+    return max_iter
+
+
+def anchor_mask(sparse: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """The anchors of a sparse depth map: ``mask`` if given, else where ``sparse`` is positive and finite.
+
+    Args:
+        sparse: ``(B, 1, H, W)`` sparse metric depth, 0 (or negative, NaN, inf) = missing.
+        mask: optional ``(B, 1, H, W)`` bool mask that overrides the rule.
+
+    Returns:
+        ``(B, 1, H, W)`` bool.
+
+    Raises:
+        ValueError: if ``mask`` marks a pixel whose value is not finite.
+
+    """
+    if mask is None:
+        return (sparse > 0) & torch.isfinite(sparse)
+    bad = mask & ~torch.isfinite(sparse)
+    if bool(bad.any()):
+        raise ValueError(f"sparse must be finite where mask is True, but {int(bad.sum())} masked value(s) are not.")
+    return mask
+
+
+def poisson_prior(
+    guide: torch.Tensor,
+    sparse: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    *,
+    tol: float = 1e-6,
+    max_iter: int | None = None,
+    return_info: bool = False,
+) -> torch.Tensor | tuple[torch.Tensor, PoissonInfo]:
+    r"""Solve the OASIS-DC Poisson equation: the guide's gradients everywhere, the sparse depth where measured.
+
+    The result ``P`` is the unique solution of
+
+    .. math::
+
+        P_p = s_p \text{ at anchors}, \quad P_p = g_p \text{ on the image border (non-anchors)}, \quad
+        (L P)_p = (L g)_p \text{ elsewhere},
+
+    with :math:`L` the 5-point negative Laplacian :math:`(L x)_p = 4 x_p - \sum_{q \sim p} x_q`. This is the
+    paper's :math:`A_{UU} x_U = (L E - L v_{known})_U`. It is solved exactly (to ``tol``) for the whole batch at once
+    by matrix-free multigrid-preconditioned conjugate gradients started from the guide, each sample with its own mask
+    and its own convergence. Gradients with respect to ``guide`` and the anchor values of ``sparse`` come from the
+    adjoint solve, without keeping a graph through the iterations; double backward works too.
+
+    Args:
+        guide: ``(B, 1, H, W)`` the guide, usually the aligned monocular depth in metres; must be finite.
+        sparse: ``(B, 1, H, W)`` sparse metric depth; a pixel is an anchor where it is positive and finite. Zero,
+            negative and non-finite values are missing measurements.
+        mask: optional ``(B, 1, H, W)`` bool anchor mask used instead of the rule above; ``sparse`` must be finite
+            where it is True.
+        tol: relative residual :math:`\|b - A x\| / \|b\|` at which a sample stops, with ``b`` the right-hand side
+            of the correction :math:`x = P - g` on the unknown pixels (the residual of the guide itself).
+        max_iter: iteration cap; ``None`` means :data:`DEFAULT_MAX_ITER`, ample for images up to 2048x2048.
+        return_info: also return a :class:`PoissonInfo`.
+
+    Returns:
+        ``P`` ``(B, 1, H, W)`` in the promoted dtype of ``guide`` and ``sparse`` (computed in float32 at least), and
+        with ``return_info=True`` the :class:`PoissonInfo` too.
+
+    Raises:
+        TypeError: if an input is not a floating tensor or ``mask`` is not bool.
+        ValueError: on a wrong shape, ``H`` or ``W`` under 3, mismatched shapes or devices, a non-finite guide, or
+            invalid ``tol`` / ``max_iter``.
+
+    Shape:
+        - guide: :math:`(B, 1, H, W)`
+        - sparse: :math:`(B, 1, H, W)`
+        - mask: :math:`(B, 1, H, W)`, optional
+        - output: :math:`(B, 1, H, W)`
+
+    Examples:
+        >>> guide = torch.linspace(1.0, 2.0, 16).expand(1, 1, 16, 16).contiguous()
+        >>> sparse = torch.zeros(1, 1, 16, 16)
+        >>> sparse[0, 0, 8, 8] = 3.0
+        >>> prior, info = poisson_prior(guide, sparse, return_info=True)
+        >>> prior[0, 0, 8, 8].item(), prior[0, 0, 0, 5].item() == guide[0, 0, 0, 5].item()
+        (3.0, True)
+        >>> bool(info.converged.all())
+        True
+
+    """
+    check_depth_map(guide, "guide")
+    check_depth_map(sparse, "sparse")
+    check_same_shape_device(guide, sparse, "guide", "sparse")
+    if mask is not None:
+        check_mask(mask, sparse, "sparse")
+    iters = _check_solver_options(tol, max_iter)
+    check_finite(guide, "guide")
+    out_dtype, work = compute_dtype(guide, sparse)
+    g = guide.to(work)
+    s = sparse.to(work)
+    anchors = anchor_mask(s, mask)
+    b, _, h, w = g.shape
+    zero = torch.zeros((), dtype=work, device=g.device)
+    s_clean = torch.where(anchors, s, zero)
+    if not bool(anchors.any()):
+        out = g.clone()
+        info = PoissonInfo(
+            torch.zeros(b, dtype=torch.int64, device=g.device),
+            torch.zeros(b, dtype=work, device=g.device),
+            torch.ones(b, dtype=torch.bool, device=g.device),
+        )
+        return (out.to(out_dtype), info) if return_info else out.to(out_dtype)
+    unknown = ~(anchors | _border_mask(h, w, g.device))
+    delta = torch.where(anchors, s_clean - g, zero)
+    rhs = torch.where(unknown, _neighbour_sum(delta), zero)
+    hierarchy = MultigridHierarchy(unknown[:, 0], work)
+    x, iterations, residual, converged = _MaskedPoissonSolve.apply(rhs, hierarchy, tol, iters, _check_every(g.device))
+    out = torch.where(anchors, s_clean, g + x).to(out_dtype)
+    if return_info:
+        return out, PoissonInfo(iterations, residual, converged)
+    return out

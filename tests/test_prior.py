@@ -1,0 +1,68 @@
+import pytest
+import torch
+from _scenes import lidar_rows, smooth_depth
+
+from oasis_modules import PoissonPrior, align_scale_shift, poisson_prior
+
+
+def _inputs(h=48, w=64):
+    depth = smooth_depth(h, w, dtype=torch.float32)
+    mask = lidar_rows(h, w, lines=16)
+    sparse = torch.where(mask, depth, torch.zeros_like(depth))
+    relative = 2.5 / depth + 0.1
+    return depth, sparse, relative
+
+
+def test_forward_is_alignment_then_solve():
+    depth, sparse, relative = _inputs()
+    module = PoissonPrior(space="disparity", d_max=80.0)
+    prior, aligned = module(relative, sparse, return_aligned=True)
+    ref_aligned, _, _ = align_scale_shift(relative, sparse, d_max=80.0)
+    torch.testing.assert_close(aligned, ref_aligned, atol=0, rtol=0)
+    torch.testing.assert_close(prior, poisson_prior(ref_aligned, sparse), atol=0, rtol=0)
+    torch.testing.assert_close(module(relative, sparse), prior, atol=0, rtol=0)
+    # an exact affine disparity is completed exactly
+    torch.testing.assert_close(prior, depth, atol=1e-3, rtol=1e-4)
+
+
+def test_no_parameters_and_repr():
+    module = PoissonPrior(space="depth", robust=False, d_max=10.0, tol=1e-5, max_iter=50)
+    assert list(module.parameters()) == [] and list(module.buffers()) == []
+    assert repr(module) == "PoissonPrior(space='depth', robust=False, d_max=10.0, tol=1e-05, max_iter=50)"
+    assert "max_iter=None (500)" in repr(PoissonPrior())
+
+
+def test_differentiable_with_respect_to_both_inputs():
+    _, sparse, relative = _inputs(16, 20)
+    relative = relative.double().requires_grad_()
+    sparse = sparse.double().requires_grad_()
+    PoissonPrior(d_max=80.0)(relative, sparse).sum().backward()
+    assert torch.isfinite(relative.grad).all() and relative.grad.abs().sum() > 0
+    assert torch.isfinite(sparse.grad).all() and sparse.grad.abs().sum() > 0
+
+
+def test_scripted_use_inside_a_model():
+    class Net(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.prior = PoissonPrior(d_max=80.0)
+            self.scale = torch.nn.Parameter(torch.ones(()))
+
+        def forward(self, relative, sparse):
+            return self.prior(relative * self.scale, sparse)
+
+    _, sparse, relative = _inputs(16, 20)
+    net = Net()
+    net(relative, sparse).mean().backward()
+    assert net.scale.grad is not None and torch.isfinite(net.scale.grad)
+
+
+def test_bad_configuration():
+    with pytest.raises(ValueError, match="space must be one of"):
+        PoissonPrior(space="inverse")
+    with pytest.raises(ValueError, match="d_max must be a positive number, got 0"):
+        PoissonPrior(d_max=0)
+    with pytest.raises(ValueError, match="tol must be a number in"):
+        PoissonPrior(tol=2.0)
+    with pytest.raises(ValueError, match="max_iter must be a positive integer"):
+        PoissonPrior(max_iter=-3)
