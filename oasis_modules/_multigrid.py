@@ -155,7 +155,8 @@ def _build_dense_inverse(lv: _Level, act: torch.Tensor, diag: torch.Tensor, w_e:
     if s is not None and s.shape[1] > 0:
         off = off + torch.diag_embed(s, offset=ws)
     mat = mat - off - off.transpose(1, 2)
-    inv = torch.linalg.inv(mat)
+    # Cholesky, not LU: the matrix is SPD, and batched LU in some MKL builds fails once torch.set_num_threads was called
+    inv = torch.cholesky_inverse(torch.linalg.cholesky(mat))
     lv.dense_inv = inv * a[:, :, None] * a[:, None, :]
 
 

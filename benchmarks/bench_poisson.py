@@ -1,0 +1,228 @@
+"""Speed and accuracy of the Poisson prior solver against the references, all measured in the same run.
+
+Cases: a KITTI-like frame (352x1216, 64 scan lines, about 6 % of pixels known), an NYU-like frame (480x640, 500 random
+points), and, when ``../shared/data`` is present, the real KITTI frame 0000000005 (its own 64-beam LiDAR pattern,
+bottom-centre 1216x352 crop). Methods:
+
+* ``poisson_prior``: this package (multigrid-preconditioned CG, float32, the default tol 1e-6; also tol 1e-4);
+* ``scipy spsolve``: the exact direct solve (float64), the reference for the error column;
+* ``pyamg``: smoothed-aggregation AMG as a CG preconditioner, setup + solve, tol 1e-5;
+* ``Jacobi-CG``: the paper's solver, a plain Jacobi-preconditioned CG at tol 1e-5, written simply in torch.
+
+Run: ``python benchmarks/bench_poisson.py`` (about two minutes on a 2-core CPU); ``--quick`` for fewer repeats;
+``--large`` adds the 2048x2048 convergence table. Times are medians; ratios are against ``poisson_prior``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import statistics
+import sys
+import time
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+
+from lightning_app.demo import lidar_like, monocular_like, street_scene  # noqa: E402
+from oasis_modules import align_scale_shift, poisson_prior  # noqa: E402
+from oasis_modules.reference import laplacian_system, poisson_prior_scipy  # noqa: E402
+
+SHARED = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def _median_time(fn, repeats: int, device: torch.device = torch.device("cpu")):
+    times, out = [], None
+    for _ in range(repeats):
+        _sync(device)
+        t0 = time.perf_counter()
+        out = fn()
+        _sync(device)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), out
+
+
+def jacobi_cg(guide: torch.Tensor, sparse: torch.Tensor, tol: float = 1e-5, max_iter: int = 20000):
+    """The paper's solver, simply: per image, Jacobi-preconditioned CG on ``A_UU x_U = (L E - L v_known)_U``."""
+    g, s = guide[0, 0].double(), sparse[0, 0].double()
+    known = s > 0
+    known[0, :] = known[-1, :] = known[:, 0] = known[:, -1] = True
+    unknown = (~known).double()
+    v = torch.where(s > 0, s, g) * (1 - unknown)
+
+    def lap(x):
+        p = torch.nn.functional.pad(x, (1, 1, 1, 1))
+        return 4 * x - (p[:-2, 1:-1] + p[2:, 1:-1] + p[1:-1, :-2] + p[1:-1, 2:])
+
+    def a_op(x):
+        return unknown * lap(unknown * x)
+
+    b = unknown * (lap(g) - lap(v))
+    x = unknown * g  # warm start from the guide
+    r = b - a_op(x)
+    z = r / 4
+    p = z.clone()
+    rz = (r * z).sum()
+    bn = b.norm()
+    it = 0
+    while it < max_iter and r.norm() > tol * bn:
+        ap = a_op(p)
+        alpha = rz / (p * ap).sum()
+        x = x + alpha * p
+        r = r - alpha * ap
+        z = r / 4
+        rz_new = (r * z).sum()
+        p = z + (rz_new / rz) * p
+        rz = rz_new
+        it += 1
+    return (x * unknown + v).float()[None, None], it
+
+
+def pyamg_solve(guide: torch.Tensor, sparse: torch.Tensor, tol: float = 1e-5):
+    import pyamg
+
+    g, s = guide[0, 0].double().numpy(), sparse[0, 0].double().numpy()
+    anchors = s > 0
+    known = anchors.copy()
+    known[0, :] = known[-1, :] = known[:, 0] = known[:, -1] = True
+    unknown = ~known
+    a, _ = laplacian_system(unknown)
+    v = np.where(anchors, s, g) * known
+
+    def lap(x):
+        p = np.pad(x, 1)
+        return 4 * x - (p[:-2, 1:-1] + p[2:, 1:-1] + p[1:-1, :-2] + p[1:-1, 2:])
+
+    rhs = (lap(g) - lap(v))[unknown]
+    ml = pyamg.smoothed_aggregation_solver(a)
+    residuals: list[float] = []
+    x = ml.solve(rhs, x0=g[unknown], tol=tol, accel="cg", residuals=residuals, maxiter=500)
+    out = v.copy()
+    out[unknown] = x
+    return torch.from_numpy(out).float()[None, None], len(residuals) - 1
+
+
+def kitti_like(seed: int = 0):
+    depth = street_scene(352, 1216, seed)
+    sparse = lidar_like(depth, lines=64, density=0.35, seed=seed)
+    return depth, sparse, monocular_like(depth, seed)
+
+
+def nyu_like(seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    h, w = 480, 640
+    yy, xx = torch.meshgrid(torch.linspace(0, 1, h), torch.linspace(0, 1, w), indexing="ij")
+    depth = 2.0 + 3.0 * xx + 1.5 * torch.sin(4 * yy) + (xx > 0.55).float() * 1.2  # a room-like field with an edge
+    depth = depth.view(1, 1, h, w)
+    sparse = torch.zeros_like(depth).view(-1)
+    idx = torch.randperm(h * w, generator=g)[:500]
+    sparse[idx] = depth.view(-1)[idx]
+    return depth, sparse.view(1, 1, h, w), monocular_like(depth, seed)
+
+
+def kitti_real():
+    import cv2
+
+    root = SHARED / "kitti_dc"
+    img = root / "velodyne_raw" / "0000000005.png"
+    if not img.exists():
+        return None
+    lidar = cv2.imread(str(img), cv2.IMREAD_UNCHANGED).astype(np.float32) / 256.0
+    gt = cv2.imread(str(root / "groundtruth" / "0000000005.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 256.0
+    h, w = lidar.shape
+    top, left = h - 352, (w - 1216) // 2
+    crop = (slice(top, top + 352), slice(left, left + 1216))
+    sparse = torch.from_numpy(lidar[crop]).view(1, 1, 352, 1216)
+    # a smooth pseudo-monocular disparity from the semi-dense GT, so that the guide is realistic; the solve does not
+    # care where the guide comes from, only the real anchor pattern matters here
+    gt_t = torch.from_numpy(gt[crop]).view(1, 1, 352, 1216)
+    filled = torch.where(gt_t > 0, gt_t, torch.full_like(gt_t, 40.0))
+    return filled, sparse, monocular_like(filled, 0)
+
+
+def run_case(name: str, depth, sparse, relative, repeats: int, rows: list):
+    guide, _, _ = align_scale_shift(relative, sparse, d_max=80.0)
+    exact = torch.from_numpy(poisson_prior_scipy(guide, sparse)).float()
+    frac = float((sparse > 0).float().mean())
+    print(f"\n## {name}: {tuple(guide.shape[-2:])}, {100 * frac:.1f} % of pixels known")
+    results = []
+    t_ours, (out, info) = _median_time(lambda: poisson_prior(guide, sparse, return_info=True), repeats)
+    results.append(("poisson_prior (tol 1e-6)", t_ours, (out - exact).abs().max().item(), int(info.iterations[0])))
+    t, (out, info) = _median_time(lambda: poisson_prior(guide, sparse, tol=1e-4, return_info=True), repeats)
+    results.append(("poisson_prior (tol 1e-4)", t, (out - exact).abs().max().item(), int(info.iterations[0])))
+    batch = 8
+    gb, sb = guide.expand(batch, -1, -1, -1).contiguous(), sparse.expand(batch, -1, -1, -1).contiguous()
+    t, outb = _median_time(lambda: poisson_prior(gb, sb), max(repeats // 2, 1))
+    results.append((f"poisson_prior batch {batch}, per frame", t / batch, (outb - exact).abs().max().item(), None))
+    t, _ = _median_time(lambda: poisson_prior_scipy(guide, sparse), max(repeats // 2, 1))
+    results.append(("scipy spsolve (exact)", t, 0.0, None))
+    t, (out, its) = _median_time(lambda: pyamg_solve(guide, sparse), max(repeats // 2, 1))
+    results.append(("pyamg SA + CG, tol 1e-5", t, (out - exact).abs().max().item(), its))
+    t, (out, its) = _median_time(lambda: jacobi_cg(guide, sparse), max(repeats // 2, 1))
+    results.append(("Jacobi-CG (paper), tol 1e-5", t, (out - exact).abs().max().item(), its))
+    print(f"| method | time [ms] | ratio to poisson_prior | max error vs exact [mm] | iterations |")
+    print("| --- | ---: | ---: | ---: | ---: |")
+    for label, t, err, its in results:
+        its_s = "" if its is None else str(its)
+        print(f"| {label} | {1e3 * t:.1f} | {t / t_ours:.2f} | {1e3 * err:.3f} | {its_s} |")
+        rows.append((name, label, t, t / t_ours, err, its))
+
+
+def large_table():
+    print("\n## Convergence at 2048x2048 (float32, default tol 1e-6 and max_iter)")
+    print("| pattern | iterations | converged | true residual | time [s] |")
+    print("| --- | ---: | --- | ---: | ---: |")
+    h = w = 2048
+    g = torch.Generator().manual_seed(0)
+    guide = 5 + torch.rand(1, 1, h, w, generator=g)
+    patterns = {}
+    m = torch.zeros(1, 1, h, w, dtype=torch.bool)
+    m[0, 0, h // 2, w // 3] = True
+    patterns["single anchor"] = m
+    m = torch.zeros(h * w, dtype=torch.bool)
+    m[torch.randperm(h * w, generator=g)[:500]] = True
+    patterns["500 random points"] = m.view(1, 1, h, w)
+    m = torch.zeros(1, 1, h, w, dtype=torch.bool)
+    m[0, 0, h // 3 :: 12, ::3] = True
+    patterns["scan lines, 3 % known"] = m
+    patterns["50 % random"] = torch.rand(1, 1, h, w, generator=g) < 0.5
+    for label, mask in patterns.items():
+        sparse = torch.where(mask, guide + 3 * torch.rand(1, 1, h, w, generator=g), torch.zeros_like(guide))
+        t0 = time.perf_counter()
+        _, info = poisson_prior(guide, sparse, return_info=True)
+        dt = time.perf_counter() - t0
+        print(
+            f"| {label} | {int(info.iterations[0])} | {bool(info.converged[0])} | {float(info.residual[0]):.1e} "
+            f"| {dt:.2f} |"
+        )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer repeats")
+    parser.add_argument("--large", action="store_true", help="add the 2048x2048 convergence table")
+    args = parser.parse_args()
+    repeats = 3 if args.quick else 9
+    torch.set_num_threads(max(torch.get_num_threads(), 1))
+    print(f"# bench_poisson: torch {torch.__version__}, {torch.get_num_threads()} threads, CPU")
+    rows: list = []
+    run_case("KITTI-like (synthetic street, 64 lines)", *kitti_like(), repeats, rows)
+    run_case("NYU-like (500 random points)", *nyu_like(), repeats, rows)
+    real = kitti_real()
+    if real is not None:
+        run_case("KITTI real LiDAR pattern (shared/data frame 5)", *real, repeats, rows)
+    else:
+        print("\n(../shared/data absent: the real KITTI case is skipped)")
+    if args.large:
+        large_table()
+
+
+if __name__ == "__main__":
+    main()
