@@ -38,7 +38,8 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize()
 
 
-def _median_time(fn, repeats: int, device: torch.device = torch.device("cpu")):
+def _median_time(fn, repeats: int, device: torch.device | None = None):
+    device = device or torch.device("cpu")
     times, out = [], None
     for _ in range(repeats):
         _sync(device)
@@ -167,7 +168,7 @@ def run_case(name: str, depth, sparse, relative, repeats: int, rows: list):
     results.append(("pyamg SA + CG, tol 1e-5", t, (out - exact).abs().max().item(), its))
     t, (out, its) = _median_time(lambda: jacobi_cg(guide, sparse), max(repeats // 2, 1))
     results.append(("Jacobi-CG (paper), tol 1e-5", t, (out - exact).abs().max().item(), its))
-    print(f"| method | time [ms] | ratio to poisson_prior | max error vs exact [mm] | iterations |")
+    print("| method | time [ms] | ratio to poisson_prior | max error vs exact [mm] | iterations |")
     print("| --- | ---: | ---: | ---: | ---: |")
     for label, t, err, its in results:
         its_s = "" if its is None else str(its)

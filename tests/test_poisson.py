@@ -336,3 +336,16 @@ def test_uniform_points_size_independent_iterations():
         sparse = torch.where(mask, guide * 1.1, torch.zeros_like(guide))
         its.append(int(poisson_prior(guide, sparse, return_info=True)[1].iterations[0]))
     assert max(its) <= 20, its
+
+
+@pytest.mark.parametrize("shape", [(3, 3), (3, 41), (37, 3), (5, 7), (33, 65), (4, 300), (129, 17)])
+def test_small_odd_and_elongated_images(shape):
+    h, w = shape
+    g = torch.Generator().manual_seed(h * w)
+    guide = torch.rand(2, 1, h, w, generator=g, dtype=torch.float64)
+    mask = torch.rand(2, 1, h, w, generator=g) < 0.1
+    mask[1] = False
+    mask[1, 0, h // 2, w // 2] = True
+    sparse = torch.where(mask, 2 + torch.rand(2, 1, h, w, generator=g, dtype=torch.float64), 0)
+    out = poisson_prior(guide, sparse, tol=1e-13)
+    np.testing.assert_allclose(out.numpy(), poisson_prior_scipy(guide, sparse), atol=1e-9)
