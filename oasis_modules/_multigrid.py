@@ -165,12 +165,15 @@ class MultigridHierarchy:
 
     Args:
         unknown: ``(B, H, W)`` bool, the unknown pixels; the caller guarantees that every connected part touches a
-            pixel outside the mask (the image border is always outside).
+            fixed pixel (the image border is always fixed in :func:`~oasis_modules.poisson_prior`).
         dtype: the floating dtype to compute in.
+        free_border: with ``False`` (the Poisson prior) the 4-neighbourhood of a pixel always has 4 members and those
+            outside the image count as fixed at zero (Dirichlet); with ``True`` neighbours outside the image do not
+            exist (a natural, Neumann boundary), so unknown pixels may lie on the border.
 
     """
 
-    def __init__(self, unknown: torch.Tensor, dtype: torch.dtype) -> None:
+    def __init__(self, unknown: torch.Tensor, dtype: torch.dtype, free_border: bool = False) -> None:
         b, h, w = unknown.shape
         self.batch, self.height, self.width = b, h, w
         u = unknown.to(dtype)
@@ -181,7 +184,13 @@ class MultigridHierarchy:
         w_s = torch.zeros_like(u)
         w_s[:, :-1, :] = u[:, :-1, :] * u[:, 1:, :]
         act = u
-        dirichlet = 4 * u - _edge_total(w_e, w_s)
+        neighbours = torch.full((h, w), 4.0, dtype=dtype, device=u.device)
+        if free_border:
+            neighbours[0, :] -= 1
+            neighbours[-1, :] -= 1
+            neighbours[:, 0] -= 1
+            neighbours[:, -1] -= 1
+        dirichlet = neighbours * u - _edge_total(w_e, w_s)
         hs, ws = h, w
         while True:
             dense = hs * ws <= _MAX_DENSE or (hs <= 2 and ws <= 2)
