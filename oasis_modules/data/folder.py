@@ -1,0 +1,161 @@
+"""``DepthFolder``: a generic folder layout for any sensor, frames matched by name."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from oasis_modules._checks import check_positive
+from oasis_modules.data._base import DepthCompletionDataset, Frame
+from oasis_modules.data._io import (
+    IMAGE_SUFFIXES,
+    check_dir,
+    check_root,
+    find_with_suffix,
+    read_depth,
+    read_intrinsics,
+    read_rgb,
+)
+
+__all__ = ["DEPTH_SUFFIXES", "DepthFolder"]
+
+DEPTH_SUFFIXES = (".png", ".npy")
+"""Depth files: 16-bit PNG (``value / depth_scale`` metres) or float ``.npy`` (metres)."""
+
+
+def _check_intrinsics(K: object) -> np.ndarray:
+    a = np.asarray(K.detach().cpu() if isinstance(K, torch.Tensor) else K, dtype=np.float64)
+    if a.shape != (3, 3) or not np.isfinite(a).all() or a[0, 0] <= 0 or a[1, 1] <= 0:
+        raise ValueError(f"intrinsics must be a (3, 3) camera matrix with fx, fy > 0, got {a.tolist()}.")
+    return a
+
+
+class DepthFolder(DepthCompletionDataset):
+    r"""Depth completion from a plain folder: ``rgb/``, ``sparse/``, optional ``gt/`` and ``relative/``.
+
+    .. code-block:: text
+
+        root/rgb/<name>.{png,jpg,...}       RGB (any OpenCV-readable 8- or 16-bit image)
+        root/sparse/<name>.{png,npy}        sparse depth: 16-bit PNG = metres * depth_scale, or float .npy metres
+        root/gt/<name>.{png,npy}            optional ground truth, same encoding (gt_depth_scale)
+        root/relative/<name>.npy            optional precomputed relative maps (see oasis_modules.mde)
+        root/intrinsics.txt                 optional K for every frame (9 numbers, row-major, or a 3x4 P)
+        root/intrinsics/<name>.txt          optional K per frame
+
+    The frames are the files of ``sparse/`` (searched recursively: ``<name>`` may be ``seq_01/000123``, and then
+    ``seq_01`` is its sequence; flat names belong to one sequence, the folder's name); each needs its RGB image, and
+    its ground truth when ``gt/`` exists. 0, negative and non-finite depths are missing. The key of a frame is
+    ``<name>``, which is also how a folder of relative maps is searched.
+
+    Args:
+        root: the folder.
+        depth_scale: PNG value per metre of ``sparse/`` (256 for KITTI, 1000 for millimetre sensors, 5000 for TUM).
+        gt_depth_scale: the same for ``gt/``; ``None`` for ``depth_scale``.
+        rgb_dir: name of the RGB folder.
+        sparse_dir: name of the sparse-depth folder.
+        gt_dir: name of the ground-truth folder; ``None`` to ignore it.
+        relative: a relative-map source; ``None`` uses ``root/relative`` when it exists.
+        relative_space: the space of ``relative``.
+        intrinsics: a ``(3, 3)`` K for all frames, a file (``.txt``) or a folder of per-frame files; ``None`` uses
+            ``root/intrinsics.txt`` or ``root/intrinsics/`` when present.
+        crop_size: ``(h, w)`` crop of every frame, or ``None`` (frames of different sizes then need a custom
+            collation).
+        crop_mode: ``"bottom"`` or ``"center"``.
+
+    Raises:
+        FileNotFoundError: if ``root`` or a needed folder or file is missing (the error names it).
+        ValueError: on a bad option; at read time, for a depth PNG that is not 16-bit or sizes that differ.
+
+    Examples:
+        >>> import tempfile, pathlib, numpy as np, cv2
+        >>> root = pathlib.Path(tempfile.mkdtemp())
+        >>> for sub in ("rgb", "sparse", "gt"):
+        ...     (root / sub).mkdir()
+        >>> _ = cv2.imwrite(str(root / "rgb" / "a.png"), np.zeros((6, 8, 3), np.uint8))
+        >>> _ = cv2.imwrite(str(root / "sparse" / "a.png"), np.full((6, 8), 1500, np.uint16))
+        >>> np.save(root / "gt" / "a.npy", np.full((6, 8), 1.5, np.float32))
+        >>> sample = DepthFolder(root, depth_scale=1000.0)[0]
+        >>> sample["key"], sample["sparse"].max().item(), sample["gt"].max().item()
+        ('a', 1.5, 1.5)
+
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        *,
+        depth_scale: float = 256.0,
+        gt_depth_scale: float | None = None,
+        rgb_dir: str = "rgb",
+        sparse_dir: str = "sparse",
+        gt_dir: str | None = "gt",
+        relative: object = None,
+        relative_space: str | None = None,
+        intrinsics: str | os.PathLike | np.ndarray | torch.Tensor | None = None,
+        crop_size: tuple[int, int] | None = None,
+        crop_mode: str = "center",
+    ) -> None:
+        self.root = check_root(root)
+        if relative is None and (self.root / "relative").is_dir():
+            relative = self.root / "relative"
+        super().__init__(relative, relative_space, crop_size, crop_mode)
+        check_positive(depth_scale, "depth_scale", allow_none=False)
+        check_positive(gt_depth_scale, "gt_depth_scale")
+        self.depth_scale = float(depth_scale)
+        self.gt_depth_scale = self.depth_scale if gt_depth_scale is None else float(gt_depth_scale)
+        layout = "the DepthFolder layout: rgb/, sparse/, optional gt/"
+        self.rgb_dir = check_dir(self.root / rgb_dir, layout)
+        self.sparse_dir = check_dir(self.root / sparse_dir, layout)
+        self.gt_dir = None if gt_dir is None or not (self.root / gt_dir).is_dir() else self.root / gt_dir
+        self.has_gt = self.gt_dir is not None
+        sparse = sorted(p for p in self.sparse_dir.rglob("*") if p.is_file() and p.suffix.lower() in DEPTH_SUFFIXES)
+        if not sparse:
+            raise FileNotFoundError(f"no depth files ({', '.join(DEPTH_SUFFIXES)}) in {str(self.sparse_dir)!r}.")
+        self._items = []
+        for path in sparse:
+            name = path.relative_to(self.sparse_dir).with_suffix("")
+            image = find_with_suffix(self.rgb_dir / name, IMAGE_SUFFIXES, "RGB image")
+            gt = None if self.gt_dir is None else find_with_suffix(self.gt_dir / name, DEPTH_SUFFIXES, "ground truth")
+            self._items.append((name.as_posix(), image, path, gt))
+        self.keys = [k for k, *_ in self._items]
+        if len(set(self.keys)) != len(self.keys):
+            dup = next(k for k in self.keys if self.keys.count(k) > 1)
+            raise ValueError(f"two depth files of {str(self.sparse_dir)!r} share the name {dup!r} (.png and .npy).")
+        self.sequences = [k.rsplit("/", 1)[0] if "/" in k else self.root.name for k in self.keys]
+        self._K, self._K_dir = self._intrinsics(intrinsics)
+        if self._K_dir is not None:
+            for key in self.keys:
+                if not (self._K_dir / f"{key}.txt").is_file():
+                    raise FileNotFoundError(f"intrinsics of {key!r} not found: expected {str(self._K_dir / key)}.txt.")
+        self.has_intrinsics = self._K is not None or self._K_dir is not None
+
+    def _intrinsics(self, intrinsics) -> tuple[np.ndarray | None, Path | None]:
+        if intrinsics is None:
+            if (self.root / "intrinsics.txt").is_file():
+                return read_intrinsics(self.root / "intrinsics.txt"), None
+            if (self.root / "intrinsics").is_dir():
+                return None, self.root / "intrinsics"
+            return None, None
+        if isinstance(intrinsics, (str, os.PathLike)):
+            path = Path(intrinsics)
+            if not path.is_absolute() and not path.exists():
+                path = self.root / path
+            if path.is_dir():
+                return None, path
+            return read_intrinsics(path), None
+        return _check_intrinsics(intrinsics), None
+
+    def _load(self, index: int) -> Frame:
+        key, image_path, sparse_path, gt_path = self._items[index]
+        image = read_rgb(image_path)
+        sparse = read_depth(sparse_path, self.depth_scale)
+        gt = None if gt_path is None else read_depth(gt_path, self.gt_depth_scale)
+        K = self._K if self._K_dir is None else read_intrinsics(self._K_dir / f"{key}.txt")
+        name = image_path.relative_to(self.rgb_dir).as_posix()
+        return Frame(image, sparse, gt, K, key, name, image_path, sparse_path, gt_path)
+
+    def _describe(self) -> list[str]:
+        return [f"root={str(self.root)!r}", f"depth_scale={self.depth_scale:g}"]

@@ -1,0 +1,162 @@
+"""Few-shot subsets: seeded, repeatable across runs, 70/30 for model selection, kept in list files."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from test_data_kitti import write_kitti_tree
+
+from oasis_modules.data import KITTIDepthCompletion, fewshot_subset, one_sequence_subset, read_subset_list
+
+HERE = Path(__file__).resolve().parent
+
+
+class Keys(torch.utils.data.Dataset):
+    """A dataset that is only keys (and sequences), in a chosen order."""
+
+    def __init__(self, keys, split=None):
+        self.keys = list(keys)
+        self.sequences = [k.split("/")[0] for k in self.keys]
+        if split is not None:
+            self.split = split
+
+    def __len__(self):
+        return len(self.keys)
+
+    def __getitem__(self, i):
+        return self.keys[i]
+
+
+KEYS = [f"drive_{d:02d}/{f:04d}" for d in range(8) for f in range(60)]  # 480 frames in 8 sequences
+
+
+@pytest.mark.parametrize(("shots", "n_train", "n_val"), [(1, 1, 0), (2, 1, 1), (10, 7, 3), (100, 70, 30)])
+def test_sizes_and_the_70_30_split(shots, n_train, n_val):
+    split = fewshot_subset(Keys(KEYS), shots, seed=0)
+    assert len(split.train) == len(split.train_keys) == n_train and len(split.val_keys) == n_val
+    assert (split.val is None) == (n_val == 0)
+    assert not set(split.train_keys) & set(split.val_keys)
+    assert [split.train.dataset[i] for i in split.train.indices] == list(split.train_keys)
+    if split.val is not None:
+        assert [split.val[i] for i in range(len(split.val))] == list(split.val_keys)
+    assert split.meta == {"kind": "fewshot", "shots": str(shots), "seed": "0", "dataset": "Keys", "frames": "480"}
+
+
+def test_same_seed_same_subset_and_different_seeds_differ():
+    draws = {seed: fewshot_subset(Keys(KEYS), 10, seed) for seed in range(5)}
+    again = fewshot_subset(Keys(KEYS), 10, 3)
+    assert again.train_keys == draws[3].train_keys and again.val_keys == draws[3].val_keys
+    subsets = {d.train_keys + d.val_keys for d in draws.values()}
+    assert len(subsets) == 5
+    assert len({fewshot_subset(Keys(KEYS), 1, s).train_keys for s in range(20)}) > 15
+
+
+def test_subset_does_not_depend_on_listing_order():
+    shuffled = [KEYS[i] for i in torch.randperm(len(KEYS), generator=torch.Generator().manual_seed(9))]
+    a, b = fewshot_subset(Keys(KEYS), 100, 7), fewshot_subset(Keys(shuffled), 100, 7)
+    assert a.train_keys == b.train_keys and a.val_keys == b.val_keys
+    assert [b.train.dataset[i] for i in b.train.indices] == list(b.train_keys)
+
+
+def test_identical_in_a_fresh_process(tmp_path):
+    """Another run (another interpreter, another hash seed) draws the same subset."""
+    code = (
+        "import json; from oasis_modules.data import fewshot_subset, one_sequence_subset;"
+        "keys = [f'drive_{d:02d}/{f:04d}' for d in range(8) for f in range(60)];"
+        "seqs = [k.split('/')[0] for k in keys];"
+        "Keys = type('Keys', (), {'keys': keys, 'sequences': seqs, '__len__': lambda self: len(keys)});"
+        "a = fewshot_subset(Keys(), 10, 42); b = one_sequence_subset(Keys(), seed=5);"
+        "print(json.dumps([a.train_keys, a.val_keys, b.meta['sequence'], b.val_keys]))"
+    )
+    env = {**os.environ, "PYTHONHASHSEED": "123"}
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True, cwd=HERE.parent
+    )
+    a, b = fewshot_subset(Keys(KEYS), 10, 42), one_sequence_subset(Keys(KEYS), seed=5)
+    assert json.loads(out.stdout) == [list(a.train_keys), list(a.val_keys), b.meta["sequence"], list(b.val_keys)]
+
+
+def test_list_file_round_trip_and_reuse(tmp_path):
+    path = tmp_path / "lists" / "kitti_10shot_seed3.txt"
+    drawn = fewshot_subset(Keys(KEYS), 10, 3, list_file=path)
+    assert path.is_file() and [p.name for p in path.parent.iterdir()] == [path.name]  # no temporary file left
+    listed = read_subset_list(path)
+    assert listed["train"] == list(drawn.train_keys) and listed["val"] == list(drawn.val_keys)
+    assert listed["meta"]["shots"] == "10" and listed["meta"]["seed"] == "3"
+    # the file wins over a new draw: an edited file is what the next run trains on
+    new = next(k for k in KEYS if k not in drawn.train_keys + drawn.val_keys)
+    path.write_text(path.read_text().replace(drawn.train_keys[0], new))
+    again = fewshot_subset(Keys(KEYS), 10, 3, list_file=path)
+    assert new in again.train_keys and drawn.train_keys[0] not in again.train_keys
+    with pytest.raises(ValueError, match=r"was drawn with seed=3, but seed=4 was asked for"):
+        fewshot_subset(Keys(KEYS), 10, 4, list_file=path)
+    with pytest.raises(ValueError, match=r"was drawn with shots=10, but shots=100 was asked for"):
+        fewshot_subset(Keys(KEYS), 100, 3, list_file=path)
+    with pytest.raises(ValueError, match=r"key\(s\) of subset list .* are not in the dataset"):
+        fewshot_subset(Keys(KEYS[:50]), 10, 3, list_file=path)
+    path.write_text("# oasis-dc subset list v1\ntrain\n")
+    with pytest.raises(ValueError, match=r"line 2: expected 'train <key>' or 'val <key>'"):
+        read_subset_list(path)
+    path.write_text("a list\n")
+    with pytest.raises(ValueError, match="is not an oasis-dc subset list"):
+        fewshot_subset(Keys(KEYS), 10, 3, list_file=path)
+
+
+def test_one_sequence_subset():
+    split = one_sequence_subset(Keys(KEYS), "drive_03", seed=1)
+    assert len(split.train_keys) == 42 and len(split.val_keys) == 18
+    assert {k.split("/")[0] for k in split.train_keys + split.val_keys} == {"drive_03"}
+    assert sorted(split.train_keys + split.val_keys) == [k for k in KEYS if k.startswith("drive_03/")]
+    drawn = {one_sequence_subset(Keys(KEYS), seed=s).meta["sequence"] for s in range(12)}
+    assert (
+        len(drawn) > 3 and one_sequence_subset(Keys(KEYS), seed=4).meta == one_sequence_subset(Keys(KEYS), seed=4).meta
+    )
+    with pytest.raises(ValueError, match=r"sequence 'drive_99' is not in the dataset \(8 sequences: 'drive_00'"):
+        one_sequence_subset(Keys(KEYS), "drive_99")
+
+
+def test_one_sequence_list_file(tmp_path):
+    path = tmp_path / "seq.txt"
+    a = one_sequence_subset(Keys(KEYS), seed=2, list_file=path)
+    b = one_sequence_subset(Keys(KEYS), a.meta["sequence"], seed=2, list_file=path)
+    assert a.train_keys == b.train_keys and read_subset_list(path)["meta"]["kind"] == "sequence"
+    other = "drive_00" if a.meta["sequence"] != "drive_00" else "drive_01"
+    with pytest.raises(ValueError, match=rf"was drawn with sequence={a.meta['sequence']}, but sequence={other}"):
+        one_sequence_subset(Keys(KEYS), other, seed=2, list_file=path)
+    with pytest.raises(ValueError, match="was drawn with kind=sequence, but kind=fewshot"):
+        fewshot_subset(Keys(KEYS), 10, 2, list_file=path)
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match=r"shots must be an integer in 1..480"):
+        fewshot_subset(Keys(KEYS), 481, 0)
+    with pytest.raises(ValueError, match=r"seed must be an integer in \[0, 2\*\*32\)"):
+        fewshot_subset(Keys(KEYS), 10, 2**32)
+    with pytest.raises(ValueError, match="val_fraction must be in"):
+        fewshot_subset(Keys(KEYS), 10, 0, val_fraction=1.0)
+    with pytest.raises(ValueError, match="drawn from the training split only, got a dataset of split='val'"):
+        fewshot_subset(Keys(KEYS, split="val"), 10, 0)
+    with pytest.raises(TypeError, match="dataset must have `keys`"):
+        fewshot_subset(torch.utils.data.TensorDataset(torch.zeros(5)), 1, 0)
+
+
+def test_on_a_kitti_tree(tmp_path):
+    root = write_kitti_tree(
+        tmp_path / "kitti", drives={"2011_09_26_drive_0001_sync": 6, "2011_09_26_drive_0002_sync": 4}
+    )
+    train = KITTIDepthCompletion(root, "train", crop_size=(16, 48))
+    split = fewshot_subset(train, 10, seed=0, list_file=tmp_path / "subset.txt")
+    assert len(split.train) == 7 and len(split.val) == 3
+    sample = split.train[0]
+    assert sample["key"] == split.train_keys[0] and sample["image"].shape == (3, 16, 48)
+    seq = one_sequence_subset(train, "2011_09_26_drive_0002_sync")
+    assert len(seq.train) + len(seq.val) == 8  # 4 frames x 2 cameras
+    write_kitti_tree(tmp_path / "kitti", split="val", drives={"2011_09_26_drive_0003_sync": 2})
+    with pytest.raises(ValueError, match="training split only"):
+        fewshot_subset(KITTIDepthCompletion(root, "val"), 1, seed=0)
