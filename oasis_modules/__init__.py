@@ -5,21 +5,45 @@ The building blocks, each usable alone:
 - :func:`poisson_prior`: the Poisson pseudo-depth prior, solved exactly by multigrid-preconditioned CG.
 - :func:`align_scale_shift`: per-sample scale-and-shift alignment of a relative monocular map to sparse depth.
 - :class:`PoissonPrior`: both, as an ``nn.Module`` without parameters.
+- :class:`ResidualHead`, :class:`HyperbolicAffinityRefiner` and the Poincare-ball operations: the learnable core;
+  :class:`OASISDC`: the whole model; :class:`DepthCompletionLoss`: masked L1 + L2 and scale-invariant log losses.
+- Subpackages: :mod:`oasis_modules.mde` (Depth Anything V2 from local weights, relative-map sources),
+  :mod:`oasis_modules.data` (KITTI, NYUv2, folder datasets, few-shot subsets), :mod:`oasis_modules.metrics`
+  (pooled and KITTI-devkit metrics), :mod:`oasis_modules.baselines` (classical fills), :mod:`oasis_modules.synthetic`
+  (generated scenes, simulated LiDAR and monocular maps).
 """
 
 from oasis_modules.alignment import MIN_DEPTH, align_scale_shift
+from oasis_modules.hyperbolic import expmap0, logmap0, mobius_add, poincare_distance, project
+from oasis_modules.losses import DepthCompletionLoss, l1_l2_loss, silog_loss
+from oasis_modules.oasisdc import OASISDC, OASISDCOutput
 from oasis_modules.poisson import DEFAULT_MAX_ITER, PoissonInfo, anchor_mask, poisson_prior
 from oasis_modules.prior import PoissonPrior
+from oasis_modules.refiner import HyperbolicAffinityRefiner, RefinerExtras
+from oasis_modules.residual_head import ResidualHead
 
 __version__ = "0.1.0"
 
 __all__ = [
     "DEFAULT_MAX_ITER",
     "MIN_DEPTH",
+    "OASISDC",
+    "DepthCompletionLoss",
+    "HyperbolicAffinityRefiner",
+    "OASISDCOutput",
     "PoissonInfo",
     "PoissonPrior",
+    "RefinerExtras",
+    "ResidualHead",
     "__version__",
     "align_scale_shift",
     "anchor_mask",
+    "expmap0",
+    "l1_l2_loss",
+    "logmap0",
+    "mobius_add",
+    "poincare_distance",
     "poisson_prior",
+    "project",
+    "silog_loss",
 ]

@@ -1,0 +1,205 @@
+r"""``OASISDC``: the full depth completion model, the Poisson prior followed by the residual head and the refiner."""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from oasis_modules import _model_checks as chk
+from oasis_modules.alignment import MIN_DEPTH
+from oasis_modules.poisson import anchor_mask, poisson_prior
+from oasis_modules.prior import PoissonPrior
+from oasis_modules.refiner import HyperbolicAffinityRefiner
+from oasis_modules.residual_head import ResidualHead
+
+__all__ = ["OASISDC", "OASISDCOutput"]
+
+
+@dataclass
+class OASISDCOutput:
+    """The outputs of :class:`OASISDC`, every map ``(B, ., H, W)`` in metres unless said otherwise.
+
+    Attributes:
+        depth: ``(B, 1, H, W)`` the final, refined depth, in ``[0, d_max]``.
+        init: ``(B, 1, H, W)`` the initial depth ``D0 = clamp(P + R, 0, d_max)`` the refiner starts from.
+        prior: ``(B, 1, H, W)`` the Poisson prior ``P``.
+        residual: ``(B, 1, H, W)`` the head's residual ``R`` before the clamp (zeros with ``use_residual=False``).
+        alpha: ``(B, 1, H, W)`` the refiner's anchoring weight (dimensionless, in ``(0, 1)``).
+        gates: ``(B, K, H, W)`` the refiner's kernel gates (dimensionless, sum 1 over ``K``).
+        guide: ``(B, 1, H, W)`` the monocular map the prior followed and the head saw (``E``): the aligned map with
+            ``use_scale=True``, the input ``relative`` itself with ``use_scale=False``.
+
+    """
+
+    depth: torch.Tensor
+    init: torch.Tensor
+    prior: torch.Tensor
+    residual: torch.Tensor
+    alpha: torch.Tensor
+    gates: torch.Tensor
+    guide: torch.Tensor
+
+
+def _register_pytree() -> None:
+    # lets torch.compile / torch.export return the dataclass
+    with contextlib.suppress(ValueError, AttributeError):  # already registered, or an old torch
+        torch.export.register_dataclass(OASISDCOutput, serialized_type_name="oasis_modules.OASISDCOutput")
+
+
+_register_pytree()
+
+
+def _module_d_max(module: nn.Module) -> float | None:
+    value = getattr(module, "d_max", None)
+    return None if value is None else float(value)
+
+
+class OASISDC(nn.Module):
+    r"""OASIS-DC: dense metric depth from an image, sparse depth and a frozen monocular model's relative map.
+
+    ``forward(image, sparse, relative)`` runs
+
+    1. the training-free **prior** (:class:`~oasis_modules.PoissonPrior`, no parameters): the relative map is
+       aligned to the sparse depth (scale and shift) into ``E``, then the Poisson equation guided by ``E`` with the
+       sparse depth as hard constraints gives ``P``;
+    2. the **residual head** (:class:`~oasis_modules.residual_head.ResidualHead`): ``D0 = clamp(P + R, 0, d_max)``
+       and the guidance features ``F``, from the image, ``P``, ``E`` and the LiDAR mask;
+    3. the **refiner** (:class:`~oasis_modules.refiner.HyperbolicAffinityRefiner`): ``T`` centre-tethered
+       propagation steps from ``D0`` with hyperbolic affinities on ``F``, anchored to the sparse depth.
+
+    The two ablation switches of the paper:
+
+    * ``use_residual=False``: no residual, ``D0 = clamp(P, 0, d_max)``. The head still computes the features ``F``
+      that guide the refiner (its last, residual layer is unused and receives no gradient).
+    * ``use_scale=False``: no sparse scale-and-shift alignment. The guide ``E`` is the input ``relative`` **as it
+      is**, clamped to ``[MIN_DEPTH, d_max]``: the prior follows its gradients in the units it has, and only the
+      Poisson constraints tie it to the sparse depth. Pass a map that is already depth-like (a metric monocular
+      model, or a relative depth); an affine-invariant disparity used this way is the ablation's weak baseline.
+
+    Freezing the monocular model is not this module's concern: it takes the relative map as an input. The prior's
+    solve is differentiable (gradients reach ``relative`` if it requires them), but iterative with data-dependent
+    stopping, so the whole model does not export with ``torch.export`` / ONNX; :meth:`refine_prior`, the learnable
+    part given a precomputed prior, does.
+
+    Args:
+        prior: the :class:`~oasis_modules.PoissonPrior`; default ``PoissonPrior(space="disparity", d_max=d_max)``.
+        head: the :class:`~oasis_modules.residual_head.ResidualHead`; default ``ResidualHead(3, d_max=d_max)``.
+        refiner: the :class:`~oasis_modules.refiner.HyperbolicAffinityRefiner`; default
+            ``HyperbolicAffinityRefiner(head.out_channels, (3, 5, 7), iterations=6, embed_dim=8, d_max=d_max)``.
+        use_residual: add the head's residual to the prior.
+        use_scale: align the relative map to the sparse depth before the Poisson solve.
+        d_max: largest depth in metres (80 for KITTI, 10 for NYUv2). ``None``: the given head's or refiner's, else
+            80. Every given module must agree with it.
+
+    Shape:
+        - image: :math:`(B, 3, H, W)` in ``[0, 1]``
+        - sparse: :math:`(B, 1, H, W)` metres, 0 = missing; at least 2 points per sample with ``use_scale=True``
+        - relative: :math:`(B, 1, H, W)`, the monocular map (affine-invariant disparity for the default prior)
+        - output: an :class:`OASISDCOutput`
+
+    Examples:
+        >>> model = OASISDC(d_max=10.0)
+        >>> depth = 2.0 + torch.rand(1, 1, 24, 32)
+        >>> sparse = torch.zeros_like(depth)
+        >>> sparse[..., ::4, ::4] = depth[..., ::4, ::4]
+        >>> out = model(torch.rand(1, 3, 24, 32), sparse, 1.0 / depth)
+        >>> out.depth.shape, out.gates.shape, torch.equal(out.init, out.prior)  # untrained head: D0 = P
+        (torch.Size([1, 1, 24, 32]), torch.Size([1, 3, 24, 32]), True)
+        >>> sum(p.numel() for p in model.parameters())
+        196273
+
+    """
+
+    def __init__(
+        self,
+        prior: PoissonPrior | None = None,
+        head: ResidualHead | None = None,
+        refiner: HyperbolicAffinityRefiner | None = None,
+        use_residual: bool = True,
+        use_scale: bool = True,
+        d_max: float | None = None,
+    ) -> None:
+        super().__init__()
+        for name, module, kind in (
+            ("prior", prior, PoissonPrior),
+            ("head", head, ResidualHead),
+            ("refiner", refiner, HyperbolicAffinityRefiner),
+        ):
+            if module is not None and not isinstance(module, kind):
+                raise TypeError(f"{name} must be a {kind.__name__} or None, got {type(module).__name__}.")
+        if d_max is None:
+            given = [_module_d_max(m) for m in (head, refiner) if m is not None]
+            d_max = given[0] if given else 80.0
+        self.d_max = chk.positive_float(d_max, "d_max")
+        self.use_residual = bool(use_residual)
+        self.use_scale = bool(use_scale)
+        if prior is None:
+            prior = PoissonPrior(space="disparity", d_max=self.d_max)
+        if head is None:
+            head = ResidualHead(3, d_max=self.d_max)
+        if refiner is None:
+            refiner = HyperbolicAffinityRefiner(head.out_channels, d_max=self.d_max)
+        for name, module in (("prior", prior), ("head", head), ("refiner", refiner)):
+            module_d_max = _module_d_max(module)
+            if module_d_max is not None and module_d_max != self.d_max:
+                raise ValueError(
+                    f"{name}.d_max ({module_d_max}) must equal the model's d_max ({self.d_max}): the modules clamp "
+                    "and normalise with it."
+                )
+        if refiner.feature_channels != head.out_channels:
+            raise ValueError(
+                f"refiner.feature_channels ({refiner.feature_channels}) must equal the head's feature channels "
+                f"(head.out_channels = {head.out_channels})."
+            )
+        self.prior = prior
+        self.head = head
+        self.refiner = refiner
+
+    def compute_prior(self, sparse: torch.Tensor, relative: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The prior ``P`` and the guide ``E`` it followed (aligned with ``use_scale``, else ``relative`` clamped)."""
+        if self.use_scale:
+            prior, guide = self.prior(relative, sparse, return_aligned=True)
+            return prior, guide
+        chk.tensor_4d(relative, "relative", 1)
+        guide = relative.clamp(MIN_DEPTH, self.d_max)
+        prior = poisson_prior(guide, sparse, tol=self.prior.tol, max_iter=self.prior.max_iter)
+        return prior, guide
+
+    def refine_prior(
+        self, image: torch.Tensor, sparse: torch.Tensor, prior: torch.Tensor, guide: torch.Tensor
+    ) -> OASISDCOutput:
+        """The learnable stages (head and refiner) from a precomputed prior ``P`` and guide ``E``."""
+        chk.tensor_4d(sparse, "sparse", 1)
+        mask = anchor_mask(sparse)
+        if self.use_residual:
+            init, feats, residual = self.head(image, prior, guide, mask, return_residual=True)
+        else:
+            feats = self.head.encode(image, prior, guide, mask)
+            init = prior.to(torch.promote_types(prior.dtype, torch.float32)).clamp(0.0, self.d_max)
+            residual = torch.zeros_like(init)
+        depth, extras = self.refiner(feats, init, sparse, return_extras=True)
+        return OASISDCOutput(
+            depth=depth,
+            init=init,
+            prior=prior,
+            residual=residual,
+            alpha=extras.alpha,
+            gates=extras.gates,
+            guide=guide,
+        )
+
+    def forward(self, image: torch.Tensor, sparse: torch.Tensor, relative: torch.Tensor) -> OASISDCOutput:
+        """Complete ``sparse`` into dense depth; see the class docstring."""
+        chk.tensor_4d(image, "image", self.head.in_image_channels)
+        chk.tensor_4d(sparse, "sparse", 1)
+        chk.tensor_4d(relative, "relative", 1)
+        chk.same_grid(image, sparse, "image", "sparse")
+        chk.same_grid(image, relative, "image", "relative")
+        prior, guide = self.compute_prior(sparse, relative)
+        return self.refine_prior(image, sparse, prior, guide)
+
+    def extra_repr(self) -> str:
+        return f"use_residual={self.use_residual}, use_scale={self.use_scale}, d_max={self.d_max}"

@@ -1,0 +1,176 @@
+r"""``ResidualHead``: a tiny encoder-decoder that corrects the Poisson prior and produces the refiner's features."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.nn import functional as nnf
+
+from oasis_modules import _model_checks as chk
+
+__all__ = ["ResidualHead"]
+
+_SLOPE = 0.1  # LeakyReLU slope
+
+
+def _conv(cin: int, cout: int, stride: int = 1) -> nn.Conv2d:
+    conv = nn.Conv2d(cin, cout, 3, stride=stride, padding=1)
+    nn.init.kaiming_normal_(conv.weight, a=_SLOPE, nonlinearity="leaky_relu")
+    nn.init.zeros_(conv.bias)
+    return conv
+
+
+class _Block(nn.Sequential):
+    """Two 3x3 convolutions with LeakyReLU; the first one may stride."""
+
+    def __init__(self, cin: int, cout: int, stride: int = 1) -> None:
+        super().__init__(
+            _conv(cin, cout, stride),
+            nn.LeakyReLU(_SLOPE),
+            _conv(cout, cout),
+            nn.LeakyReLU(_SLOPE),
+        )
+
+
+class ResidualHead(nn.Module):
+    r"""Predict a residual ``R`` on top of the prior, ``D0 = clamp(P + R, 0, d_max)``, and guidance features ``F``.
+
+    Inputs are the image, the prior ``P``, the aligned monocular map ``E`` (``relative``) and the LiDAR mask ``M``.
+    Depths enter normalised, :math:`\bar P = \mathrm{clamp}(P, 0, d_{max}) / d_{max}` and
+    :math:`\bar E = \mathrm{clamp}(E, 0, d_{max}) / d_{max}`; the image is expected in ``[0, 1]`` and enters as
+    ``image - 0.5``.
+
+    Architecture, with ``features = (c_0, ..., c_L)``: an encoder of ``L + 1`` levels (level 0 at full resolution,
+    each further level at half the previous one, by a stride-2 convolution), each a block of two 3x3 convolutions
+    with LeakyReLU(0.1), taking ``[image - 0.5, P/d_max, M]`` at level 0; a decoder that, from the deepest level up,
+    upsamples bilinearly by 2, concatenates the encoder's skip features of that level **and** :math:`\bar E`
+    average-pooled to that level (the monocular map is injected through the skips), and applies one 3x3 convolution
+    with LeakyReLU to ``c_l`` channels. The decoder's full-resolution output (``c_0`` channels) is ``F``; a last 3x3
+    convolution ``r`` maps it to the residual :math:`R = g\, d_{max}\, r(F)`, with the fixed gain
+    :math:`g` = ``residual_gain``. That last layer is **zero-initialised**, so an untrained head returns
+    ``D0 = clamp(P, 0, d_max)``, which is ``P`` exactly wherever ``0 <= P <= d_max``.
+
+    The gain sets the step size of the residual in metres: an adaptive optimiser (Adam) moves each weight of ``r`` by
+    about the learning rate per step, which without it (``g = 1``) would move ``D0`` by metres in the first step on
+    KITTI's 80 m range; with the default ``g = 0.02`` the first steps stay at centimetres to decimetres.
+
+    Inputs of any ``H, W`` are padded (edge replication) to a multiple of the encoder's stride ``2^L`` and the
+    outputs cropped back.
+
+    Args:
+        in_image_channels: channels of the image (3 for RGB, 1 for grey).
+        features: channels per encoder level, from full resolution down.
+        d_max: largest depth in metres (80 for KITTI, 10 for NYUv2); the normaliser and the upper clamp.
+        residual_gain: the fixed factor :math:`g` of the residual, :math:`R = g\, d_{max}\, r(F)`.
+
+    Shape:
+        - image: :math:`(B, C_{in}, H, W)`, in ``[0, 1]``
+        - prior, relative: :math:`(B, 1, H, W)`, metres
+        - mask: :math:`(B, 1, H, W)`, bool or 0 / 1 floats
+        - output: ``init`` :math:`(B, 1, H, W)` metres, and ``features`` :math:`(B, c_0, H, W)`; with
+          ``return_residual=True`` also the residual ``R`` :math:`(B, 1, H, W)` in metres, before the clamp
+
+    Examples:
+        >>> head = ResidualHead(features=(8, 16, 24), d_max=10.0)
+        >>> image, prior = torch.rand(1, 3, 37, 50), 1.0 + 8.0 * torch.rand(1, 1, 37, 50)
+        >>> mask = torch.rand(1, 1, 37, 50) < 0.05
+        >>> init, feats = head(image, prior, prior, mask)
+        >>> feats.shape, torch.equal(init, prior)  # untrained: the prior, exactly
+        (torch.Size([1, 8, 37, 50]), True)
+
+    """
+
+    def __init__(
+        self,
+        in_image_channels: int = 3,
+        features: tuple[int, ...] = (16, 32, 48, 64),
+        d_max: float = 80.0,
+        residual_gain: float = 0.02,
+    ) -> None:
+        super().__init__()
+        self.in_image_channels = chk.int_at_least(in_image_channels, "in_image_channels", 1)
+        self.features = chk.channels(features, "features")
+        self.d_max = chk.positive_float(d_max, "d_max")
+        self.residual_gain = chk.positive_float(residual_gain, "residual_gain")
+        levels = len(self.features)
+        self.stride = 2 ** (levels - 1)
+        cin = self.in_image_channels + 2  # image, P / d_max, M
+        self.encoder = nn.ModuleList()
+        for level, cout in enumerate(self.features):
+            self.encoder.append(_Block(cin, cout, stride=1 if level == 0 else 2))
+            cin = cout
+        self.decoder = nn.ModuleList()
+        for level in range(levels - 2, -1, -1):  # from the deepest level up
+            cin = self.features[level + 1] + self.features[level] + 1  # upsampled, skip, E
+            self.decoder.append(nn.Sequential(_conv(cin, self.features[level]), nn.LeakyReLU(_SLOPE)))
+        self.residual = nn.Conv2d(self.features[0], 1, 3, padding=1)
+        nn.init.zeros_(self.residual.weight)
+        nn.init.zeros_(self.residual.bias)
+
+    @property
+    def out_channels(self) -> int:
+        """Channels of the features ``F`` (``features[0]``), the refiner's ``feature_channels``."""
+        return self.features[0]
+
+    def _check(self, image: object, prior: object, relative: object, mask: object) -> None:
+        chk.tensor_4d(image, "image", self.in_image_channels, f" (in_image_channels={self.in_image_channels})")
+        chk.tensor_4d(prior, "prior", 1)
+        chk.tensor_4d(relative, "relative", 1)
+        chk.mask_4d(mask, "mask")
+        for name, x in (("prior", prior), ("relative", relative), ("mask", mask)):
+            chk.same_grid(image, x, "image", name)
+
+    def encode(
+        self, image: torch.Tensor, prior: torch.Tensor, relative: torch.Tensor, mask: torch.Tensor
+    ) -> torch.Tensor:
+        """The guidance features ``F`` ``(B, c_0, H, W)`` alone (the head without its residual layer)."""
+        self._check(image, prior, relative, mask)
+        return self._features(image, prior, relative, mask)
+
+    def _features(
+        self, image: torch.Tensor, prior: torch.Tensor, relative: torch.Tensor, mask: torch.Tensor
+    ) -> torch.Tensor:
+        h, w = image.shape[-2:]
+        dtype = self.residual.weight.dtype
+        p = prior.clamp(0.0, self.d_max).to(dtype) / self.d_max
+        e = relative.clamp(0.0, self.d_max).to(dtype) / self.d_max
+        x = torch.cat([image.to(dtype) - 0.5, p, mask.to(dtype)], 1)
+        pad_h, pad_w = (-h) % self.stride, (-w) % self.stride
+        if pad_h or pad_w:
+            x = nnf.pad(x, (0, pad_w, 0, pad_h), mode="replicate")
+            e = nnf.pad(e, (0, pad_w, 0, pad_h), mode="replicate")
+        skips, guides = [], [e]
+        for level, block in enumerate(self.encoder):
+            x = block(x)
+            skips.append(x)
+            if level:
+                guides.append(nnf.avg_pool2d(guides[-1], 2))
+        for i, block in enumerate(self.decoder):
+            level = len(self.features) - 2 - i
+            up = nnf.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
+            x = block(torch.cat([up, skips[level], guides[level]], 1))
+        return x[..., :h, :w]
+
+    def forward(
+        self,
+        image: torch.Tensor,
+        prior: torch.Tensor,
+        relative: torch.Tensor,
+        mask: torch.Tensor,
+        return_residual: bool = False,
+    ) -> tuple[torch.Tensor, torch.Tensor] | tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Return ``(init, features)``, and the residual ``R`` (metres) too with ``return_residual=True``."""
+        self._check(image, prior, relative, mask)
+        feats = self._features(image, prior, relative, mask)
+        residual = self.residual(feats) * (self.residual_gain * self.d_max)
+        out_dtype = torch.promote_types(prior.dtype, torch.float32)
+        init = (prior.to(out_dtype) + residual.to(out_dtype)).clamp(0.0, self.d_max)
+        if return_residual:
+            return init, feats, residual.to(out_dtype)
+        return init, feats
+
+    def extra_repr(self) -> str:
+        return (
+            f"in_image_channels={self.in_image_channels}, features={self.features}, d_max={self.d_max}, "
+            f"residual_gain={self.residual_gain}"
+        )

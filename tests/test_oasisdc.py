@@ -1,0 +1,221 @@
+import dataclasses
+
+import pytest
+import torch
+from _scenes import lidar_rows, smooth_depth
+
+from oasis_modules.losses import DepthCompletionLoss
+from oasis_modules.oasisdc import OASISDC, OASISDCOutput
+from oasis_modules.poisson import poisson_prior
+from oasis_modules.prior import PoissonPrior
+from oasis_modules.refiner import HyperbolicAffinityRefiner
+from oasis_modules.residual_head import ResidualHead
+
+
+def _scene(b=2, h=40, w=56, seed=0):
+    depth = torch.cat([smooth_depth(h, w, seed + i, torch.float32) for i in range(b)])
+    mask = torch.cat([lidar_rows(h, w, lines=14, seed=seed + i) for i in range(b)])
+    sparse = torch.where(mask, depth, torch.zeros_like(depth))
+    relative = 2.5 / depth + 0.1 + 0.002 * torch.randn(b, 1, h, w, generator=torch.Generator().manual_seed(seed))
+    image = (depth / depth.amax()).expand(b, 3, h, w).contiguous()
+    return image, sparse, relative, depth
+
+
+def _n_params(module):
+    return sum(p.numel() for p in module.parameters() if p.requires_grad)
+
+
+def test_default_configuration_is_tiny():
+    model = OASISDC()
+    assert _n_params(model) <= 220_000
+    assert _n_params(model) == 196_273
+    assert _n_params(model.prior) == 0 and list(model.prior.buffers()) == []
+    assert model.d_max == model.prior.d_max == model.head.d_max == model.refiner.d_max == 80.0
+    assert model.refiner.kernel_sizes == (3, 5, 7) and model.refiner.iterations == 6
+    assert model.use_residual and model.use_scale
+    assert "use_residual=True, use_scale=True, d_max=80.0" in repr(model)
+
+
+def test_outputs():
+    image, sparse, relative, _ = _scene()
+    out = OASISDC(d_max=40.0)(image, sparse, relative)
+    assert isinstance(out, OASISDCOutput)
+    names = {f.name for f in dataclasses.fields(out)}
+    assert names == {"depth", "init", "prior", "residual", "alpha", "gates", "guide"}
+    for name in names - {"gates"}:
+        assert getattr(out, name).shape == (2, 1, 40, 56), name
+    assert out.gates.shape == (2, 3, 40, 56)
+    assert float(out.depth.min()) >= 0 and float(out.depth.max()) <= 40.0
+    torch.testing.assert_close(out.gates.sum(1), torch.ones(2, 40, 56))
+
+
+def test_untrained_model_reproduces_the_prior_and_the_lidar_exactly():
+    # zero last layer (the default), alpha = 1 at the LiDAR pixels, T = 0
+    image, sparse, relative, _ = _scene()
+    model = OASISDC(refiner=HyperbolicAffinityRefiner(16, iterations=0))
+    with torch.no_grad():
+        model.refiner.alpha.bias.fill_(100.0)
+    out = model(image, sparse, relative)
+    lidar = sparse > 0
+    assert torch.equal(out.prior, PoissonPrior(d_max=80.0)(relative, sparse))
+    assert torch.equal(out.init, out.prior) and torch.equal(out.depth, out.prior)
+    assert torch.equal(out.depth[lidar], sparse[lidar])
+    assert bool((out.alpha == 1).all()) and torch.equal(out.residual, torch.zeros_like(out.residual))
+    # with propagation, the LiDAR pixels are still the measurements exactly
+    model.refiner.iterations = 6
+    out6 = model(image, sparse, relative)
+    assert torch.equal(out6.depth[lidar], sparse[lidar])
+    assert torch.equal(out6.init, out.prior)
+
+
+def test_zero_iterations_return_init():
+    image, sparse, relative, _ = _scene()
+    model = OASISDC(refiner=HyperbolicAffinityRefiner(16, iterations=0))
+    with torch.no_grad():
+        model.head.residual.weight.normal_(0, 0.01)
+    out = model(image, sparse, relative)
+    assert out.residual.abs().max() > 0
+    assert torch.equal(out.depth, out.init)
+    torch.testing.assert_close(out.init, (out.prior + out.residual).clamp(0, 80.0))
+
+
+def test_use_residual_off():
+    image, sparse, relative, _ = _scene()
+    model = OASISDC(use_residual=False)
+    with torch.no_grad():
+        model.head.residual.weight.normal_(0, 0.01)  # would change D0 if it were used
+    out = model(image, sparse, relative)
+    assert torch.equal(out.init, out.prior.clamp(0, 80.0))
+    assert torch.equal(out.residual, torch.zeros_like(out.residual))
+    out.depth.mean().backward()
+    assert model.head.residual.weight.grad is None  # unused
+    assert model.head.encoder[0][0].weight.grad.abs().sum() > 0  # the features still guide the refiner
+
+
+def test_use_scale_off_uses_the_relative_map_directly():
+    image, sparse, _, depth = _scene()
+    guide = depth * 1.3 + 0.5  # a depth-like map with the wrong scale and shift
+    model = OASISDC(use_scale=False, d_max=80.0)
+    out = model(image, sparse, guide)
+    assert torch.equal(out.guide, guide.clamp(1e-3, 80.0))
+    assert torch.equal(out.prior, poisson_prior(out.guide, sparse))
+    lidar = sparse > 0
+    assert torch.equal(out.prior[lidar], sparse[lidar])
+    # with the alignment on, the same input is first fitted to the anchors (here in depth space)
+    aligned = OASISDC(prior=PoissonPrior(space="depth", d_max=80.0), use_scale=True)(image, sparse, guide)
+    torch.testing.assert_close(aligned.guide, depth, rtol=1e-4, atol=1e-4)
+    assert (out.guide - depth).abs().max() > 1.0
+
+
+def test_gradients_reach_every_parameter():
+    image, sparse, relative, depth = _scene()
+    model = OASISDC()
+    with torch.no_grad():  # past the zero initialisation, every layer is on the gradient path
+        model.head.residual.weight.normal_(0, 0.01)
+    out = model(image, sparse, relative)
+    DepthCompletionLoss()(out.depth, depth).backward()
+    for name, p in model.named_parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all() and p.grad.abs().sum() > 0, name
+
+
+def test_gradients_reach_the_relative_map_through_the_prior():
+    image, sparse, relative, _ = _scene(b=1, h=16, w=20)
+    relative = relative.double().requires_grad_()
+    model = OASISDC(d_max=80.0).double()
+    model(image.double(), sparse.double(), relative).depth.sum().backward()
+    assert torch.isfinite(relative.grad).all() and relative.grad.abs().sum() > 0
+
+
+def test_a_few_steps_of_training_lower_the_loss():
+    torch.manual_seed(0)
+    image, sparse, relative, depth = _scene(b=2, h=24, w=40)
+    model = OASISDC(d_max=40.0)
+    with torch.no_grad():
+        prior, guide = model.compute_prior(sparse, relative)
+    loss_fn = DepthCompletionLoss(w_l1l2=1.0, w_silog=1.0)
+    optimiser = torch.optim.Adam(model.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(12):
+        loss = loss_fn(model.refine_prior(image, sparse, prior, guide).depth, depth)
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        losses.append(loss.item())
+    assert max(losses) <= losses[0] * 1.01  # no blow-up in the first steps (the residual gain)
+    assert losses[-1] < 0.5 * losses[0]
+
+
+def test_d_max_is_shared_and_checked():
+    model = OASISDC(d_max=10.0)
+    assert model.prior.d_max == model.head.d_max == model.refiner.d_max == 10.0
+    assert OASISDC(head=ResidualHead(d_max=10.0), refiner=HyperbolicAffinityRefiner(16, d_max=10.0)).d_max == 10.0
+    with pytest.raises(ValueError, match=r"head.d_max \(80.0\) must equal the model's d_max \(10.0\)"):
+        OASISDC(head=ResidualHead(d_max=80.0), d_max=10.0)
+    with pytest.raises(ValueError, match=r"refiner.d_max \(80.0\) must equal"):
+        OASISDC(head=ResidualHead(d_max=10.0), refiner=HyperbolicAffinityRefiner(16))
+    with pytest.raises(ValueError, match=r"prior.d_max \(80.0\) must equal"):
+        OASISDC(prior=PoissonPrior(d_max=80.0), d_max=10.0)
+    assert OASISDC(prior=PoissonPrior(d_max=None), d_max=10.0).prior.d_max is None
+    with pytest.raises(ValueError, match="d_max must be a positive finite number"):
+        OASISDC(d_max=0.0)
+    with pytest.raises(ValueError, match="d_max must be a positive finite number"):
+        OASISDC(d_max=-10.0)
+
+
+def test_bad_configuration_and_inputs():
+    with pytest.raises(ValueError, match=r"refiner.feature_channels \(8\) must equal the head's feature channels"):
+        OASISDC(refiner=HyperbolicAffinityRefiner(8))
+    with pytest.raises(TypeError, match="head must be a ResidualHead"):
+        OASISDC(head=torch.nn.Identity())
+    model = OASISDC()
+    image, sparse, relative, _ = _scene()
+    with pytest.raises(ValueError, match=r"image must have shape \(B, 3, H, W\)"):
+        model(image[:, :1], sparse, relative)
+    with pytest.raises(ValueError, match="relative must have the batch size and spatial size of image"):
+        model(image, sparse, relative[..., :-2])
+    with pytest.raises(ValueError, match="sparse must have the batch size"):
+        model(image, sparse[:1], relative)
+    with pytest.raises(ValueError, match=r"sparse must have shape \(B, 1, H, W\)"):
+        model(image, sparse[:, 0], relative)
+    with pytest.raises(ValueError, match="at least 2 anchors"):
+        model(image, torch.zeros_like(sparse), relative)
+
+
+def test_the_learnable_part_exports():
+    torch.manual_seed(0)
+    image, sparse, relative, _ = _scene(b=1, h=16, w=24)
+    model = OASISDC(refiner=HyperbolicAffinityRefiner(16, kernel_sizes=(3, 5), iterations=2), d_max=80.0).eval()
+    with torch.no_grad():
+        model.head.residual.weight.normal_(0, 0.01)
+        prior, guide = model.compute_prior(sparse, relative)
+
+    class Learnable(torch.nn.Module):
+        def __init__(self, m):
+            super().__init__()
+            self.m = m
+
+        def forward(self, image, sparse, prior, guide):
+            return self.m.refine_prior(image, sparse, prior, guide).depth
+
+    wrapper = Learnable(model)
+    program = torch.export.export(wrapper, (image, sparse, prior, guide))
+    torch.testing.assert_close(program.module()(image, sparse, prior, guide), model(image, sparse, relative).depth)
+    compiled = torch.compile(model.refine_prior, backend="aot_eager", fullgraph=True)
+    out = compiled(image, sparse, prior, guide)
+    assert isinstance(out, OASISDCOutput)
+    torch.testing.assert_close(out.depth, model(image, sparse, relative).depth)
+
+
+def test_autocast_end_to_end():
+    image, sparse, relative, depth = _scene(b=1, h=24, w=32)
+    model = OASISDC()
+    with torch.no_grad():
+        model.head.residual.weight.normal_(0, 0.01)
+    ref = model(image, sparse, relative)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(image, sparse, relative)
+        loss = DepthCompletionLoss()(out.depth, depth)
+    loss.backward()
+    assert out.depth.dtype == torch.float32 and torch.isfinite(out.depth).all()
+    assert float((out.depth - ref.depth).detach().abs().max()) < 1.0
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
