@@ -1,113 +1,153 @@
-"""``oasis-dc demo``: the training-free Poisson prior on a generated street-like scene.
+"""``oasis-dc demo``: the whole method on generated street scenes, in a few minutes on a CPU, without any download.
 
-It builds a scene with exact metric depth, a 64-line LiDAR-like sparse input and a simulated monocular map (an
-affine copy of the disparity with smooth distortion and blurred edges, standing in for a real model: no weights are
-downloaded), runs :class:`~oasis_modules.PoissonPrior`, and prints
+It generates training and held-out KITTI-like street scenes (ray-cast geometry, simulated 64-beam LiDAR with
+parallax and noise, and a *simulated* monocular map calibrated to a zero-shot AbsRel of 0.08: no network weights are
+used), then
 
-* the difference between the fast solver and an exact SciPy sparse direct solve of the same system, and
-* the errors of the aligned monocular map and of the prior against the true depth.
+1. checks the fast Poisson solver against an exact SciPy sparse solve on a held-out frame,
+2. fine-tunes OASIS-DC on 1 and on 10 training frames,
+3. scores every method on the held-out frames (nearest-neighbour, Laplace, morphological fill, the aligned monocular
+   map, the training-free Poisson prior, OASIS-DC 1-shot and 10-shot),
+4. writes the table (``table.md``, ``results.json``) and a figure (``figure.png``: RGB, sparse input, monocular map,
+   prior, final depth, error) to the output folder, which it names at the end.
+
+Everything here is a simulation: the numbers show that the machinery works, not how it does on real data.
 """
 
 from __future__ import annotations
 
 import argparse
-import math
 import time
+from pathlib import Path
 
+import cv2
+import numpy as np
 import torch
 
-from oasis_modules import PoissonPrior, align_scale_shift, anchor_mask, poisson_prior
+__all__ = ["main"]
 
 
-def street_scene(height: int = 352, width: int = 1216, seed: int = 0) -> torch.Tensor:
-    """Exact depth ``(1, 1, H, W)`` of a simple street: road plane, two building walls, boxes; sky at 80 m."""
-    g = torch.Generator().manual_seed(seed)
-    f, cam_h = 0.6 * width, 1.65
-    v = torch.arange(height, dtype=torch.float64).view(-1, 1) - 0.42 * height
-    u = torch.arange(width, dtype=torch.float64).view(1, -1) - width / 2
-    depth = torch.full((height, width), 80.0, dtype=torch.float64)
-    road = torch.where(v > 0, f * cam_h / v.clamp_min(1e-6), torch.full_like(v, math.inf)).expand(height, width)
-    depth = torch.minimum(depth, road)
-    for side in (-1, 1):  # walls at lateral offset x = side * 7 m: depth z = f * x / u
-        x = side * (7.0 + torch.rand(1, generator=g).item())
-        wall = torch.where(u * side > 0, f * x / u.where(u != 0, torch.ones_like(u)), torch.full_like(u, math.inf))
-        depth = torch.minimum(depth, wall.expand(height, width).abs().where(wall > 0, torch.full_like(depth, 80.0)))
-    for _ in range(6):  # boxes ("cars") standing on the road
-        z = 6.0 + 30.0 * torch.rand(1, generator=g).item()
-        x0 = (torch.rand(1, generator=g).item() - 0.5) * 8.0
-        bw, bh = 1.8, 1.5
-        c0, c1 = int(width / 2 + f * (x0 - bw / 2) / z), int(width / 2 + f * (x0 + bw / 2) / z)
-        r1 = int(0.42 * height + f * cam_h / z)
-        r0 = int(0.42 * height + f * (cam_h - bh) / z)
-        c0, c1, r0, r1 = max(c0, 0), min(c1, width), max(r0, 0), min(r1, height)
-        if c1 > c0 and r1 > r0:
-            depth[r0:r1, c0:c1] = torch.minimum(depth[r0:r1, c0:c1], torch.full_like(depth[r0:r1, c0:c1], z))
-    return depth.clamp(1.0, 80.0).float().view(1, 1, height, width)
+def _finetune(shots: int, train_set_args: dict, steps: int, crop: tuple[int, int], seed: int, workdir: Path):
+    import lightning.pytorch as pl
+
+    from lightning_app.datamodule import DepthCompletionDataModule
+    from lightning_app.module import OASISLitModule
+
+    pl.seed_everything(seed, verbose=False)
+    data = DepthCompletionDataModule(
+        "synthetic",
+        dataset_args=train_set_args,
+        shots=shots,
+        subset_seed=seed,
+        subset_dir=str(workdir / "subsets"),
+        batch_size=2,
+        steps_per_epoch=max(steps // 4, 1),
+    )
+    module = OASISLitModule(d_max=80.0, train_crop=crop, lr=3e-3)
+    trainer = pl.Trainer(
+        max_steps=steps,
+        max_epochs=-1,
+        accelerator="cpu",
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        limit_val_batches=0,
+        default_root_dir=str(workdir),
+    )
+    t0 = time.perf_counter()
+    trainer.fit(module, data)
+    return module.model.eval(), time.perf_counter() - t0
 
 
-def lidar_like(depth: torch.Tensor, lines: int = 64, density: float = 0.35, seed: int = 0) -> torch.Tensor:
-    """Sparse depth on ``lines`` slightly curved scan lines in the lower 2/3 of the image, 0 elsewhere."""
-    g = torch.Generator().manual_seed(seed)
-    _, _, h, w = depth.shape
-    sparse = torch.zeros_like(depth)
-    cols = torch.arange(w)
-    for k in range(lines):
-        base = h / 3 + k * (h - 2 - h / 3) / (lines - 1)
-        bend = (torch.rand(1, generator=g).item() - 0.5) * 6
-        rows = (base + bend * ((cols - w / 2) / (w / 2)) ** 2).round().long().clamp(0, h - 1)
-        hit = torch.rand(w, generator=g) < density
-        sparse[0, 0, rows[hit], cols[hit]] = depth[0, 0, rows[hit], cols[hit]]
-    return sparse
+def _panel(array: np.ndarray, title: str) -> np.ndarray:
+    out = array.copy()
+    cv2.rectangle(out, (0, 0), (8 + 9 * len(title), 20), (0, 0, 0), -1)
+    cv2.putText(out, title, (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+    return out
 
 
-def monocular_like(depth: torch.Tensor, seed: int = 0) -> torch.Tensor:
-    """A simulated relative disparity: unknown scale and shift, smooth distortion, edges blurred."""
-    import kornia
+def _figure(item: dict, prior: torch.Tensor, final: torch.Tensor, d_max: float) -> np.ndarray:
+    from lightning_app.writer import colorize_depth
 
-    g = torch.Generator().manual_seed(seed)
-    _, _, h, w = depth.shape
-    disp = 1.0 / depth
-    yy, xx = torch.meshgrid(torch.linspace(0, 1, h), torch.linspace(0, 1, w), indexing="ij")
-    phase = 2 * math.pi * torch.rand(2, generator=g)
-    warp = 1.0 + 0.08 * torch.sin(2 * math.pi * xx + phase[0]) * torch.cos(math.pi * yy + phase[1])
-    disp = kornia.filters.gaussian_blur2d(disp * warp, (9, 9), (2.0, 2.0))
-    return 3.7 * disp + 0.02
+    rgb = (item["image"].permute(1, 2, 0).numpy()[:, :, ::-1] * 255).round().astype(np.uint8)
+    sparse = colorize_depth(item["sparse"][0], d_max)
+    sparse = cv2.dilate(sparse, np.ones((2, 2), np.uint8))
+    rel = item["relative"][0].numpy()
+    rel_c = cv2.applyColorMap((255 * (rel - rel.min()) / max(np.ptp(rel), 1e-9)).astype(np.uint8), cv2.COLORMAP_TURBO)
+    gt = item["gt"][0].numpy()
+    err = np.abs(final[0, 0].numpy() - gt) * (gt > 0)
+    err_c = cv2.applyColorMap(np.clip(err / 5.0 * 255, 0, 255).astype(np.uint8), cv2.COLORMAP_INFERNO)
+    err_c[gt <= 0] = 0
+    panels = [
+        _panel(rgb, "RGB"),
+        _panel(sparse, "sparse LiDAR (simulated)"),
+        _panel(rel_c, "monocular map (simulated)"),
+        _panel(colorize_depth(prior[0, 0], d_max), "Poisson prior"),
+        _panel(colorize_depth(final[0, 0], d_max), "OASIS-DC 10-shot"),
+        _panel(err_c, "|error| 0-5 m"),
+    ]
+    return np.concatenate([np.concatenate(panels[i : i + 2], 1) for i in range(0, 6, 2)], 0)
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run the demo; returns the process exit code."""
     parser = argparse.ArgumentParser(prog="oasis-dc demo", description=__doc__.splitlines()[0])
-    parser.add_argument("--height", type=int, default=352)
-    parser.add_argument("--width", type=int, default=1216)
+    parser.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--fast", action="store_true", help="a smaller scene, for CI")
+    parser.add_argument("--fast", action="store_true", help="small scenes and short training, for CI (about 1 min)")
     args = parser.parse_args(argv)
-    h, w = (96, 320) if args.fast else (args.height, args.width)
-    depth = street_scene(h, w, args.seed)
-    sparse = lidar_like(depth, seed=args.seed)
-    relative = monocular_like(depth, seed=args.seed)
-    module = PoissonPrior(space="disparity", d_max=80.0)
-    print(module)
+    from lightning_app.evaluate import evaluate_dataset, format_table, method_table, write_results
+    from lightning_app.writer import write_png_atomic
+    from oasis_modules import PoissonPrior, poisson_prior
+    from oasis_modules.synthetic import SyntheticDepthCompletion
+
+    t_start = time.perf_counter()
+    if args.fast:
+        size, steps, crop, n_train, n_test = (48, 160), {1: 10, 10: 20}, (32, 64), 12, 2
+    else:
+        size, steps, crop, n_train, n_test = (176, 608), {1: 100, 10: 300}, (96, 192), 20, 6
+    h, w = size
+    d_max = 80.0
+    train_args = {"kind": "street", "height": h, "width": w, "size": n_train, "seed": args.seed}
+    test_set = SyntheticDepthCompletion("street", "test", n_test, height=h, width=w, seed=args.seed)
+    print(f"oasis-dc demo: generated street scenes {h}x{w}: {n_train} training, {n_test} held-out frames (simulated)")
+
+    item = test_set[0]
+    batch = {k: v.unsqueeze(0) for k, v in item.items() if isinstance(v, torch.Tensor)}
+    prior_module = PoissonPrior(space="disparity", d_max=d_max)
     t0 = time.perf_counter()
-    prior, aligned = module(relative, sparse, return_aligned=True)
-    elapsed = time.perf_counter() - t0
-    _, info = poisson_prior(aligned, sparse, return_info=True)
-    known = anchor_mask(sparse)
-    print(f"scene {h}x{w}: {int(known.sum())} sparse points ({100 * known.float().mean().item():.1f} % of pixels)")
-    print(f"prior in {1e3 * elapsed:.1f} ms, {int(info.iterations[0])} CG iterations, residual {info.residual[0]:.1e}")
+    prior, aligned = prior_module(batch["relative"], batch["sparse"], return_aligned=True)
+    t_prior = time.perf_counter() - t0
+    _, info = poisson_prior(aligned, batch["sparse"], return_info=True)
+    print(f"1. Poisson prior on a {h}x{w} frame: {1e3 * t_prior:.0f} ms, {int(info.iterations[0])} CG iterations")
     try:
         from oasis_modules.reference import poisson_prior_scipy
-    except ImportError:  # pragma: no cover - scipy is a dev extra
-        poisson_prior_scipy = None
-    if poisson_prior_scipy is not None:
-        exact = torch.from_numpy(poisson_prior_scipy(aligned, sparse)).float()
-        print(f"fast solver vs exact SciPy solve: max |diff| = {(prior - exact).abs().max().item() * 1e3:.3f} mm")
-    _, scale, shift = align_scale_shift(relative, sparse, d_max=80.0)
-    print(f"alignment: scale {scale.item():.4f}, shift {shift.item():.4f}")
-    print(f"{'method':<26}{'RMSE [m]':>10}{'MAE [m]':>10}")
-    for name, est in (("aligned monocular map", aligned), ("Poisson prior", prior)):
-        err = est - depth
-        print(f"{name:<26}{err.pow(2).mean().sqrt().item():>10.3f}{err.abs().mean().item():>10.3f}")
+
+        exact = torch.from_numpy(poisson_prior_scipy(aligned, batch["sparse"])).float()
+        print(f"   fast solver vs exact SciPy solve: max |diff| = {1e3 * (prior - exact).abs().max().item():.3f} mm")
+    except ImportError:  # scipy is a dev extra
+        print("   (SciPy not installed: exact-solve check skipped)")
+
+    models = {}
+    for shots in (1, 10):
+        model, seconds = _finetune(shots, train_args, steps[shots], crop, args.seed, args.out / "work")
+        models[f"OASIS-DC {shots}-shot"] = model
+        print(f"2. fine-tuned OASIS-DC on {shots} frame(s): {steps[shots]} steps in {seconds:.0f} s")
+
+    results = evaluate_dataset(test_set, method_table(d_max, "disparity", models))
+    header = (
+        f"oasis-dc demo: {n_test} held-out generated street frames ({h}x{w}), simulated LiDAR and monocular map; "
+        "errors per image over valid ground truth, averaged. A simulation, not a benchmark on real data.\n\n"
+    )
+    md, js = write_results(args.out, results, header)
+    print("3. held-out errors:\n")
+    print(format_table(results))
+    with torch.no_grad():
+        final = models["OASIS-DC 10-shot"](batch["image"], batch["sparse"], batch["relative"]).depth
+    fig = write_png_atomic(args.out / "figure.png", _figure(item, prior, final, d_max))
+    print(f"4. wrote {md}, {js} and {fig}")
+    print(f"done in {time.perf_counter() - t_start:.0f} s; outputs in {args.out.resolve()}")
     return 0
 
 

@@ -1,14 +1,21 @@
 import subprocess
 import sys
 
+import cv2
+
 from lightning_app.cli import main
 
 
-def test_demo_fast_prints_errors(capsys):
-    assert main(["demo", "--fast"]) == 0
+def test_demo_fast_runs_end_to_end(capsys, tmp_path):
+    assert main(["demo", "--fast", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "fast solver vs exact SciPy solve" in out
-    assert "Poisson prior" in out and "aligned monocular map" in out
+    for method in ("nearest-neighbour fill", "Laplace interpolation", "morphological fill", "aligned monocular map",
+                   "Poisson prior (training-free)", "OASIS-DC 1-shot", "OASIS-DC 10-shot"):  # fmt: skip
+        assert method in out and method in (tmp_path / "table.md").read_text()
+    figure = cv2.imread(str(tmp_path / "figure.png"))
+    assert figure.shape == (3 * 48, 2 * 160, 3)
+    assert (tmp_path / "results.json").exists()
 
 
 def test_help_and_unknown_command(capsys):

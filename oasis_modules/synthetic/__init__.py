@@ -4,8 +4,10 @@
 - :func:`simulate_lidar`: KITTI-like 64/32/16-beam sweeps with parallax, bleeding, noise and dropout;
   :func:`uniform_samples`: the NYUv2 protocol's N random valid pixels.
 - :func:`simulate_relative_depth`: what a relative monocular model would output, calibrated to AbsRel 0.08.
+- :class:`SyntheticDepthCompletion`: all of it as a dataset in the format of :mod:`oasis_modules.data`.
 """
 
+from oasis_modules.synthetic.dataset import SyntheticDepthCompletion
 from oasis_modules.synthetic.lidar import KITTI_LIDAR_OFFSET, hdl64_elevations, simulate_lidar, uniform_samples
 from oasis_modules.synthetic.mde import SURROGATE_ABSREL, fitted_absrel, simulate_relative_depth
 from oasis_modules.synthetic.scenes import SyntheticScene, indoor_scene, street_scene
@@ -13,6 +15,7 @@ from oasis_modules.synthetic.scenes import SyntheticScene, indoor_scene, street_
 __all__ = [
     "KITTI_LIDAR_OFFSET",
     "SURROGATE_ABSREL",
+    "SyntheticDepthCompletion",
     "SyntheticScene",
     "fitted_absrel",
     "hdl64_elevations",

@@ -87,22 +87,28 @@ def _hit_plane(o, d, p: Plane):
     return t, normal
 
 
-def _hit_box(o, d, b: Box):
-    lo = torch.tensor(b.lo, dtype=d.dtype, device=d.device)
-    hi = torch.tensor(b.hi, dtype=d.dtype, device=d.device)
-    inv = 1.0 / torch.where(d.abs() > 1e-12, d, torch.full_like(d, 1e-12))
-    t0 = (lo - o) * inv
-    t1 = (hi - o) * inv
-    tmin = torch.minimum(t0, t1)
-    tmax = torch.maximum(t0, t1)
-    t_near, axis = tmin.max(dim=-1)
-    t_far = tmax.min(dim=-1).values
-    hit = (t_far >= t_near) & (t_near > 1e-6)
-    t = torch.where(hit, t_near, torch.full_like(t_near, math.inf))
-    normal = torch.zeros_like(d)
-    sign = -torch.sign(d.gather(-1, axis.unsqueeze(-1)))
-    normal.scatter_(-1, axis.unsqueeze(-1), sign)
-    return t, normal
+def _hit_boxes(o, d, lo, hi, chunk: int = 16384):
+    """Nearest hit of every ray with a set of boxes ``lo, hi`` ``(N, 3)``: ``(t, box index, normal)``."""
+    flat = d.reshape(-1, 3)
+    t_all = torch.full(flat.shape[:1], math.inf, dtype=d.dtype, device=d.device)
+    idx_all = torch.zeros(flat.shape[:1], dtype=torch.long, device=d.device)
+    normal_all = torch.zeros_like(flat)
+    for start in range(0, flat.shape[0], chunk):
+        dc = flat[start : start + chunk]
+        inv = 1.0 / torch.where(dc.abs() > 1e-12, dc, torch.full_like(dc, 1e-12))
+        t0 = (lo[None] - o) * inv[:, None]  # (R, N, 3)
+        t1 = (hi[None] - o) * inv[:, None]
+        tmin = torch.minimum(t0, t1)
+        t_near = tmin.amax(-1)
+        t_far = torch.maximum(t0, t1).amin(-1)
+        t = torch.where((t_far >= t_near) & (t_near > 1e-6), t_near, torch.full_like(t_near, math.inf))
+        best, which = t.min(-1)
+        axis = tmin.gather(1, which.view(-1, 1, 1).expand(-1, 1, 3))[:, 0].argmax(-1)
+        normal = torch.zeros_like(dc)
+        normal.scatter_(-1, axis.unsqueeze(-1), -torch.sign(dc.gather(-1, axis.unsqueeze(-1))))
+        t_all[start : start + chunk], idx_all[start : start + chunk] = best, which
+        normal_all[start : start + chunk] = normal
+    return t_all.view(d.shape[:-1]), idx_all.view(d.shape[:-1]), normal_all.view(d.shape)
 
 
 def _hit_cylinder(o, d, c: Cylinder):
@@ -122,7 +128,26 @@ def _hit_cylinder(o, d, c: Cylinder):
     return t, torch.nan_to_num(normal, nan=0.0, posinf=0.0, neginf=0.0)
 
 
-_HITTERS = {Plane: _hit_plane, Box: _hit_box, Cylinder: _hit_cylinder}
+_BATCH_RAYS = 65536
+
+
+class _flat_keeper:  # noqa: N801 - used like a function
+    """Keeps the nearest hit per ray on flat copies of the running arrays, updated on subsets of rays."""
+
+    def __init__(self, t, normal, index):
+        self.t = t.reshape(-1).clone()
+        self.normal = normal.reshape(-1, 3).clone()
+        self.index = index.reshape(-1).clone()
+
+    def __call__(self, sel, t, n, i):
+        closer = t < self.t[sel]
+        rows = sel[closer]
+        self.t[rows] = t[closer]
+        self.normal[rows] = n[closer]
+        self.index[rows] = i
+
+    def result(self, shape):
+        return self.t.view(shape[:-1]), self.normal.view(shape), self.index.view(shape[:-1])
 
 
 def cast(origin: torch.Tensor, directions: torch.Tensor, primitives: list) -> RayHits:
@@ -131,12 +156,46 @@ def cast(origin: torch.Tensor, directions: torch.Tensor, primitives: list) -> Ra
     t_best = torch.full(directions.shape[:-1], math.inf, dtype=directions.dtype, device=directions.device)
     normal = torch.zeros_like(directions)
     index = torch.full(directions.shape[:-1], -1, dtype=torch.long, device=directions.device)
-    for i, prim in enumerate(primitives):
-        t, n = _HITTERS[type(prim)](o, directions, prim)
+
+    def keep(t, n, idx):
+        nonlocal t_best, normal, index
         closer = t < t_best
         t_best = torch.where(closer, t, t_best)
         normal = torch.where(closer.unsqueeze(-1), n, normal)
-        index = torch.where(closer, torch.full_like(index, i), index)
+        index = torch.where(closer, idx, index)
+
+    boxes = [i for i, p in enumerate(primitives) if isinstance(p, Box)]
+    if boxes:
+        lo = torch.tensor([primitives[i].lo for i in boxes], dtype=directions.dtype, device=directions.device)
+        hi = torch.tensor([primitives[i].hi for i in boxes], dtype=directions.dtype, device=directions.device)
+        if directions[..., 0].numel() <= _BATCH_RAYS:  # few rays (a LiDAR sweep): all boxes at once
+            t, which, n = _hit_boxes(o, directions, lo, hi)
+            keep(t, n, torch.tensor(boxes, device=directions.device)[which])
+        else:  # an image: box by box, each on the rays inside its angular bounding rectangle only
+            flat_d = directions.reshape(-1, 3)
+            _keep_flat = _flat_keeper(t_best, normal, index)
+            dz = flat_d[:, 2]
+            rx = torch.where(dz > 0, flat_d[:, 0] / dz, torch.full_like(dz, math.inf))
+            ry = torch.where(dz > 0, flat_d[:, 1] / dz, torch.full_like(dz, math.inf))
+            for j, i in enumerate(boxes):
+                corners = torch.stack(torch.meshgrid(*[torch.stack([lo[j, a], hi[j, a]]) for a in range(3)],
+                                                     indexing="ij"), -1).reshape(-1, 3) - o  # fmt: skip
+                if bool((corners[:, 2] > 1e-6).all()):
+                    cx, cy = corners[:, 0] / corners[:, 2], corners[:, 1] / corners[:, 2]
+                    sel = ((rx >= cx.min()) & (rx <= cx.max()) & (ry >= cy.min()) & (ry <= cy.max())).nonzero()[:, 0]
+                else:
+                    sel = torch.arange(flat_d.shape[0], device=flat_d.device)
+                if sel.numel() == 0:
+                    continue
+                t, _, n = _hit_boxes(o, flat_d[sel], lo[j : j + 1], hi[j : j + 1])
+                _keep_flat(sel, t, n, i)
+            t_best, normal, index = _keep_flat.result(directions.shape)
+    for i, prim in enumerate(primitives):
+        if isinstance(prim, Box):
+            continue
+        hitter = _hit_plane if isinstance(prim, Plane) else _hit_cylinder
+        t, n = hitter(o, directions, prim)
+        keep(t, n, torch.full_like(index, i))
     points = o + torch.nan_to_num(t_best, posinf=0.0).unsqueeze(-1) * directions
     return RayHits(t_best, normal, index, points)
 

@@ -1,0 +1,101 @@
+"""``oasis-dc complete``: complete one frame, training-free (the Poisson prior) or with a fitted checkpoint."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from lightning_app.writer import colorize_depth, write_depth_png, write_png_atomic
+
+__all__ = ["complete_frame", "complete_main"]
+
+
+def _read_image(path: Path) -> torch.Tensor:
+    from oasis_modules.data._io import read_rgb
+
+    rgb = read_rgb(path)  # (H, W, 3) uint8 RGB, with a clear error for a missing or unreadable file
+    return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).unsqueeze(0).float() / 255.0
+
+
+def _read_sparse(path: Path, scale: float) -> torch.Tensor:
+    from oasis_modules.data._io import read_depth
+
+    depth = np.ascontiguousarray(read_depth(path, scale), dtype=np.float32)
+    return torch.from_numpy(depth)[None, None]
+
+
+def complete_frame(
+    image: torch.Tensor,
+    sparse: torch.Tensor,
+    relative: torch.Tensor,
+    *,
+    space: str = "disparity",
+    d_max: float = 80.0,
+    checkpoint: str | None = None,
+) -> torch.Tensor:
+    """Dense depth ``(1, 1, H, W)`` of one frame: OASIS-DC from ``checkpoint``, or the Poisson prior without one."""
+    if checkpoint is None:
+        from oasis_modules import PoissonPrior
+
+        with torch.no_grad():
+            return PoissonPrior(space=space, d_max=d_max)(relative, sparse).clamp(0, d_max)
+    from lightning_app.module import OASISLitModule
+
+    module = OASISLitModule.load_from_checkpoint(checkpoint, map_location="cpu")
+    module.eval()
+    model = module.model
+    if model.prior.space != space:
+        raise ValueError(
+            f"the checkpoint's prior aligns in space={model.prior.space!r}, but the relative map is {space!r}."
+        )
+    with torch.no_grad():
+        return model(image, sparse, relative).depth
+
+
+def complete_main(argv: list[str]) -> int:
+    """Parse the options of ``oasis-dc complete`` and write the completed depth map."""
+    p = argparse.ArgumentParser(prog="oasis-dc complete", description=__doc__.splitlines()[0])
+    p.add_argument("--image", required=True, type=Path, help="RGB image")
+    p.add_argument("--sparse", required=True, type=Path, help="sparse depth: 16-bit PNG (see --depth-scale) or .npy")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--relative", type=Path, help="a precomputed monocular map (.npy, .pfm, 16-bit .png)")
+    src.add_argument("--weights", type=Path, help="a local Depth Anything V2 checkpoint to compute the map with")
+    p.add_argument("--space", choices=("disparity", "depth"), default=None, help="the map's space (default: its own)")
+    p.add_argument("--checkpoint", default=None, help="a fitted OASIS-DC checkpoint (omit: training-free prior)")
+    p.add_argument("--depth-scale", type=float, default=256.0, help="PNG value per metre (KITTI 256, NYU 1000)")
+    p.add_argument("--d-max", type=float, default=80.0, help="largest depth in metres")
+    p.add_argument("--out", required=True, type=Path, help="output 16-bit PNG (KITTI scale), plus <out>_preview.png")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    args = p.parse_args(argv)
+    if args.out.exists() and not args.overwrite:
+        p.error(f"{args.out} exists; pass --overwrite to replace it")
+    image = _read_image(args.image)
+    sparse = _read_sparse(args.sparse, args.depth_scale)
+    if image.shape[-2:] != sparse.shape[-2:]:
+        p.error(f"the image is {tuple(image.shape[-2:])} but the sparse map is {tuple(sparse.shape[-2:])} (H, W)")
+    if args.relative is not None:
+        from oasis_modules.mde import read_map
+
+        relative = torch.from_numpy(np.ascontiguousarray(read_map(args.relative))).float()[None, None]
+        space = args.space or "disparity"
+    else:
+        from oasis_modules.mde import load_depth_anything_v2
+
+        model = load_depth_anything_v2(args.weights)
+        with torch.no_grad():
+            pred = model.infer(image)
+        relative, space = pred.value, pred.space
+        if args.space is not None and args.space != space:
+            p.error(f"--space {args.space} contradicts the model's output, which is {space}")
+    if relative.shape[-2:] != image.shape[-2:]:
+        p.error(f"the relative map is {tuple(relative.shape[-2:])} but the image is {tuple(image.shape[-2:])} (H, W)")
+    depth = complete_frame(image, sparse, relative, space=space, d_max=args.d_max, checkpoint=args.checkpoint)
+    write_depth_png(args.out, depth[0, 0])
+    preview = args.out.with_name(args.out.stem + "_preview.png")
+    write_png_atomic(preview, colorize_depth(depth[0, 0], args.d_max))
+    mode = "OASIS-DC checkpoint" if args.checkpoint else "training-free Poisson prior"
+    print(f"wrote {args.out} and {preview} ({mode}, {int((sparse > 0).sum())} sparse points)")
+    return 0

@@ -1,0 +1,40 @@
+# OASIS-DC few-shot fine-tuning: KITTI depth completion, 100-shot.
+# Every regime uses the same model, loss, optimiser and batch; only the subset and the step budget change.
+seed_everything: 0
+model:
+  d_max: 80.0
+  lr: 0.002
+  weight_decay: 0.0001
+  w_l1l2: 1.0
+  w_silog: 0.1
+  schedule: onecycle
+  hflip: true
+data:
+  dataset: kitti
+  root: data/kitti_depth            # data_depth_velodyne/, data_depth_annotated/, depth_selection/
+  dataset_args:
+    raw_root: data/kitti_raw        # <date>/<drive>/image_0{2,3}/data/*.png
+    crop_size: [352, 1216]          # bottom-centre crop
+  relative: data/kitti_relative     # maps from `oasis-dc precompute-mde` (Depth Anything V2: disparity)
+  splits: {train: train, val: val_selection_cropped, test: val_selection_cropped, predict: test}
+  shots: 100
+  subset_seed: 0
+  subset_dir: outputs/subsets
+  batch_size: 2
+  steps_per_epoch: 50
+  val_limit: 50
+trainer:
+  max_steps: 3000
+  max_epochs: -1
+  accelerator: auto
+  devices: 1
+  log_every_n_steps: 10
+  default_root_dir: outputs/kitti_100shot
+  check_val_every_n_epoch: 2
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        save_last: true
+        monitor: val/rmse_mm
+        mode: min
+        filename: best-{step}

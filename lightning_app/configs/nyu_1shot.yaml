@@ -1,0 +1,37 @@
+# OASIS-DC few-shot fine-tuning: NYUv2 (500 random points per frame), 1-shot.
+# Every regime uses the same model, loss, optimiser and batch; only the subset and the step budget change.
+seed_everything: 0
+model:
+  d_max: 10.0
+  lr: 0.002
+  weight_decay: 0.0001
+  w_l1l2: 1.0
+  w_silog: 0.1
+  schedule: onecycle
+  hflip: true
+data:
+  dataset: nyu
+  root: data/nyu/nyu_depth_v2_labeled.mat
+  dataset_args:
+    split_file: data/nyu/splits.mat  # the toolbox's 795 / 654 split
+    num_samples: 500
+  relative: data/nyu_relative       # maps from `oasis-dc precompute-mde`
+  splits: {train: train, val: test, test: test, predict: test}
+  shots: 1
+  subset_seed: 0
+  subset_dir: outputs/subsets
+  batch_size: 2
+  steps_per_epoch: 50
+  val_limit: 50
+trainer:
+  max_steps: 100
+  max_epochs: -1
+  accelerator: auto
+  devices: 1
+  log_every_n_steps: 10
+  default_root_dir: outputs/nyu_1shot
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        save_last: true
+        filename: "{step}"

@@ -1,0 +1,35 @@
+# OASIS-DC few-shot fine-tuning: generated NYU-like rooms (a simulation, no download), 100-shot.
+# Every regime uses the same model, loss, optimiser and batch; only the subset and the step budget change.
+seed_everything: 0
+model:
+  d_max: 10.0
+  lr: 0.002
+  weight_decay: 0.0001
+  w_l1l2: 1.0
+  w_silog: 0.1
+  schedule: onecycle
+  hflip: true
+data:
+  dataset: synthetic
+  dataset_args: {kind: indoor, height: 240, width: 320, size: 200}
+  shots: 100
+  subset_seed: 0
+  subset_dir: outputs/subsets
+  batch_size: 2
+  steps_per_epoch: 50
+  val_limit: 50
+trainer:
+  max_steps: 3000
+  max_epochs: -1
+  accelerator: auto
+  devices: 1
+  log_every_n_steps: 10
+  default_root_dir: outputs/synthetic_indoor_100shot
+  check_val_every_n_epoch: 2
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        save_last: true
+        monitor: val/rmse_mm
+        mode: min
+        filename: best-{step}

@@ -1,0 +1,197 @@
+"""``DepthCompletionDataModule``: the datasets of :mod:`oasis_modules.data` and their few-shot subsets for Lightning."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import lightning.pytorch as pl
+from torch.utils.data import DataLoader, Dataset, RandomSampler, Subset
+
+from oasis_modules.data import (
+    DepthFolder,
+    KITTIDepthCompletion,
+    NYUv2DepthCompletion,
+    fewshot_subset,
+    one_sequence_subset,
+)
+from oasis_modules.synthetic import SyntheticDepthCompletion
+
+__all__ = ["DATASETS", "DepthCompletionDataModule"]
+
+DATASETS = {
+    "kitti": KITTIDepthCompletion,
+    "nyu": NYUv2DepthCompletion,
+    "folder": DepthFolder,
+    "synthetic": SyntheticDepthCompletion,
+}
+# the split each stage reads when the dataset has splits (DepthFolder has none: one folder per stage)
+_DEFAULT_SPLITS = {
+    "kitti": {"train": "train", "val": "val_selection_cropped", "test": "val_selection_cropped", "predict": "test"},
+    "nyu": {"train": "train", "val": "test", "test": "test", "predict": "test"},
+    "synthetic": {"train": "train", "val": "val", "test": "test", "predict": "test"},
+}
+
+
+class DepthCompletionDataModule(pl.LightningDataModule):
+    """Few-shot training, validation, test and prediction loaders over one of the package's datasets.
+
+    Training reads the dataset's training split, or the few-shot subset of it: ``shots`` frames drawn with
+    ``subset_seed`` (``shots > 1`` holds 30 % of them out for model selection, which then serves as the validation
+    set), or with ``one_sequence=True`` one whole sequence. The subset is written to (and on later runs read from)
+    a list file in ``subset_dir``, so every run of a regime and seed sees the same frames. A few-shot run selects its
+    model on the held-out frames only; a 1-shot subset has none, so it has no validation and keeps its last
+    checkpoint. A run on the whole training split validates on ``val_limit`` frames of the evaluation split.
+
+    Args:
+        dataset: ``"kitti"``, ``"nyu"``, ``"folder"`` or ``"synthetic"``.
+        root: the dataset root (``DepthFolder``: the training folder; unused for ``"synthetic"``).
+        dataset_args: keyword arguments for the dataset class (crop, raw_root, depth_scale, kind, size, ...).
+        relative: the relative-map source every split reads: a folder of precomputed maps or ``None`` (the
+            dataset's own, e.g. the synthetic surrogate); see :func:`~oasis_modules.mde.as_relative_source`.
+        relative_space: the space of ``relative``'s maps when they do not say it.
+        shots: labelled training frames (``None``: the whole training split).
+        one_sequence: train on one whole sequence instead (``sequence`` names it; ``None`` draws one).
+        sequence: the sequence for ``one_sequence``.
+        subset_seed: the seed of the subset draw.
+        subset_dir: where the subset list files live (``None``: not written).
+        splits: overrides of the split per stage, e.g. ``{"val": "val"}``; for ``"folder"``, the folder per stage.
+        val_limit: at most this many validation frames from the evaluation split (``None``: all).
+        batch_size: training batch size (evaluation uses 1, so frames of any size can be scored).
+        steps_per_epoch: with a value, an epoch is that many training batches drawn at random with replacement
+            from the training set, whatever its size (a 1-shot set would otherwise make an epoch of one step).
+        num_workers: DataLoader workers.
+
+    """
+
+    def __init__(
+        self,
+        dataset: str = "synthetic",
+        root: str | None = None,
+        dataset_args: dict[str, Any] | None = None,
+        relative: str | None = None,
+        relative_space: str | None = None,
+        shots: int | None = None,
+        one_sequence: bool = False,
+        sequence: str | None = None,
+        subset_seed: int = 0,
+        subset_dir: str | None = None,
+        splits: dict[str, str] | None = None,
+        val_limit: int | None = None,
+        batch_size: int = 1,
+        steps_per_epoch: int | None = None,
+        num_workers: int = 0,
+    ) -> None:
+        super().__init__()
+        if dataset not in DATASETS:
+            raise ValueError(f"dataset must be one of {tuple(DATASETS)}, got {dataset!r}.")
+        if dataset != "synthetic" and root is None:
+            raise ValueError(f"root is required for dataset={dataset!r}.")
+        if shots is not None and one_sequence:
+            raise ValueError("give either shots or one_sequence=True, not both.")
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be positive, got {batch_size!r}.")
+        self.save_hyperparameters()
+        self.dataset_name = dataset
+        self.root = root
+        self.dataset_args = dict(dataset_args or {})
+        self.relative = relative
+        self.relative_space = relative_space
+        self.shots, self.one_sequence, self.sequence = shots, one_sequence, sequence
+        self.subset_seed, self.subset_dir = subset_seed, subset_dir
+        self.splits = {**_DEFAULT_SPLITS.get(dataset, {}), **(splits or {})}
+        if steps_per_epoch is not None and steps_per_epoch < 1:
+            raise ValueError(f"steps_per_epoch must be positive, got {steps_per_epoch!r}.")
+        self.val_limit, self.batch_size, self.num_workers = val_limit, batch_size, num_workers
+        self.steps_per_epoch = steps_per_epoch
+        self.train_set: Dataset | None = None
+        self.val_set: Dataset | None = None
+        self.test_set: Dataset | None = None
+        self.predict_set: Dataset | None = None
+        self.subset = None
+
+    # ---------------------------------------------------------------------------------------------- datasets
+    def make_dataset(self, stage: str) -> Dataset:
+        """The full dataset a stage reads (``"train"``, ``"val"``, ``"test"`` or ``"predict"``)."""
+        cls = DATASETS[self.dataset_name]
+        kwargs = dict(self.dataset_args)
+        if self.dataset_name == "synthetic":
+            kwargs.setdefault("size", 20 if stage == "train" else 5)
+            return cls(split=self.splits[stage], **kwargs)
+        if self.relative is not None:
+            kwargs["relative"] = self.relative
+        if self.relative_space is not None:
+            kwargs["relative_space"] = self.relative_space
+        if self.dataset_name == "folder":
+            root = self.splits.get(stage, self.root)
+            return cls(root, **kwargs)
+        return cls(self.root, split=self.splits[stage], **kwargs)
+
+    def _list_file(self) -> Path | None:
+        if self.subset_dir is None:
+            return None
+        regime = f"sequence-{self.sequence or 'drawn'}" if self.one_sequence else f"{self.shots}shot"
+        name = f"{self.dataset_name}_{regime}_seed{self.subset_seed}.txt".replace("/", "_")
+        os.makedirs(self.subset_dir, exist_ok=True)
+        return Path(self.subset_dir) / name
+
+    def setup(self, stage: str | None = None) -> None:
+        if stage in (None, "fit"):
+            full = self.make_dataset("train")
+            held_out = None
+            if self.shots is not None:
+                self.subset = fewshot_subset(full, self.shots, self.subset_seed, list_file=self._list_file())
+            elif self.one_sequence:
+                self.subset = one_sequence_subset(full, self.sequence, self.subset_seed, list_file=self._list_file())
+            if self.subset is not None:
+                self.train_set, held_out = self.subset.train, self.subset.val
+            else:
+                self.train_set = full
+            if self.subset is None:
+                self.val_set = self._limited("val")
+            else:  # model selection only on the subset's held-out frames, never on the evaluation split
+                self.val_set = held_out if held_out is not None and len(held_out) > 0 else None
+        if stage == "validate":
+            self.val_set = self._limited("val")
+        if stage in (None, "test"):
+            self.test_set = self.make_dataset("test")
+        if stage in (None, "predict"):
+            self.predict_set = self.make_dataset("predict")
+
+    def _limited(self, stage: str) -> Dataset:
+        ds = self.make_dataset(stage)
+        if self.val_limit is not None and len(ds) > self.val_limit:
+            ds = Subset(ds, list(range(self.val_limit)))
+        return ds
+
+    # ---------------------------------------------------------------------------------------------- loaders
+    def _loader(self, ds: Dataset | None, batch_size: int, shuffle: bool, sampler=None) -> DataLoader:
+        if ds is None:
+            raise RuntimeError("setup() has not prepared this stage's dataset.")
+        return DataLoader(
+            ds,
+            batch_size=batch_size,
+            shuffle=shuffle if sampler is None else False,
+            sampler=sampler,
+            num_workers=self.num_workers,
+            persistent_workers=self.num_workers > 0,
+            drop_last=False,
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        if self.steps_per_epoch is None:
+            return self._loader(self.train_set, min(self.batch_size, len(self.train_set)), shuffle=True)
+        sampler = RandomSampler(self.train_set, replacement=True, num_samples=self.steps_per_epoch * self.batch_size)
+        return self._loader(self.train_set, self.batch_size, shuffle=False, sampler=sampler)
+
+    def val_dataloader(self) -> DataLoader | list:
+        if self.val_set is None:  # a 1-shot subset has nothing held out: train for the fixed budget, keep the last
+            return []
+        return self._loader(self.val_set, 1, shuffle=False)
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader(self.test_set, 1, shuffle=False)
+
+    def predict_dataloader(self) -> DataLoader:
+        return self._loader(self.predict_set, 1, shuffle=False)

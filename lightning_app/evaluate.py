@@ -1,0 +1,180 @@
+"""``oasis-dc evaluate``: every completion method on a dataset, one table of errors and run times.
+
+The methods: nearest-neighbour fill, Laplace (harmonic) interpolation, a morphological fill in the style of IP-Basic
+(none of these look at the image or the monocular map), the monocular map after scale-and-shift alignment to the
+sparse points, the Poisson prior, and any fitted OASIS-DC models. Errors are the KITTI devkit's (per image over its
+valid ground truth, then averaged over images), in metres here; run times are per frame, medians, on the CPU unless
+the models were moved elsewhere.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+
+from lightning_app.writer import atomic_write
+from oasis_modules import PoissonPrior, align_scale_shift
+from oasis_modules.baselines import laplace_fill, morphological_fill, nearest_fill
+from oasis_modules.metrics import valid_depth_mask
+
+__all__ = ["CLASSICAL_METHODS", "evaluate_dataset", "evaluate_main", "format_table", "method_table"]
+
+Method = Callable[[dict], torch.Tensor]
+
+CLASSICAL_METHODS = ("nearest-neighbour fill", "Laplace interpolation", "morphological fill (IP-Basic style)")
+
+
+def method_table(d_max: float, space: str = "disparity", models: dict | None = None) -> dict[str, Method]:
+    """The methods, in table order; each maps a batch of one frame to ``(1, 1, H, W)`` depth in metres."""
+    prior = PoissonPrior(space=space, d_max=d_max)
+
+    def aligned(b):
+        return align_scale_shift(b["relative"], b["sparse"], space=space, d_max=d_max)[0]
+
+    methods: dict[str, Method] = {
+        CLASSICAL_METHODS[0]: lambda b: nearest_fill(b["sparse"]),
+        CLASSICAL_METHODS[1]: lambda b: laplace_fill(b["sparse"]),
+        CLASSICAL_METHODS[2]: lambda b: morphological_fill(b["sparse"], d_max=max(100.0, d_max)),
+        "aligned monocular map": aligned,
+        "Poisson prior (training-free)": lambda b: prior(b["relative"], b["sparse"]).clamp(0, d_max),
+    }
+    for name, model in (models or {}).items():
+        methods[name] = lambda b, m=model: m(b["image"], b["sparse"], b["relative"]).depth
+    return methods
+
+
+def _scores(pred: torch.Tensor, gt: torch.Tensor) -> tuple[float, float]:
+    valid = valid_depth_mask(gt)
+    err = (pred.double() - gt.double())[valid]
+    return float(err.square().mean().sqrt()), float(err.abs().mean())
+
+
+def evaluate_dataset(dataset, methods: dict[str, Method], limit: int | None = None) -> dict[str, dict]:
+    """Run every method on every frame (up to ``limit``); per method: RMSE, MAE (m, per-image mean), time (s)."""
+    n = len(dataset) if limit is None else min(limit, len(dataset))
+    acc = {name: {"rmse": [], "mae": [], "time": []} for name in methods}
+    for i in range(n):
+        item = dataset[i]
+        if "relative" not in item or "gt" not in item:
+            raise ValueError(f"frame {item.get('key', i)!r} needs both a relative map and ground truth to be scored.")
+        batch = {k: (v.unsqueeze(0) if isinstance(v, torch.Tensor) else v) for k, v in item.items()}
+        if not bool(valid_depth_mask(batch["gt"]).any()):
+            continue
+        for name, fn in methods.items():
+            t0 = time.perf_counter()
+            with torch.no_grad():
+                pred = fn(batch)
+            acc[name]["time"].append(time.perf_counter() - t0)
+            rmse, mae = _scores(pred, batch["gt"])
+            acc[name]["rmse"].append(rmse)
+            acc[name]["mae"].append(mae)
+    out = {}
+    for name, a in acc.items():
+        if not a["rmse"]:
+            continue
+        out[name] = {
+            "rmse_m": statistics.fmean(a["rmse"]),
+            "mae_m": statistics.fmean(a["mae"]),
+            "rmse_std_m": statistics.stdev(a["rmse"]) if len(a["rmse"]) > 1 else 0.0,
+            "seconds_per_frame": statistics.median(a["time"]),
+            "frames": len(a["rmse"]),
+        }
+    return out
+
+
+def format_table(results: dict[str, dict], reference: str = "Poisson prior (training-free)") -> str:
+    """A Markdown table of the results, with each method's RMSE relative to ``reference``."""
+    ref = results.get(reference, {}).get("rmse_m")
+    lines = [
+        "| method | RMSE [m] | MAE [m] | RMSE / prior | time per frame [ms] |",
+        "| --- | ---: | ---: | ---: | ---: |",
+    ]
+    for name, r in results.items():
+        ratio = f"{r['rmse_m'] / ref:.2f}" if ref else "-"
+        lines.append(
+            f"| {name} | {r['rmse_m']:.3f} | {r['mae_m']:.3f} | {ratio} | {1e3 * r['seconds_per_frame']:.0f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def write_results(out: Path, results: dict[str, dict], header: str = "") -> tuple[Path, Path]:
+    """``table.md`` and ``results.json`` in ``out``, atomically."""
+    out.mkdir(parents=True, exist_ok=True)
+    table = header + format_table(results)
+    md = atomic_write(out / "table.md", lambda f: f.write(table.encode()))
+    js = atomic_write(out / "results.json", lambda f: f.write(json.dumps(results, indent=2).encode()))
+    return md, js
+
+
+def _surrogate(dataset, strength: float):
+    from oasis_modules.synthetic import simulate_relative_depth
+
+    class _WithSurrogate(torch.utils.data.Dataset):
+        def __len__(self):
+            return len(dataset)
+
+        def __getitem__(self, i):
+            item = dict(dataset[i])
+            item["relative"] = simulate_relative_depth(item["gt"][None], strength, seed=i)[0]
+            return item
+
+    return _WithSurrogate()
+
+
+def evaluate_main(argv: list[str]) -> int:
+    """Parse the options of ``oasis-dc evaluate`` and print (and write) the table."""
+    p = argparse.ArgumentParser(prog="oasis-dc evaluate", description=__doc__.splitlines()[0])
+    p.add_argument("--data", required=True, type=Path, help="a DepthFolder: rgb/, sparse/, gt/, optional relative/")
+    p.add_argument("--depth-scale", type=float, default=256.0, help="PNG value per metre of sparse/ (and gt/)")
+    p.add_argument("--gt-depth-scale", type=float, default=None, help="the same for gt/ if it differs")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--relative", type=Path, help="a folder of precomputed relative maps (default: data/relative)")
+    src.add_argument("--weights", type=Path, help="a local Depth Anything V2 checkpoint to compute the maps with")
+    src.add_argument(
+        "--surrogate",
+        type=float,
+        metavar="STRENGTH",
+        help="simulate the maps from the ground truth (a simulation, for testing only; 1.0 = AbsRel 0.08)",
+    )
+    p.add_argument("--space", choices=("disparity", "depth"), default=None, help="the maps' space")
+    p.add_argument("--checkpoint", action="append", default=[], help="a fitted OASIS-DC checkpoint (repeatable)")
+    p.add_argument("--d-max", type=float, default=80.0, help="largest depth in metres")
+    p.add_argument("--limit", type=int, default=None, help="at most this many frames")
+    p.add_argument("--out", type=Path, default=Path("outputs/evaluate"), help="where table.md and results.json go")
+    args = p.parse_args(argv)
+    from oasis_modules.data import DepthFolder
+
+    relative = args.relative
+    if args.weights is not None:
+        from oasis_modules.mde import load_depth_anything_v2
+
+        relative = load_depth_anything_v2(args.weights)
+    ds = DepthFolder(
+        args.data,
+        depth_scale=args.depth_scale,
+        gt_depth_scale=args.gt_depth_scale,
+        relative=relative,
+        relative_space=args.space if args.weights is None else None,
+    )
+    if not ds.has_gt:
+        p.error(f"{args.data} has no gt/ folder: there is nothing to score against")
+    space = ds.relative_space or args.space or "disparity"
+    if args.surrogate is not None:
+        ds, space = _surrogate(ds, args.surrogate), "disparity"
+    models = {}
+    for ckpt in args.checkpoint:
+        from lightning_app.module import OASISLitModule
+
+        module = OASISLitModule.load_from_checkpoint(ckpt, map_location="cpu").eval()
+        models[f"OASIS-DC ({Path(ckpt).name})"] = module.model
+    results = evaluate_dataset(ds, method_table(args.d_max, space, models), args.limit)
+    md, js = write_results(args.out, results, header=f"Data: {args.data} (relative maps: {space})\n\n")
+    print(format_table(results))
+    print(f"wrote {md} and {js}")
+    return 0

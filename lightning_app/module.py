@@ -1,0 +1,246 @@
+"""``OASISLitModule``: few-shot training, evaluation and prediction of :class:`~oasis_modules.OASISDC` in Lightning."""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+
+import lightning.pytorch as pl
+import torch
+from torch import nn
+
+from oasis_modules.alignment import MIN_DEPTH
+from oasis_modules.losses import DepthCompletionLoss
+from oasis_modules.metrics import KITTIMetrics, PooledMAE, PooledRMSE
+from oasis_modules.oasisdc import OASISDC, OASISDCOutput
+
+__all__ = ["OASISLitModule"]
+
+_SCHEDULES = ("onecycle", "cosine", "constant")
+
+
+def _warmup_cosine(step: int, warmup: int, total: int) -> float:
+    """Learning-rate factor: linear warm-up over ``warmup`` steps, then cosine decay to 1 % at ``total``."""
+    if step < warmup:
+        return (step + 1) / warmup
+    progress = min(max(step - warmup, 0) / max(total - warmup, 1), 1.0)
+    return 0.01 + 0.99 * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+class _PriorCache:
+    """A bounded LRU cache of ``(prior, guide)`` per sample key.
+
+    The prior has no parameters and, for a fixed frame, never changes during training, while it costs more than the
+    whole learnable network on the CPU.
+    """
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self.store: OrderedDict[str, tuple[torch.Tensor, torch.Tensor]] = OrderedDict()
+        self.hits = 0
+        self.misses = 0
+
+    def get(self, key: str) -> tuple[torch.Tensor, torch.Tensor] | None:
+        item = self.store.get(key)
+        if item is None:
+            self.misses += 1
+            return None
+        self.store.move_to_end(key)
+        self.hits += 1
+        return item
+
+    def put(self, key: str, value: tuple[torch.Tensor, torch.Tensor]) -> None:
+        self.store[key] = value
+        self.store.move_to_end(key)
+        while len(self.store) > self.capacity:
+            self.store.popitem(last=False)
+
+
+class OASISLitModule(pl.LightningModule):
+    """Train the learnable core of OASIS-DC on a few labelled frames; evaluate with the KITTI devkit metrics.
+
+    The Poisson prior is training-free: during training it is computed once per frame (and per horizontal flip) and
+    cached, so that the steps only run the residual head and the refiner. Everything else follows the paper's
+    protocol: masked L1 + L2 plus a weighted scale-invariant log loss on the valid ground truth, AdamW, and a
+    schedule over a fixed step budget that the configs scale with the subset size.
+
+    Args:
+        model: the network; ``None`` builds ``OASISDC(d_max=d_max)``.
+        d_max: largest depth in metres (80 for KITTI, 10 for NYUv2), used when ``model`` is ``None``.
+        lr: peak learning rate of AdamW.
+        weight_decay: AdamW weight decay.
+        w_l1l2: weight of the L1 + L2 loss.
+        w_silog: weight of the scale-invariant log loss.
+        schedule: ``"onecycle"`` (warm-up then cosine decay), ``"cosine"`` or ``"constant"``.
+        warmup_fraction: share of the steps spent warming up with ``"onecycle"``.
+        hflip: randomly flip training frames left-right (the prior is flip-equivariant, so the cache stays exact).
+        prior_cache: how many training frames' priors to keep, per orientation (0 disables the cache).
+        train_crop: ``(height, width)`` of random training crops, taken after the prior of the whole frame was
+            computed (so the crop sees the same prior as inference does); ``None`` trains on whole frames.
+
+    """
+
+    def __init__(
+        self,
+        model: OASISDC | None = None,
+        d_max: float = 80.0,
+        lr: float = 2e-3,
+        weight_decay: float = 1e-4,
+        w_l1l2: float = 1.0,
+        w_silog: float = 0.1,
+        schedule: str = "onecycle",
+        warmup_fraction: float = 0.1,
+        hflip: bool = True,
+        prior_cache: int = 512,
+        train_crop: tuple[int, int] | None = None,
+    ) -> None:
+        super().__init__()
+        if schedule not in _SCHEDULES:
+            raise ValueError(f"schedule must be one of {_SCHEDULES}, got {schedule!r}.")
+        if not 0 <= warmup_fraction < 1:
+            raise ValueError(f"warmup_fraction must be in [0, 1), got {warmup_fraction!r}.")
+        if not (isinstance(prior_cache, int) and prior_cache >= 0):
+            raise ValueError(f"prior_cache must be a non-negative integer, got {prior_cache!r}.")
+        if train_crop is not None and (len(train_crop) != 2 or min(train_crop) < 8):
+            raise ValueError(f"train_crop must be (height, width) of at least 8 pixels each, got {train_crop!r}.")
+        self.save_hyperparameters(ignore=["model"])
+        self.model = model if model is not None else OASISDC(d_max=d_max)
+        self.criterion = DepthCompletionLoss(w_l1l2=w_l1l2, w_silog=w_silog)
+        self._cache = _PriorCache(prior_cache)
+        self.val_metrics = self._make_metrics()
+        self.test_metrics = self._make_metrics()
+
+    # ------------------------------------------------------------------------------------------------ metrics
+    @staticmethod
+    def _make_metrics() -> nn.ModuleDict:
+        """Pixel-pooled RMSE / MAE (mm) and the KITTI devkit's per-image RMSE, MAE (mm), iRMSE, iMAE (1/km)."""
+        return nn.ModuleDict(
+            {
+                "pooled_rmse_mm": PooledRMSE(unit="mm"),
+                "pooled_mae_mm": PooledMAE(unit="mm"),
+                # the refiner may return 0 depth; the devkit's inverse errors need a floor
+                "kitti": KITTIMetrics(clamp_pred=MIN_DEPTH),
+            }
+        )
+
+    # ------------------------------------------------------------------------------------------------ forward
+    def forward(self, image: torch.Tensor, sparse: torch.Tensor, relative: torch.Tensor) -> OASISDCOutput:
+        return self.model(image, sparse, relative)
+
+    def _prior(self, batch: dict, flips: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The prior and guide of a (possibly flipped) training batch, from the cache where possible."""
+        sparse, relative = batch["sparse"], batch["relative"]
+        keys = batch.get("key")
+        if self._cache.capacity == 0 or keys is None:
+            with torch.no_grad():
+                return self.model.compute_prior(sparse, relative)
+        priors, guides, todo = [None] * len(keys), [None] * len(keys), []
+        for i, key in enumerate(keys):
+            flip = bool(flips[i]) if flips is not None else False
+            item = self._cache.get(f"{key}|flip={flip}")
+            if item is None:
+                todo.append(i)
+            else:
+                priors[i], guides[i] = item
+        if todo:
+            idx = torch.tensor(todo, device=sparse.device)
+            with torch.no_grad():
+                p, g = self.model.compute_prior(sparse[idx], relative[idx])
+            for j, i in enumerate(todo):
+                flip = bool(flips[i]) if flips is not None else False
+                priors[i], guides[i] = p[j : j + 1], g[j : j + 1]
+                self._cache.put(f"{keys[i]}|flip={flip}", (priors[i], guides[i]))
+        return torch.cat(priors), torch.cat(guides)
+
+    @staticmethod
+    def _flip(batch: dict, flips: torch.Tensor) -> dict:
+        out = dict(batch)
+        for name in ("image", "sparse", "relative", "gt"):
+            if name in batch and isinstance(batch[name], torch.Tensor):
+                x = batch[name]
+                out[name] = torch.where(flips.view(-1, 1, 1, 1), x.flip(-1), x)
+        return out
+
+    @staticmethod
+    def _random_crop(maps: dict[str, torch.Tensor], size) -> dict[str, torch.Tensor]:
+        """The same random window of every map, drawn per sample (whole frames smaller than ``size`` stay whole)."""
+        h, w = maps["image"].shape[-2:]
+        ch, cw = min(int(size[0]), h), min(int(size[1]), w)
+        b = maps["image"].shape[0]
+        tops = torch.randint(0, h - ch + 1, (b,)).tolist()
+        lefts = torch.randint(0, w - cw + 1, (b,)).tolist()
+        windows = list(enumerate(zip(tops, lefts, strict=True)))
+        return {k: torch.stack([v[i, :, t : t + ch, lf : lf + cw] for i, (t, lf) in windows]) for k, v in maps.items()}
+
+    # ------------------------------------------------------------------------------------------------ steps
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        flips = None
+        if self.hparams.hflip:
+            flips = torch.rand(batch["image"].shape[0], device=batch["image"].device) < 0.5
+            batch = self._flip(batch, flips)
+        prior, guide = self._prior(batch, flips)
+        maps = {"image": batch["image"], "sparse": batch["sparse"], "gt": batch["gt"], "prior": prior, "guide": guide}
+        if self.hparams.train_crop is not None:
+            maps = self._random_crop(maps, self.hparams.train_crop)
+        out = self.model.refine_prior(maps["image"], maps["sparse"], maps["prior"], maps["guide"])
+        loss, terms = self.criterion(out.depth, maps["gt"], return_terms=True)
+        bs = batch["image"].shape[0]
+        self.log("train/loss", loss, prog_bar=True, batch_size=bs)
+        if self._trainer is not None and self.trainer.optimizers:
+            self.log("train/lr", self.trainer.optimizers[0].param_groups[0]["lr"], batch_size=bs)
+        for name, value in terms.items():
+            self.log(f"train/{name}", value, batch_size=bs)
+        return loss
+
+    def _evaluate(self, batch: dict, metrics: nn.ModuleDict, stage: str) -> OASISDCOutput:
+        out = self.model(batch["image"], batch["sparse"], batch["relative"])
+        gt = batch["gt"]
+        loss = self.criterion(out.depth, gt)
+        bs = batch["image"].shape[0]
+        self.log(f"{stage}/loss", loss, batch_size=bs, sync_dist=True)
+        for metric in metrics.values():
+            metric.update(out.depth, gt)
+        return out
+
+    def _log_metrics(self, metrics: nn.ModuleDict, stage: str) -> dict[str, float]:
+        values: dict[str, torch.Tensor] = {}
+        for name, metric in metrics.items():
+            if getattr(metric, "_update_count", 1) == 0:
+                continue
+            result = metric.compute()
+            if isinstance(result, dict):
+                values.update({f"{stage}/{k}": v for k, v in result.items()})
+            else:
+                values[f"{stage}/{name}"] = result
+            metric.reset()
+        if values:
+            self.log_dict({k: v.float() for k, v in values.items()}, prog_bar=stage == "val")
+        return {k: float(v) for k, v in values.items()}
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        self._evaluate(batch, self.val_metrics, "val")
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_metrics(self.val_metrics, "val")
+
+    def test_step(self, batch: dict, batch_idx: int) -> None:
+        self._evaluate(batch, self.test_metrics, "test")
+
+    def on_test_epoch_end(self) -> None:
+        self._log_metrics(self.test_metrics, "test")
+
+    def predict_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> dict:
+        out = self.model(batch["image"], batch["sparse"], batch["relative"])
+        return {"depth": out.depth, "prior": out.prior, "key": batch.get("key")}
+
+    # ------------------------------------------------------------------------------------------------ optim
+    def configure_optimizers(self):
+        params = [p for p in self.model.parameters() if p.requires_grad]
+        opt = torch.optim.AdamW(params, lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
+        if self.hparams.schedule == "constant":
+            return opt
+        total = int(self.trainer.estimated_stepping_batches) if self.trainer is not None else 1000
+        total = max(total, 1) if math.isfinite(total) else 1000
+        warmup = int(round(self.hparams.warmup_fraction * total)) if self.hparams.schedule == "onecycle" else 0
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: _warmup_cosine(step, warmup, total))
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}

@@ -1,0 +1,103 @@
+"""Writing depth maps: KITTI-format 16-bit PNGs and colour-mapped previews, atomically."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from lightning.pytorch.callbacks import BasePredictionWriter
+
+from oasis_modules.mde.maps_io import atomic_write
+
+__all__ = ["DepthPredictionWriter", "colorize_depth", "write_depth_png", "write_png_atomic"]
+
+KITTI_SCALE = 256.0
+_MAX_UINT16 = 65535
+
+
+def write_png_atomic(path: str | os.PathLike, array: np.ndarray) -> Path:
+    """Write ``array`` as a PNG at ``path`` atomically (a temporary file in the same folder, then ``os.replace``).
+
+    A reader never sees a half-written file, and an existing file is only replaced once the new one is complete.
+    """
+    ok, buf = cv2.imencode(".png", array)
+    if not ok:
+        raise RuntimeError(f"could not encode a PNG for {path} (array of shape {array.shape}, dtype {array.dtype}).")
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    return atomic_write(path, lambda f: f.write(buf.tobytes()))
+
+
+def write_depth_png(path: str | os.PathLike, depth: torch.Tensor | np.ndarray, scale: float = KITTI_SCALE) -> Path:
+    """Save metric depth ``(H, W)`` (or ``(1, H, W)``) as a 16-bit PNG, ``value = round(depth * scale)``, 0 = missing.
+
+    The KITTI depth-completion format has ``scale = 256``: depths up to 255.99 m, a resolution of 3.9 mm.
+
+    Raises:
+        ValueError: if a depth does not fit in 16 bits at this scale (rather than wrapping around silently).
+
+    """
+    d = depth.detach().float().cpu().numpy() if isinstance(depth, torch.Tensor) else np.asarray(depth, np.float32)
+    d = np.squeeze(d)
+    if d.ndim != 2:
+        raise ValueError(f"depth must be (H, W) or (1, H, W), got shape {tuple(np.shape(depth))}.")
+    d = np.where(np.isfinite(d) & (d > 0), d, 0.0)
+    if d.max(initial=0.0) * scale > _MAX_UINT16 + 0.5:
+        raise ValueError(
+            f"depth up to {d.max():.2f} m does not fit a 16-bit PNG at scale {scale} (max {_MAX_UINT16 / scale:.2f} m)."
+        )
+    return write_png_atomic(path, np.round(d * scale).astype(np.uint16))
+
+
+def colorize_depth(depth: torch.Tensor | np.ndarray, d_max: float | None = None) -> np.ndarray:
+    """A BGR ``uint8`` preview: inverse depth through the turbo colour map (near is red), black where missing."""
+    d = depth.detach().float().cpu().numpy() if isinstance(depth, torch.Tensor) else np.asarray(depth, np.float32)
+    d = np.squeeze(d)
+    valid = np.isfinite(d) & (d > 0)
+    inv = np.zeros_like(d)
+    inv[valid] = 1.0 / d[valid]
+    lo = 1.0 / d_max if d_max else (inv[valid].min() if valid.any() else 0.0)
+    hi = inv[valid].max() if valid.any() else 1.0
+    norm = np.clip((inv - lo) / max(hi - lo, 1e-9), 0, 1)
+    color = cv2.applyColorMap((norm * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
+    color[~valid] = 0
+    return color
+
+
+class DepthPredictionWriter(BasePredictionWriter):
+    """Write every predicted frame to ``output_dir/<key>.png`` (16-bit, KITTI scale) and a colour preview.
+
+    Args:
+        output_dir: the output folder; keys with ``/`` make sub-folders.
+        preview: also write ``<key>_preview.png``.
+        d_max: the preview colour range's far end.
+        overwrite: replace existing files; otherwise an existing output raises before anything is written.
+
+    """
+
+    def __init__(self, output_dir: str, preview: bool = True, d_max: float | None = None, overwrite: bool = False):
+        super().__init__(write_interval="batch")
+        self.output_dir = Path(output_dir)
+        self.preview = preview
+        self.d_max = d_max
+        self.overwrite = overwrite
+        self.written: list[Path] = []
+
+    def _target(self, key: str) -> Path:
+        rel = Path(key)
+        if rel.is_absolute() or ".." in rel.parts:
+            raise ValueError(f"a sample key must be a relative path without '..' to name a file, got {key!r}.")
+        return self.output_dir / f"{key}.png"
+
+    def write_on_batch_end(self, trainer, pl_module, prediction, batch_indices, batch, batch_idx, dataloader_idx):
+        keys = prediction.get("key") or [f"{batch_idx:06d}_{i}" for i in range(prediction["depth"].shape[0])]
+        for i, key in enumerate(keys):
+            target = self._target(str(key))
+            if target.exists() and not self.overwrite:
+                raise FileExistsError(f"{target} exists; pass overwrite=True to replace it.")
+            self.written.append(write_depth_png(target, prediction["depth"][i]))
+            if self.preview:
+                png = target.with_name(target.stem + "_preview.png")
+                self.written.append(write_png_atomic(png, colorize_depth(prediction["depth"][i], self.d_max)))

@@ -1,0 +1,198 @@
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from lightning_app.cli import main
+from lightning_app.datamodule import DepthCompletionDataModule
+from lightning_app.fewshot import summarize
+from lightning_app.module import OASISLitModule, _warmup_cosine
+from oasis_modules.synthetic import SyntheticDepthCompletion
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = "--data.dataset_args={kind: street, height: 48, width: 160, size: 12}"
+QUIET = ["--trainer.enable_progress_bar=false", "--trainer.enable_model_summary=false", "--trainer.logger=false"]
+
+
+def _cli(*args):
+    return main([*args, *QUIET])
+
+
+def _ckpts(root: Path):
+    return sorted(root.rglob("*.ckpt"))
+
+
+@pytest.fixture(scope="module")
+def fitted(tmp_path_factory):
+    out = tmp_path_factory.mktemp("fit")
+    code = _cli(
+        "fit",
+        "--config",
+        "synthetic_street_10shot",
+        TINY,
+        "--trainer.max_steps=4",
+        "--data.steps_per_epoch=2",
+        "--trainer.check_val_every_n_epoch=1",
+        f"--trainer.default_root_dir={out}",
+        f"--data.subset_dir={out / 'subsets'}",
+    )
+    assert code == 0
+    return out
+
+
+def test_fit_writes_checkpoints_and_a_subset_list(fitted):
+    names = [p.name for p in _ckpts(fitted)]
+    assert "last.ckpt" in names and any(n.startswith("best-") for n in names)
+    lists = list((fitted / "subsets").glob("*.txt"))
+    assert len(lists) == 1 and "synthetic_10shot_seed0" in lists[0].name
+
+
+def test_fast_dev_run_of_fit_validate_and_test(tmp_path):
+    for cmd in ("fit", "validate", "test"):
+        assert _cli(cmd, "--config", "synthetic_street_1shot", TINY, "--trainer.fast_dev_run=1",
+                    f"--trainer.default_root_dir={tmp_path}") == 0  # fmt: skip
+
+
+def test_predict_writes_kitti_pngs_and_previews(fitted, tmp_path):
+    ckpt = next(p for p in _ckpts(fitted) if p.name == "last.ckpt")
+    out = tmp_path / "pred"
+    code = _cli(
+        "predict", "--config", "synthetic_street_10shot", TINY, f"--ckpt_path={ckpt}",
+        "--trainer.callbacks+=lightning_app.writer.DepthPredictionWriter",
+        f"--trainer.callbacks.output_dir={out}", f"--trainer.default_root_dir={tmp_path}",
+    )  # fmt: skip
+    assert code == 0
+    pngs = sorted(p for p in out.rglob("*.png") if not p.name.endswith("_preview.png"))
+    assert len(pngs) == 12  # the synthetic test split (size 12)
+    depth = cv2.imread(str(pngs[0]), cv2.IMREAD_UNCHANGED)
+    assert depth.dtype == np.uint16 and depth.shape == (48, 160) and depth.max() > 0
+    assert (depth.astype(np.float64) / 256).max() <= 80.0 + 1e-6
+    preview = cv2.imread(str(pngs[0].with_name(pngs[0].stem + "_preview.png")), cv2.IMREAD_UNCHANGED)
+    assert preview.shape == (48, 160, 3) and preview.dtype == np.uint8
+    assert not list(out.rglob("*.tmp"))  # atomic writes leave nothing behind
+
+
+def test_resume_from_a_checkpoint(fitted, tmp_path):
+    ckpt = next(p for p in _ckpts(fitted) if p.name == "last.ckpt")
+    assert torch.load(ckpt, map_location="cpu", weights_only=False)["global_step"] == 4
+    out = tmp_path / "resumed"
+    code = _cli("fit", "--config", "synthetic_street_10shot", TINY, "--trainer.max_steps=6",
+                "--data.steps_per_epoch=2", f"--ckpt_path={ckpt}", f"--trainer.default_root_dir={out}",
+                f"--data.subset_dir={fitted / 'subsets'}")  # fmt: skip
+    assert code == 0
+    last = next(p for p in _ckpts(out) if p.name == "last.ckpt")
+    assert torch.load(last, map_location="cpu", weights_only=False)["global_step"] == 6
+
+
+def test_fewshot_protocol_writes_the_table_and_skips_done_runs(tmp_path, capsys):
+    args = ["fewshot", "--config", "synthetic_street", "--seeds", "1", "2", "--shots", "1", "10",
+            "--out", str(tmp_path), TINY, "--trainer.max_steps=2", "--data.steps_per_epoch=1", *QUIET]  # fmt: skip
+    assert main(args) == 0
+    rows = list(csv.DictReader((tmp_path / "results.csv").open()))
+    assert sorted((r["regime"], r["seed"]) for r in rows) == [("10shot", "1"), ("10shot", "2"), ("1shot", "1"),
+                                                               ("1shot", "2")]  # fmt: skip
+    assert all(float(r["test/rmse_mm"]) > 0 for r in rows)
+    table = (tmp_path / "results.md").read_text()
+    assert "| 1-shot | 2 |" in table and "| 10-shot | 2 |" in table and "±" in table
+    lists = sorted(p.name for p in (tmp_path / "subsets").glob("*.txt"))
+    assert len(lists) == 4
+    before = {p.name: p.read_text() for p in (tmp_path / "subsets").glob("*.txt")}
+    capsys.readouterr()
+    assert main(args) == 0
+    assert capsys.readouterr().out.count("done already, skipped") == 4
+    assert {p.name: p.read_text() for p in (tmp_path / "subsets").glob("*.txt")} == before
+
+
+def test_summarize_mean_and_sample_std():
+    rows = [{"regime": "1shot", "seed": str(s), "test/rmse_mm": str(v), "test/mae_mm": "1", "test/irmse_1km": "2",
+             "test/imae_1km": "3"} for s, v in ((1, 1000.0), (2, 1200.0), (3, 1400.0))]  # fmt: skip
+    assert "| 1-shot | 3 | 1200.0 ± 200.0 | 1.0 ± 0.0 | 2.00 ± 0.00 | 3.00 ± 0.00 |" in summarize(rows)
+
+
+def test_subset_is_identical_for_the_same_seed(tmp_path):
+    def keys(seed, folder):
+        dm = DepthCompletionDataModule("synthetic", dataset_args={"kind": "indoor", "size": 30, "height": 24,
+                                       "width": 32}, shots=10, subset_seed=seed, subset_dir=str(folder))  # fmt: skip
+        dm.setup("fit")
+        return dm.subset.train_keys, dm.subset.val_keys
+
+    assert keys(3, tmp_path / "a") == keys(3, tmp_path / "b")
+    assert keys(3, tmp_path / "a") != keys(4, tmp_path / "a")
+
+
+def test_one_shot_has_no_validation_and_full_runs_validate_on_the_eval_split():
+    dm = DepthCompletionDataModule("synthetic", dataset_args={"kind": "indoor", "size": 5, "height": 24, "width": 32},
+                                   shots=1)  # fmt: skip
+    dm.setup("fit")
+    assert len(dm.train_set) == 1 and dm.val_dataloader() == []
+    full = DepthCompletionDataModule("synthetic", dataset_args={"kind": "indoor", "size": 5, "height": 24,
+                                     "width": 32}, val_limit=2)  # fmt: skip
+    full.setup("fit")
+    assert len(full.val_set) == 2
+
+
+def test_datamodule_errors():
+    with pytest.raises(ValueError, match="dataset must be one of"):
+        DepthCompletionDataModule("cityscapes")
+    with pytest.raises(ValueError, match="root is required for dataset='kitti'"):
+        DepthCompletionDataModule("kitti")
+    with pytest.raises(ValueError, match="either shots or one_sequence"):
+        DepthCompletionDataModule("synthetic", shots=1, one_sequence=True)
+
+
+def test_prior_cache_and_flip_equivariance():
+    ds = SyntheticDepthCompletion("indoor", size=2, height=24, width=32)
+    batch = {k: torch.stack([ds[i][k] for i in range(2)]) for k in ("image", "sparse", "gt", "relative")}
+    batch["key"] = [ds[0]["key"], ds[1]["key"]]
+    lit = OASISLitModule(d_max=10.0, prior_cache=8)
+    flips = torch.tensor([True, False])
+    flipped = lit._flip(batch, flips)
+    p1, _ = lit._prior(flipped, flips)
+    p2, _ = lit._prior(flipped, flips)
+    assert lit._cache.misses == 2 and lit._cache.hits == 2 and torch.equal(p1, p2)
+    ref, _ = lit.model.compute_prior(batch["sparse"][:1], batch["relative"][:1])
+    torch.testing.assert_close(p1[:1], ref.flip(-1), atol=1e-4, rtol=1e-5)  # prior(flip(x)) = flip(prior(x))
+
+
+def test_warmup_cosine_schedule():
+    assert _warmup_cosine(0, 10, 100) == pytest.approx(0.1) and _warmup_cosine(9, 10, 100) == pytest.approx(1.0)
+    assert _warmup_cosine(10, 10, 100) == pytest.approx(1.0) and _warmup_cosine(100, 10, 100) == pytest.approx(0.01)
+    assert _warmup_cosine(55, 10, 100) == pytest.approx(0.505)
+
+
+def test_complete_training_free_and_with_a_checkpoint(fitted, tmp_path):
+    ds = SyntheticDepthCompletion("street", split="test", size=1, height=48, width=160)
+    item = ds[0]
+    img = (item["image"].permute(1, 2, 0).numpy()[:, :, ::-1] * 255).round().astype(np.uint8)
+    cv2.imwrite(str(tmp_path / "rgb.png"), img)
+    cv2.imwrite(str(tmp_path / "sparse.png"), np.round(item["sparse"][0].numpy() * 256).astype(np.uint16))
+    np.save(tmp_path / "rel.npy", item["relative"][0].numpy())
+    base = ["complete", "--image", str(tmp_path / "rgb.png"), "--sparse", str(tmp_path / "sparse.png"),
+            "--relative", str(tmp_path / "rel.npy")]  # fmt: skip
+    assert main([*base, "--out", str(tmp_path / "free.png")]) == 0
+    free = cv2.imread(str(tmp_path / "free.png"), cv2.IMREAD_UNCHANGED).astype(np.float64) / 256
+    gt = item["gt"][0].numpy()
+    valid = gt > 0
+    assert np.abs(free - gt)[valid].mean() < 3.0 and (tmp_path / "free_preview.png").exists()
+    ckpt = next(p for p in _ckpts(fitted) if p.name == "last.ckpt")
+    assert main([*base, "--checkpoint", str(ckpt), "--out", str(tmp_path / "fit.png")]) == 0
+    with pytest.raises(SystemExit):
+        main([*base, "--out", str(tmp_path / "free.png")])  # exists, no --overwrite
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="DDP on CPU via gloo")
+def test_fit_with_two_cpu_processes(tmp_path):
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "lightning_app.cli", "fit", "--config", "synthetic_street_1shot", TINY,
+           "--trainer.max_steps=2", "--data.steps_per_epoch=2", "--trainer.accelerator=cpu", "--trainer.devices=2",
+           "--trainer.strategy=ddp", f"--trainer.default_root_dir={tmp_path}", *QUIET]  # fmt: skip
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    ckpt = next(p for p in _ckpts(tmp_path) if p.name == "last.ckpt")
+    assert torch.load(ckpt, map_location="cpu", weights_only=False)["global_step"] == 2
