@@ -1,0 +1,180 @@
+"""Readers for the depth and LiDAR formats of common RGB-D data sets, each with its documented units.
+
+| format | reader | decoding |
+| --- | --- | --- |
+| KITTI depth PNG | :func:`~oasis_modules.data._io.read_depth_png` | uint16 / 256 m, 0 = missing |
+| KITTI Velodyne scan | :func:`read_kitti_velodyne` | float32 ``(N, 4)``: x, y, z (m), reflectance |
+| KITTI object calibration | :func:`read_kitti_object_calib` | ``P0..P3`` 3x4, ``R0_rect`` 3x3, ``Tr_velo_to_cam`` 3x4 |
+| any scan into an image | :func:`project_lidar` | z-buffered projection, nearest return per pixel |
+| NYUv2 / ICL-NUIM PNG | ``read_depth_png(path, 1000)`` | uint16 / 1000 m |
+| TUM RGB-D PNG | :func:`read_tum_depth` | uint16 / 5000 m |
+| SUN RGB-D PNG | :func:`read_sun_depth` | bits rotated right by 3, then / 1000 m |
+| NYUv2 raw Kinect PGM | :func:`read_nyu_raw_depth` | little-endian disparity, ``351.3 / (1092.5 - v)`` m |
+| DIODE ``.npz`` | :func:`read_diode_depth` | float32 metres and a validity mask |
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from oasis_modules.data._io import read_depth_png
+
+__all__ = [
+    "kitti_object_velo_to_camera",
+    "project_lidar",
+    "read_diode_depth",
+    "read_kitti_object_calib",
+    "read_kitti_velodyne",
+    "read_nyu_raw_depth",
+    "read_sun_depth",
+    "read_tum_depth",
+]
+
+
+def _existing(path: str | os.PathLike) -> Path:
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"file {str(p)!r} does not exist.")
+    return p
+
+
+def read_kitti_velodyne(path: str | os.PathLike) -> np.ndarray:
+    """A KITTI Velodyne scan (``.bin``): float32 ``(N, 4)``, x forward, y left, z up (m), and reflectance."""
+    p = _existing(path)
+    raw = np.fromfile(p, dtype=np.float32)
+    if raw.size % 4:
+        raise ValueError(f"{str(p)!r} holds {raw.size} float32 values, not a multiple of 4 (x, y, z, reflectance).")
+    return raw.reshape(-1, 4)
+
+
+def read_kitti_object_calib(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """The calibration of a KITTI object frame: ``P0``..``P3`` (3x4), ``R0_rect`` (3x3), ``Tr_velo_to_cam`` (3x4)."""
+    p = _existing(path)
+    shapes = {"R0_rect": (3, 3)}
+    out: dict[str, np.ndarray] = {}
+    for line in p.read_text().splitlines():
+        if ":" not in line:
+            continue
+        key, values = line.split(":", 1)
+        numbers = np.array([float(v) for v in values.split()], dtype=np.float64)
+        out[key.strip()] = numbers.reshape(shapes.get(key.strip(), (3, 4))) if numbers.size in (9, 12) else numbers
+    for key in ("P2", "R0_rect", "Tr_velo_to_cam"):
+        if key not in out:
+            raise ValueError(f"{str(p)!r} has no {key} entry (a KITTI object calibration file is expected).")
+    return out
+
+
+def project_lidar(
+    points: np.ndarray, projection: np.ndarray, size: tuple[int, int], to_camera: np.ndarray | None = None
+) -> np.ndarray:
+    """Project LiDAR points into a depth image, keeping the nearest return per pixel.
+
+    Args:
+        points: ``(N, 3+)`` points in the LiDAR frame (metres; extra columns are ignored).
+        projection: ``(3, 4)`` camera projection matrix ``P`` (for KITTI object frames ``P2``).
+        size: ``(H, W)`` of the image.
+        to_camera: ``(4, 4)`` or ``(3, 4)`` LiDAR-to-(rectified-)camera transform; for KITTI object frames
+            ``[R0_rect | 0] @ [Tr_velo_to_cam; 0 0 0 1]``.
+
+    Returns:
+        ``(H, W)`` float32 depth (the third projective coordinate, metres), 0 where no point lands.
+
+    Examples:
+        >>> pts = np.array([[10.0, 0.0, 0.0], [5.0, 0.0, 0.0], [-3.0, 0.0, 0.0]])  # x forward
+        >>> to_cam = np.array([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1.0]])  # KITTI axes
+        >>> P = np.array([[100.0, 0, 16, 0], [0, 100.0, 8, 0], [0, 0, 1, 0]])
+        >>> d = project_lidar(pts, P, (16, 32), to_cam)
+        >>> float(d[8, 16]), int((d > 0).sum())  # the nearer point wins; the one behind is dropped
+        (5.0, 1)
+
+    """
+    pts = np.asarray(points, dtype=np.float64)[:, :3]
+    hom = np.concatenate([pts, np.ones((pts.shape[0], 1))], 1)
+    if to_camera is not None:
+        t = np.asarray(to_camera, dtype=np.float64)
+        if t.shape == (3, 4):
+            t = np.vstack([t, [0, 0, 0, 1.0]])
+        hom = hom @ t.T
+    uvw = hom @ np.asarray(projection, dtype=np.float64).T
+    z = uvw[:, 2]
+    front = z > 1e-3
+    u = np.floor(uvw[front, 0] / z[front]).astype(np.int64)
+    v = np.floor(uvw[front, 1] / z[front]).astype(np.int64)
+    z = z[front]
+    h, w = size
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    depth = np.full(h * w, np.inf)
+    np.minimum.at(depth, v[inside] * w + u[inside], z[inside])
+    depth[~np.isfinite(depth)] = 0.0
+    return depth.reshape(h, w).astype(np.float32)
+
+
+def kitti_object_velo_to_camera(calib: dict[str, np.ndarray]) -> np.ndarray:
+    """``(4, 4)``: ``[R0_rect | 0] @ [Tr_velo_to_cam; 0 0 0 1]``, the Velodyne frame to the rectified camera frame."""
+    r0 = np.eye(4)
+    r0[:3, :3] = calib["R0_rect"]
+    tr = np.vstack([calib["Tr_velo_to_cam"], [0, 0, 0, 1.0]])
+    return r0 @ tr
+
+
+def read_tum_depth(path: str | os.PathLike) -> np.ndarray:
+    """A TUM RGB-D depth PNG: uint16 / 5000 metres, 0 = missing."""
+    return read_depth_png(_existing(path), 5000.0)
+
+
+def read_sun_depth(path: str | os.PathLike) -> np.ndarray:
+    """A SUN RGB-D / SUN3D depth PNG: the uint16 bits rotated right by 3 (``(v >> 3) | (v << 13)``), then mm."""
+    p = _existing(path)
+    raw = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    if raw is None or raw.dtype != np.uint16 or raw.ndim != 2:
+        raise ValueError(f"{str(p)!r} must be a 16-bit single-channel PNG (SUN RGB-D depth).")
+    rotated = (raw >> 3) | (raw << 13)
+    return rotated.astype(np.float32) / 1000.0
+
+
+def read_nyu_raw_depth(path: str | os.PathLike) -> np.ndarray:
+    """A raw NYUv2 Kinect dump (``.pgm``): little-endian 11-bit disparity, ``351.3 / (1092.5 - v)`` metres.
+
+    The header says 16-bit (big-endian by the PGM specification) but the payload is little-endian. The value 2047
+    means no return and decodes to 0. The map is in the depth camera's frame, not registered to the RGB.
+    """
+    p = _existing(path)
+    data = p.read_bytes()
+    fields, pos = [], 0
+    while len(fields) < 4:  # magic, width, height, maxval, with comments allowed
+        while data[pos : pos + 1].isspace():
+            pos += 1
+        if data[pos : pos + 1] == b"#":
+            pos = data.index(b"\n", pos) + 1
+            continue
+        end = pos
+        while not data[end : end + 1].isspace():
+            end += 1
+        fields.append(data[pos:end])
+        pos = end
+    pos += 1
+    if fields[0] != b"P5" or int(fields[3]) != 65535:
+        raise ValueError(f"{str(p)!r} is not a 16-bit binary PGM (got {fields[0]!r}, maxval {fields[3]!r}).")
+    w, h = int(fields[1]), int(fields[2])
+    raw = np.frombuffer(data[pos : pos + 2 * w * h], dtype="<u2").reshape(h, w).astype(np.float64)
+    depth = np.where(raw < 2047, 351.3 / (1092.5 - raw), 0.0)
+    return np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
+
+
+def read_diode_depth(path: str | os.PathLike) -> np.ndarray:
+    """A DIODE depth map repacked as ``.npz`` (``depth`` metres, ``mask`` 0/1): depth where valid, 0 elsewhere.
+
+    The mask must always be applied: DIODE stores values (up to hundreds of metres) where the scanner saw nothing.
+    """
+    p = _existing(path)
+    with np.load(p) as f:
+        if "depth" not in f or "mask" not in f:
+            raise ValueError(f"{str(p)!r} must hold 'depth' and 'mask' arrays, got {sorted(f.keys())}.")
+        depth, mask = np.squeeze(f["depth"]).astype(np.float32), np.squeeze(f["mask"]).astype(bool)
+    if depth.shape != mask.shape:
+        raise ValueError(f"{str(p)!r}: depth {depth.shape} and mask {mask.shape} differ in shape.")
+    return np.where(mask & np.isfinite(depth) & (depth > 0), depth, np.float32(0.0))
