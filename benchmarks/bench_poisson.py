@@ -26,9 +26,15 @@ import torch
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
-from lightning_app.demo import lidar_like, monocular_like, street_scene  # noqa: E402
 from oasis_modules import align_scale_shift, poisson_prior  # noqa: E402
 from oasis_modules.reference import laplacian_system, poisson_prior_scipy  # noqa: E402
+from oasis_modules.synthetic import (  # noqa: E402
+    indoor_scene,
+    simulate_lidar,
+    simulate_relative_depth,
+    street_scene,
+    uniform_samples,
+)
 
 SHARED = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -111,21 +117,13 @@ def pyamg_solve(guide: torch.Tensor, sparse: torch.Tensor, tol: float = 1e-5):
 
 
 def kitti_like(seed: int = 0):
-    depth = street_scene(352, 1216, seed)
-    sparse = lidar_like(depth, lines=64, density=0.35, seed=seed)
-    return depth, sparse, monocular_like(depth, seed)
+    scene = street_scene(seed, 352, 1216)
+    return scene.depth, simulate_lidar(scene, 64, seed=seed), simulate_relative_depth(scene.depth, seed=seed)
 
 
 def nyu_like(seed: int = 0):
-    g = torch.Generator().manual_seed(seed)
-    h, w = 480, 640
-    yy, xx = torch.meshgrid(torch.linspace(0, 1, h), torch.linspace(0, 1, w), indexing="ij")
-    depth = 2.0 + 3.0 * xx + 1.5 * torch.sin(4 * yy) + (xx > 0.55).float() * 1.2  # a room-like field with an edge
-    depth = depth.view(1, 1, h, w)
-    sparse = torch.zeros_like(depth).view(-1)
-    idx = torch.randperm(h * w, generator=g)[:500]
-    sparse[idx] = depth.view(-1)[idx]
-    return depth, sparse.view(1, 1, h, w), monocular_like(depth, seed)
+    scene = indoor_scene(seed, 480, 640)
+    return scene.depth, uniform_samples(scene.depth, 500, seed=seed), simulate_relative_depth(scene.depth, seed=seed)
 
 
 def kitti_real():
@@ -145,7 +143,7 @@ def kitti_real():
     # care where the guide comes from, only the real anchor pattern matters here
     gt_t = torch.from_numpy(gt[crop]).view(1, 1, 352, 1216)
     filled = torch.where(gt_t > 0, gt_t, torch.full_like(gt_t, 40.0))
-    return filled, sparse, monocular_like(filled, 0)
+    return filled, sparse, simulate_relative_depth(filled, seed=0)
 
 
 def run_case(name: str, depth, sparse, relative, repeats: int, rows: list):
@@ -214,8 +212,8 @@ def main() -> None:
     torch.set_num_threads(max(torch.get_num_threads(), 1))
     print(f"# bench_poisson: torch {torch.__version__}, {torch.get_num_threads()} threads, CPU")
     rows: list = []
-    run_case("KITTI-like (synthetic street, 64 lines)", *kitti_like(), repeats, rows)
-    run_case("NYU-like (500 random points)", *nyu_like(), repeats, rows)
+    run_case("KITTI-like (generated street, simulated 64-beam LiDAR)", *kitti_like(), repeats, rows)
+    run_case("NYU-like (generated room, 500 random points)", *nyu_like(), repeats, rows)
     real = kitti_real()
     if real is not None:
         run_case("KITTI real LiDAR pattern (shared/data frame 5)", *real, repeats, rows)

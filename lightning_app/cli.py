@@ -12,7 +12,57 @@ def _demo(argv: list[str]) -> int:
     return demo_main(argv)
 
 
-_COMMANDS = {"demo": (_demo, "run the training-free prior on a generated scene and print its errors")}
+def _convert_weights(argv: list[str]) -> int:
+    from lightning_app.mde_commands import convert_weights_main
+
+    return convert_weights_main(argv)
+
+
+def _precompute_mde(argv: list[str]) -> int:
+    from lightning_app.mde_commands import precompute_mde_main
+
+    return precompute_mde_main(argv)
+
+
+def _lightning(command: str):
+    def run(argv: list[str]) -> int:
+        from lightning_app.train_cli import lightning_main
+
+        return lightning_main([command, *argv])
+
+    return run
+
+
+def _fewshot(argv: list[str]) -> int:
+    from lightning_app.fewshot import fewshot_main
+
+    return fewshot_main(argv)
+
+
+def _complete(argv: list[str]) -> int:
+    from lightning_app.complete import complete_main
+
+    return complete_main(argv)
+
+
+def _evaluate(argv: list[str]) -> int:
+    from lightning_app.evaluate import evaluate_main
+
+    return evaluate_main(argv)
+
+
+_COMMANDS = {
+    "evaluate": (_evaluate, "score every method (baselines, prior, checkpoints) on a DepthFolder"),
+    "complete": (_complete, "complete one frame (training-free, or with --checkpoint); writes a 16-bit PNG"),
+    "fewshot": (_fewshot, "run the few-shot protocol over regimes and seeds; writes results.csv and results.md"),
+    "fit": (_lightning("fit"), "train on a dataset or a few-shot subset (LightningCLI; --config NAME|FILE)"),
+    "validate": (_lightning("validate"), "score a model on the validation split (LightningCLI)"),
+    "test": (_lightning("test"), "score a model on the test split (LightningCLI)"),
+    "predict": (_lightning("predict"), "write depth maps for the predict split (LightningCLI)"),
+    "demo": (_demo, "the whole method on generated scenes: prior, few-shot fine-tuning, table and figure"),
+    "convert-weights": (_convert_weights, "check a Depth Anything V2 checkpoint and rewrite it as .safetensors"),
+    "precompute-mde": (_precompute_mde, "write the Depth Anything V2 maps of a folder of images (resumable)"),
+}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -16,6 +16,13 @@ The building blocks, each usable alone:
 from oasis_modules.alignment import MIN_DEPTH, align_scale_shift
 from oasis_modules.hyperbolic import expmap0, logmap0, mobius_add, poincare_distance, project
 from oasis_modules.losses import DepthCompletionLoss, l1_l2_loss, silog_loss
+from oasis_modules.mde import (
+    DepthAnythingV2,
+    MonocularPrediction,
+    RelativeDepthSource,
+    as_relative_source,
+    load_depth_anything_v2,
+)
 from oasis_modules.oasisdc import OASISDC, OASISDCOutput
 from oasis_modules.poisson import DEFAULT_MAX_ITER, PoissonInfo, anchor_mask, poisson_prior
 from oasis_modules.prior import PoissonPrior
@@ -28,18 +35,23 @@ __all__ = [
     "DEFAULT_MAX_ITER",
     "MIN_DEPTH",
     "OASISDC",
+    "DepthAnythingV2",
     "DepthCompletionLoss",
     "HyperbolicAffinityRefiner",
+    "MonocularPrediction",
     "OASISDCOutput",
     "PoissonInfo",
     "PoissonPrior",
     "RefinerExtras",
+    "RelativeDepthSource",
     "ResidualHead",
     "__version__",
     "align_scale_shift",
     "anchor_mask",
+    "as_relative_source",
     "expmap0",
     "l1_l2_loss",
+    "load_depth_anything_v2",
     "logmap0",
     "mobius_add",
     "poincare_distance",

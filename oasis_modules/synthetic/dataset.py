@@ -26,12 +26,20 @@ _KINDS = ("street", "indoor")
 
 @functools.lru_cache(maxsize=64)
 def _render_frame(
-    kind: str, scene_seed: int, height: int, width: int, beams: int, num_samples: int, strength: float, d_max: float
+    kind: str,
+    scene_seed: int,
+    height: int,
+    width: int,
+    beams: int,
+    azimuth_step: float,
+    num_samples: int,
+    strength: float,
+    d_max: float,
 ) -> dict:
     """Render one frame; shared by all dataset instances (the demo and the tests build several over one frame)."""
     if kind == "street":
         scene = street_scene(scene_seed, height, width)
-        sparse = simulate_lidar(scene, beams, seed=scene_seed)
+        sparse = simulate_lidar(scene, beams, azimuth_step=azimuth_step, seed=scene_seed)
     else:
         scene = indoor_scene(scene_seed, height, width)
         sparse = uniform_samples(scene.depth, num_samples, seed=scene_seed)
@@ -55,7 +63,10 @@ class SyntheticDepthCompletion(Dataset):
         size: number of frames.
         height: image height (default 352 street, 240 indoor).
         width: image width (default 1216 street, 320 indoor).
-        beams: LiDAR beams for street scenes (64, 32 or 16).
+        beams: LiDAR beams for street scenes (64, 32 or 16); ``None`` keeps KITTI's line spacing in pixels at this
+            height (64 at 352 rows, 32 at 176, 16 below 130).
+        azimuth_step: the LiDAR's horizontal step in degrees; ``None`` keeps KITTI's spacing in pixels at this width
+            (0.18 deg at 1216 columns).
         num_samples: sparse points for indoor scenes.
         strength: strength of the monocular surrogate (1 = calibrated to AbsRel 0.08).
         seed: shifts every scene seed, for a different draw of the whole dataset.
@@ -81,7 +92,8 @@ class SyntheticDepthCompletion(Dataset):
         *,
         height: int | None = None,
         width: int | None = None,
-        beams: int = 64,
+        beams: int | None = None,
+        azimuth_step: float | None = None,
         num_samples: int = 500,
         strength: float = 1.0,
         seed: int = 0,
@@ -99,7 +111,10 @@ class SyntheticDepthCompletion(Dataset):
         self.width = default[1] if width is None else int(width)
         if self.height < 8 or self.width < 8:
             raise ValueError(f"height and width must be at least 8, got {self.height}x{self.width}.")
+        if beams is None:
+            beams = min((64, 32, 16), key=lambda n: abs(n - 64 * self.height / 352))
         self.beams, self.num_samples, self.strength, self.seed = beams, num_samples, float(strength), int(seed)
+        self.azimuth_step = 0.18 * 1216 / self.width if azimuth_step is None else float(azimuth_step)
         self.d_max = 80.0 if kind == "street" else 10.0
         self.keys = [f"{kind}/{split}/{i:05d}" for i in range(size)]
         self.sequences = [f"{kind}/{split}/seq{i // 10:04d}" for i in range(size)]
@@ -115,7 +130,15 @@ class SyntheticDepthCompletion(Dataset):
     def _render(self, index: int) -> dict:
         scene_seed = _SPLIT_OFFSET[self.split] + self.seed * 1_000_003 + index
         frame = _render_frame(
-            self.kind, scene_seed, self.height, self.width, self.beams, self.num_samples, self.strength, self.d_max
+            self.kind,
+            scene_seed,
+            self.height,
+            self.width,
+            self.beams,
+            self.azimuth_step,
+            self.num_samples,
+            self.strength,
+            self.d_max,
         )
         return {**frame, "key": self.keys[index]}
 

@@ -1,0 +1,245 @@
+"""``oasis-dc convert-weights`` and ``oasis-dc precompute-mde``: Depth Anything V2 weights and maps, offline.
+
+``convert-weights IN OUT.safetensors`` checks a checkpoint against the model and rewrites it as safetensors.
+``precompute-mde --weights W --images DIR --out DIR`` writes the monocular map of every image of a folder, one file
+per image named after it, with a progress bar. It is resumable: maps already written are skipped, and each map is
+written to a temporary file and moved into place, so an interrupted run never leaves a partial map. The settings
+go to ``mde_manifest.json`` in the output folder; resuming with other settings is refused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from oasis_modules.mde import (
+    KINDS,
+    MANIFEST_NAME,
+    CheckpointError,
+    DepthAnythingV2,
+    atomic_write,
+    convert_checkpoint,
+    load_depth_anything_v2,
+    map_key,
+    write_map,
+)
+
+__all__ = ["IMAGE_SUFFIXES", "convert_weights_main", "list_images", "precompute_mde_main", "read_rgb"]
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".pgm", ".tif", ".tiff", ".webp")
+_FORMATS = {"npy": ".npy", "png": ".png", "pfm": ".pfm"}
+_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
+_ERRORS = (CheckpointError, FileNotFoundError, FileExistsError, ValueError, OSError)
+_MANIFEST_VERSION = 1
+
+
+def _fail(prog: str, err: BaseException) -> int:
+    print(f"{prog}: error: {err}", file=sys.stderr)
+    return 1
+
+
+def convert_weights_main(argv: list[str]) -> int:
+    """``oasis-dc convert-weights IN OUT.safetensors``: check a checkpoint and rewrite it as safetensors."""
+    parser = argparse.ArgumentParser(
+        prog="oasis-dc convert-weights",
+        description="Check a Depth Anything V2 checkpoint (.pth/.pt/.safetensors, official or transformers layout) "
+        "against the model and rewrite it as .safetensors, with its encoder, kind and source SHA-256 as metadata.",
+    )
+    parser.add_argument("src", type=Path, help="the checkpoint to convert")
+    parser.add_argument("dst", type=Path, help="the .safetensors file to write")
+    parser.add_argument("--encoder", choices=("vits", "vitb", "vitl", "vitg"), help="expected encoder (detected)")
+    parser.add_argument("--kind", choices=KINDS, help="record the kind (default: what the file says, if anything)")
+    parser.add_argument("--max-depth", type=float, help="record the range of a metric model, metres")
+    parser.add_argument("--sha256", help="expected SHA-256 of the source file")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing destination")
+    args = parser.parse_args(argv)
+    try:
+        meta = convert_checkpoint(
+            args.src,
+            args.dst,
+            encoder=args.encoder,
+            kind=args.kind,
+            max_depth=args.max_depth,
+            sha256=args.sha256,
+            overwrite=args.overwrite,
+        )
+    except _ERRORS as err:
+        return _fail(parser.prog, err)
+    kind = meta.get("kind", "unrecorded")
+    print(f"wrote {args.dst} (encoder {meta['encoder']}, kind {kind}, from {meta['source']} {meta['source_sha256']})")
+    return 0
+
+
+def read_rgb(path: str | Path) -> torch.Tensor:
+    """Read an image file as a ``(1, 3, H, W)`` float32 RGB tensor in ``[0, 1]`` (8- or 16-bit; grey becomes RGB).
+
+    Raises:
+        ValueError: if OpenCV cannot decode the file.
+
+    """
+    data = np.fromfile(str(path), dtype=np.uint8)
+    image = cv2.imdecode(data, cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH)
+    if image is None:
+        raise ValueError(f"{str(path)!r} could not be decoded as an image.")
+    scale = 65535.0 if image.dtype == np.uint16 else 255.0
+    rgb = cv2.cvtColor(image, cv2.COLOR_BGR2RGB).astype(np.float32) / np.float32(scale)
+    return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).unsqueeze(0)
+
+
+def list_images(folder: Path, recursive: bool = False) -> list[Path]:
+    """The image files of ``folder`` (relative paths, sorted), by suffix; hidden files are skipped.
+
+    Raises:
+        FileNotFoundError: if ``folder`` does not exist.
+        ValueError: if two images would share a map (``a.png`` and ``a.jpg``).
+
+    """
+    if not folder.is_dir():
+        raise FileNotFoundError(f"image folder {str(folder)!r} does not exist.")
+    found = (p.relative_to(folder) for p in (folder.rglob("*") if recursive else folder.iterdir()))
+    images = sorted(
+        rel
+        for rel in found
+        if rel.suffix.lower() in IMAGE_SUFFIXES
+        and not any(s.startswith(".") for s in rel.parts)
+        and (folder / rel).is_file()
+    )
+    owners: dict[str, Path] = {}
+    for rel in images:
+        key = map_key(rel)
+        if key in owners:
+            raise ValueError(f"images {str(owners[key])!r} and {str(rel)!r} would both write the map {key!r}.")
+        owners[key] = rel
+    return images
+
+
+def _manifest(args: argparse.Namespace, model: DepthAnythingV2, suffix: str) -> dict:
+    return {
+        "version": _MANIFEST_VERSION,
+        "weights": args.weights.name,
+        "weights_bytes": args.weights.stat().st_size,
+        "encoder": model.encoder,
+        "kind": model.kind,
+        "max_depth": model.max_depth,
+        "space": model.output_space,
+        "input_size": model.input_size,
+        "dtype": args.dtype,
+        "suffix": suffix,
+        "png_scale": args.png_scale if suffix == ".png" else None,
+    }
+
+
+def _check_or_write_manifest(out: Path, manifest: dict) -> None:
+    path = out / MANIFEST_NAME
+    if path.is_file():
+        try:
+            old = json.loads(path.read_text())
+        except ValueError as err:
+            raise ValueError(f"{str(path)!r} is not valid JSON ({err}); remove it or use another --out.") from None
+        diff = [f"{k}: {old.get(k)!r} there, {v!r} now" for k, v in manifest.items() if old.get(k) != v]
+        if diff:
+            raise ValueError(
+                f"{str(out)!r} holds maps made with other settings ({'; '.join(diff)}); use another --out, or "
+                "remove the folder to start again."
+            )
+        return
+    text = json.dumps(manifest, indent=2) + "\n"
+    atomic_write(path, lambda f: f.write(text.encode()))
+
+
+def _batches(items: list[tuple[Path, torch.Tensor]], size: int) -> Iterator[list[tuple[Path, torch.Tensor]]]:
+    """Consecutive runs of at most ``size`` images of the same size."""
+    run: list[tuple[Path, torch.Tensor]] = []
+    for item in items:
+        if run and (len(run) == size or run[0][1].shape != item[1].shape):
+            yield run
+            run = []
+        run.append(item)
+    if run:
+        yield run
+
+
+def precompute_mde_main(argv: list[str]) -> int:
+    """``oasis-dc precompute-mde``: write the monocular maps of a folder of images, resumably."""
+    parser = argparse.ArgumentParser(
+        prog="oasis-dc precompute-mde",
+        description="Run Depth Anything V2 on every image of a folder and write one map per image "
+        "(OUT/<image name>.<format>), skipping maps already written. Relative models write disparity "
+        "(affine-invariant), metric ones depth in metres.",
+    )
+    parser.add_argument("--weights", type=Path, required=True, help="the checkpoint (.pth/.pt/.safetensors)")
+    parser.add_argument("--images", type=Path, required=True, help="the folder of images")
+    parser.add_argument("--out", type=Path, required=True, help="the folder of maps (created)")
+    parser.add_argument("--encoder", choices=("vits", "vitb", "vitl", "vitg"), help="expected encoder (detected)")
+    parser.add_argument("--kind", choices=KINDS, default="relative", help="relative (default) or metric")
+    parser.add_argument("--max-depth", type=float, help="range of a metric model in metres (20 indoor, 80 outdoor)")
+    parser.add_argument("--format", choices=sorted(_FORMATS), default="npy", help="map format (default npy)")
+    parser.add_argument("--png-scale", type=float, help="png only: stored uint16 = map * scale (e.g. 256)")
+    parser.add_argument("--input-size", type=int, default=518, help="lower bound of the network sides (518)")
+    parser.add_argument("--batch-size", type=int, default=1, help="images per forward pass (same-size runs)")
+    parser.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda:0")
+    parser.add_argument("--dtype", choices=sorted(_DTYPES), default="float32", help="parameter dtype")
+    parser.add_argument("--recursive", action="store_true", help="also images in subfolders (mirrored in --out)")
+    parser.add_argument("--sha256", help="expected SHA-256 of the weights file")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    if args.batch_size < 1:
+        parser.error(f"--batch-size must be >= 1, got {args.batch_size}")
+    if args.input_size < 14:
+        parser.error(f"--input-size must be >= 14, got {args.input_size}")
+    suffix = _FORMATS[args.format]
+    if suffix == ".png" and (args.png_scale is None or not args.png_scale > 0):
+        parser.error("--format png needs a positive --png-scale (stored uint16 = map * scale)")
+    try:
+        images = list_images(args.images, args.recursive)
+        model = load_depth_anything_v2(
+            args.weights,
+            encoder=args.encoder,
+            kind=args.kind,
+            max_depth=args.max_depth,
+            device=args.device,
+            dtype=_DTYPES[args.dtype],
+            sha256=args.sha256,
+        )
+        model.input_size = args.input_size
+        args.out.mkdir(parents=True, exist_ok=True)
+        _check_or_write_manifest(args.out, _manifest(args, model, suffix))
+    except _ERRORS as err:
+        return _fail(parser.prog, err)
+    targets = {rel: args.out / (map_key(rel) + suffix) for rel in images}
+    pending = [rel for rel in images if not targets[rel].is_file()]
+    done, failed = len(images) - len(pending), []
+    bar = tqdm(total=len(images), initial=done, unit="image", desc="precompute-mde", disable=args.no_progress)
+    device = torch.device(args.device)
+    with bar, torch.no_grad():
+        for start in range(0, len(pending), args.batch_size * 8):  # read a few batches' worth at a time
+            loaded = []
+            for rel in pending[start : start + args.batch_size * 8]:
+                try:
+                    loaded.append((rel, read_rgb(args.images / rel)))
+                except (ValueError, OSError) as err:
+                    failed.append(f"{rel}: {err}")
+                    bar.update(1)
+            for batch in _batches(loaded, args.batch_size):
+                x = torch.cat([t for _, t in batch]).to(device)
+                value = model.infer(x).value.float().cpu().numpy()
+                for (rel, _), m in zip(batch, value, strict=True):
+                    try:
+                        targets[rel].parent.mkdir(parents=True, exist_ok=True)
+                        write_map(targets[rel], m[0], png_scale=args.png_scale)
+                    except (ValueError, OSError) as err:
+                        failed.append(f"{rel}: {err}")
+                bar.update(len(batch))
+    written = len(pending) - len(failed)
+    print(f"{written} map(s) written, {done} already there, {len(failed)} failed; in {args.out}")
+    for line in failed:
+        print(f"  failed: {line}", file=sys.stderr)
+    return 1 if failed else 0

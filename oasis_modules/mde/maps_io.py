@@ -1,0 +1,203 @@
+"""Reading and writing single-channel float maps (``.npy``, 16-bit ``.png`` with a scale, ``.pfm``), atomically.
+
+Every writer goes through :func:`atomic_write`: the bytes go to a hidden temporary file in the destination folder,
+are flushed to disk, and replace the destination in one ``os.replace``; a reader never sees half a file, and an
+interrupted run leaves the old file (or none) in place.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import re
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import BinaryIO
+
+import cv2
+import numpy as np
+
+__all__ = ["MAP_SUFFIXES", "atomic_write", "read_map", "write_map"]
+
+MAP_SUFFIXES = (".npy", ".png", ".pfm")
+"""The file formats of precomputed maps."""
+
+_PNG_MAX = 65535
+_PFM_HEADER = re.compile(rb"^(P[Ff])\s+(\d+)\s+(\d+)\s+(\S+)\s")
+
+
+def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], None]) -> Path:
+    """Write a file through ``write(f)`` on a temporary file in the same folder, then ``os.replace`` it into place.
+
+    Args:
+        path: destination; its folder must exist.
+        write: called with the open binary temporary file.
+
+    Returns:
+        The destination path.
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> dest = pathlib.Path(tempfile.mkdtemp()) / "x.bin"
+        >>> atomic_write(dest, lambda f: f.write(b"abc")).read_bytes()
+        b'abc'
+
+    """
+    dest = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, dest)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return dest
+
+
+def _suffix(path: Path) -> str:
+    suffix = path.suffix.lower()
+    if suffix not in MAP_SUFFIXES:
+        raise ValueError(f"a map file must end in one of {MAP_SUFFIXES}, got {str(path)!r}.")
+    return suffix
+
+
+def _as_map(array: np.ndarray, source: str) -> np.ndarray:
+    """Squeeze a ``(H, W)``, ``(1, H, W)`` or ``(1, 1, H, W)`` array to a float32 ``(H, W)`` one."""
+    a = np.asarray(array)
+    while a.ndim > 2 and a.shape[0] == 1:
+        a = a[0]
+    if a.ndim != 2 or a.size == 0:
+        raise ValueError(f"{source} must hold one (H, W) map, got an array of shape {tuple(np.shape(array))}.")
+    if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+        raise ValueError(f"{source} must hold numbers, got dtype {a.dtype}.")
+    return np.ascontiguousarray(a, dtype=np.float32)
+
+
+def _read_pfm(data: bytes, source: str) -> np.ndarray:
+    m = _PFM_HEADER.match(data)
+    if m is None:
+        raise ValueError(f"{source} is not a PFM file (expected a 'Pf' or 'PF' header).")
+    kind, width, height, scale = m.group(1), int(m.group(2)), int(m.group(3)), float(m.group(4))
+    if kind != b"Pf":
+        raise ValueError(f"{source} is a 3-channel PFM ('PF'); a map must be single-channel ('Pf').")
+    dtype = "<f4" if scale < 0 else ">f4"
+    payload = data[m.end() :]
+    if len(payload) < 4 * width * height:
+        raise ValueError(f"{source} is truncated: {len(payload)} bytes of data for a {width} x {height} map.")
+    rows = np.frombuffer(payload, dtype=dtype, count=width * height).reshape(height, width)
+    return rows[::-1].astype(np.float32)  # PFM stores the bottom row first
+
+
+def read_map(path: str | os.PathLike, *, png_scale: float | None = None) -> np.ndarray:
+    """Read a single-channel map as a float32 ``(H, W)`` array.
+
+    ``.npy`` is read without pickle support; a 16-bit ``.png`` holds ``round(value * png_scale)`` and is divided by
+    ``png_scale``; a ``.pfm`` is the little- or big-endian float format (bottom row first on disk).
+
+    Args:
+        path: the file.
+        png_scale: the scale of a ``.png`` map (e.g. 256 for KITTI depth); required for ``.png``.
+
+    Returns:
+        The map, float32 ``(H, W)``.
+
+    Raises:
+        FileNotFoundError: if the file does not exist.
+        ValueError: on an unknown suffix, a PNG without ``png_scale`` or not 16-bit single-channel, or a malformed file.
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> f = pathlib.Path(tempfile.mkdtemp()) / "e.pfm"
+        >>> _ = write_map(f, np.arange(6, dtype=np.float32).reshape(2, 3))
+        >>> read_map(f).tolist()
+        [[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]]
+
+    """
+    p = Path(path)
+    suffix = _suffix(p)
+    if not p.is_file():
+        raise FileNotFoundError(f"map file {str(p)!r} does not exist.")
+    if suffix == ".npy":
+        try:
+            array = np.load(p, allow_pickle=False)
+        except ValueError as err:
+            raise ValueError(f"{str(p)!r} is not a plain numeric .npy array: {err}") from None
+        return _as_map(array, repr(str(p)))
+    if suffix == ".pfm":
+        return _read_pfm(p.read_bytes(), str(p))
+    if png_scale is None:
+        raise ValueError(f"reading {str(p)!r} needs png_scale: the PNG holds value * png_scale as uint16.")
+    _check_scale(png_scale)
+    raw = cv2.imdecode(np.frombuffer(p.read_bytes(), dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    if raw is None or raw.dtype != np.uint16 or raw.ndim != 2:
+        got = "undecodable" if raw is None else f"dtype {raw.dtype}, shape {raw.shape}"
+        raise ValueError(f"{str(p)!r} must be a 16-bit single-channel PNG, got {got}.")
+    return raw.astype(np.float32) / np.float32(png_scale)
+
+
+def _check_scale(png_scale: object) -> float:
+    if isinstance(png_scale, bool) or not isinstance(png_scale, (int, float)) or not png_scale > 0:
+        raise ValueError(f"png_scale must be a positive number, got {png_scale!r}.")
+    return float(png_scale)
+
+
+def _encode(array: np.ndarray, suffix: str, png_scale: float | None, dest: str) -> bytes:
+    if suffix == ".npy":
+        buf = io.BytesIO()
+        np.save(buf, array, allow_pickle=False)
+        return buf.getvalue()
+    if suffix == ".pfm":
+        h, w = array.shape
+        header = f"Pf\n{w} {h}\n-1.0\n".encode("ascii")
+        return header + np.ascontiguousarray(array[::-1], dtype="<f4").tobytes()
+    if png_scale is None:
+        raise ValueError(f"writing {dest!r} needs png_scale: the PNG holds value * png_scale as uint16.")
+    scale = _check_scale(png_scale)
+    lo, hi = float(array.min()), float(array.max())
+    if lo < 0 or hi * scale > _PNG_MAX + 0.5:
+        raise ValueError(
+            f"{dest!r}: values in [{lo:.6g}, {hi:.6g}] do not fit a 16-bit PNG with png_scale={scale:g} "
+            f"(representable: [0, {_PNG_MAX / scale:.6g}]); use png_scale <= {_PNG_MAX / max(hi, 1e-30):.6g} "
+            "or the lossless .npy / .pfm formats."
+        )
+    ok, png = cv2.imencode(".png", np.round(array * scale).astype(np.uint16))
+    if not ok:  # pragma: no cover - OpenCV failure
+        raise RuntimeError(f"OpenCV could not encode {dest!r} as PNG.")
+    return png.tobytes()
+
+
+def write_map(path: str | os.PathLike, array: np.ndarray, *, png_scale: float | None = None) -> Path:
+    """Write a single-channel map atomically, in the format its suffix names.
+
+    Args:
+        path: destination ending in ``.npy``, ``.png`` or ``.pfm``; its folder must exist.
+        array: ``(H, W)`` (or ``(1, H, W)``, ``(1, 1, H, W)``) finite values; stored as float32 (``.npy``, ``.pfm``)
+            or as ``round(value * png_scale)`` in uint16 (``.png``).
+        png_scale: the PNG scale; required for ``.png``.
+
+    Returns:
+        The destination path.
+
+    Raises:
+        ValueError: on an unknown suffix, non-finite values, a PNG without ``png_scale``, or values a 16-bit PNG
+            cannot hold at that scale (nothing is clipped; nothing is written).
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> f = pathlib.Path(tempfile.mkdtemp()) / "d.png"
+        >>> _ = write_map(f, np.array([[1.0, 2.5]]), png_scale=256)
+        >>> read_map(f, png_scale=256).tolist()
+        [[1.0, 2.5]]
+
+    """
+    p = Path(path)
+    suffix = _suffix(p)
+    a = _as_map(array, "array")
+    if not np.isfinite(a).all():
+        raise ValueError(f"the map for {str(p)!r} must be finite, but it holds {int((~np.isfinite(a)).sum())} NaN/inf.")
+    data = _encode(a, suffix, png_scale, str(p))
+    return atomic_write(p, lambda f: f.write(data))

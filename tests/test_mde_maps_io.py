@@ -1,0 +1,79 @@
+import cv2
+import numpy as np
+import pytest
+
+from oasis_modules.mde import atomic_write, read_map, write_map
+
+MAP = np.random.default_rng(0).random((7, 11)).astype(np.float32) * 30
+
+
+@pytest.mark.parametrize("suffix", [".npy", ".pfm"])
+def test_lossless_formats_round_trip_exactly(tmp_path, suffix):
+    path = write_map(tmp_path / f"m{suffix}", MAP)
+    out = read_map(path)
+    assert out.dtype == np.float32 and np.array_equal(out, MAP)
+
+
+def test_png_round_trips_to_the_quantisation_step(tmp_path):
+    write_map(tmp_path / "m.png", MAP, png_scale=256)
+    raw = cv2.imread(str(tmp_path / "m.png"), cv2.IMREAD_UNCHANGED)
+    assert raw.dtype == np.uint16 and raw.shape == MAP.shape
+    np.testing.assert_array_equal(raw, np.round(MAP * 256).astype(np.uint16))  # KITTI convention: metres * 256
+    np.testing.assert_allclose(read_map(tmp_path / "m.png", png_scale=256), MAP, atol=0.5 / 256)
+
+
+def test_pfm_agrees_with_opencv_in_both_directions(tmp_path):
+    write_map(tmp_path / "ours.pfm", MAP)
+    np.testing.assert_array_equal(cv2.imread(str(tmp_path / "ours.pfm"), cv2.IMREAD_UNCHANGED), MAP)
+    assert cv2.imwrite(str(tmp_path / "cv.pfm"), MAP)
+    np.testing.assert_array_equal(read_map(tmp_path / "cv.pfm"), MAP)
+
+
+def test_big_endian_pfm_is_read(tmp_path):
+    data = b"Pf\n3 2\n1.0\n" + np.arange(6, dtype=">f4").tobytes()  # positive scale: big endian, bottom row first
+    (tmp_path / "be.pfm").write_bytes(data)
+    assert read_map(tmp_path / "be.pfm").tolist() == [[3.0, 4.0, 5.0], [0.0, 1.0, 2.0]]
+
+
+def test_a_png_that_cannot_hold_the_values_is_refused_and_nothing_is_written(tmp_path):
+    with pytest.raises(ValueError, match=r"do not fit a 16-bit PNG with png_scale=65535 .*use png_scale <= 2\d\d\d"):
+        write_map(tmp_path / "m.png", MAP, png_scale=65535)
+    with pytest.raises(ValueError, match=r"values in \[-1, 1\] do not fit"):
+        write_map(tmp_path / "n.png", np.array([[-1.0, 1.0]]), png_scale=1)
+    with pytest.raises(ValueError, match="needs png_scale"):
+        write_map(tmp_path / "m.png", MAP)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_bad_maps_and_files_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="must be finite, but it holds 1 NaN/inf"):
+        write_map(tmp_path / "m.npy", np.array([[1.0, np.nan]]))
+    with pytest.raises(ValueError, match=r"must hold one \(H, W\) map, got an array of shape \(2, 3, 4\)"):
+        write_map(tmp_path / "m.npy", np.zeros((2, 3, 4)))
+    with pytest.raises(ValueError, match=r"must end in one of \('.npy', '.png', '.pfm'\)"):
+        write_map(tmp_path / "m.tiff", MAP)
+    np.save(tmp_path / "obj.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    with pytest.raises(ValueError, match="is not a plain numeric .npy array"):
+        read_map(tmp_path / "obj.npy")  # never unpickled
+    cv2.imwrite(str(tmp_path / "rgb.png"), np.zeros((4, 4, 3), np.uint8))
+    with pytest.raises(ValueError, match="must be a 16-bit single-channel PNG, got dtype uint8"):
+        read_map(tmp_path / "rgb.png", png_scale=1)
+    (tmp_path / "t.pfm").write_bytes(b"Pf\n4 4\n-1.0\n" + b"\0" * 8)
+    with pytest.raises(ValueError, match="is truncated: 8 bytes of data for a 4 x 4 map"):
+        read_map(tmp_path / "t.pfm")
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        read_map(tmp_path / "none.npy")
+
+
+def test_atomic_write_leaves_the_old_file_when_writing_fails(tmp_path):
+    dest = tmp_path / "m.npy"
+    write_map(dest, MAP)
+
+    def broken(f):
+        f.write(b"partial")
+        raise RuntimeError("disk full")
+
+    with pytest.raises(RuntimeError, match="disk full"):
+        atomic_write(dest, broken)
+    assert np.array_equal(read_map(dest), MAP)
+    assert [p.name for p in tmp_path.iterdir()] == ["m.npy"]  # the temporary file is gone
