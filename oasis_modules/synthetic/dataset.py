@@ -24,6 +24,18 @@ _SPLIT_OFFSET = {"train": 0, "val": 100_000, "test": 200_000}
 _KINDS = ("street", "indoor")
 
 
+def _below_top_beam(sparse: torch.Tensor, window: int = 31) -> torch.Tensor:
+    """``(1, 1, H, W)`` mask of the rows at or below the top-most LiDAR return, smoothed over nearby columns."""
+    hit = sparse[0, 0] > 0
+    h, w = hit.shape
+    rows = torch.arange(h).view(-1, 1).expand(h, w)
+    top = torch.where(hit, rows, torch.full_like(rows, h)).amin(0).float()  # per column; h where no return
+    # a column without returns takes the highest top of its neighbours (a min filter over columns)
+    padded = torch.nn.functional.pad(top.view(1, 1, -1), (window // 2, window // 2), mode="replicate")
+    top = -torch.nn.functional.max_pool1d(-padded, window, stride=1).view(-1)
+    return (rows >= top.view(1, -1)).to(sparse.dtype).view(1, 1, h, w)
+
+
 @functools.lru_cache(maxsize=64)
 def _render_frame(
     kind: str,
@@ -35,6 +47,7 @@ def _render_frame(
     num_samples: int,
     strength: float,
     d_max: float,
+    gt_coverage: str,
 ) -> dict:
     """Render one frame; shared by all dataset instances (the demo and the tests build several over one frame)."""
     if kind == "street":
@@ -44,6 +57,8 @@ def _render_frame(
         scene = indoor_scene(scene_seed, height, width)
         sparse = uniform_samples(scene.depth, num_samples, seed=scene_seed)
     gt = torch.where(scene.depth <= d_max, scene.depth, torch.zeros_like(scene.depth))
+    if gt_coverage == "lidar":
+        gt = gt * _below_top_beam(sparse)
     relative = simulate_relative_depth(scene.depth, strength, seed=scene_seed)
     return {"image": scene.image[0], "sparse": sparse[0], "gt": gt[0], "relative": relative[0], "K": scene.intrinsics}
 
@@ -71,6 +86,9 @@ class SyntheticDepthCompletion(Dataset):
         strength: strength of the monocular surrogate (1 = calibrated to AbsRel 0.08).
         seed: shifts every scene seed, for a different draw of the whole dataset.
         cache: how many rendered frames to keep in memory.
+        gt_coverage: ``"lidar"`` scores only the rows at or below the top LiDAR beam, as KITTI's annotated maps
+            (accumulated LiDAR sweeps) do, which are empty in the upper third of the image; ``"dense"`` scores every
+            surface within ``d_max``. ``None``: ``"lidar"`` for street scenes, ``"dense"`` for indoor ones.
 
     Examples:
         >>> ds = SyntheticDepthCompletion("indoor", size=3, height=48, width=64)
@@ -98,9 +116,15 @@ class SyntheticDepthCompletion(Dataset):
         strength: float = 1.0,
         seed: int = 0,
         cache: int = 256,
+        gt_coverage: str | None = None,
     ) -> None:
         if kind not in _KINDS:
             raise ValueError(f"kind must be one of {_KINDS}, got {kind!r}.")
+        if gt_coverage is None:
+            gt_coverage = "lidar" if kind == "street" else "dense"
+        if gt_coverage not in ("lidar", "dense"):
+            raise ValueError(f"gt_coverage must be 'lidar' or 'dense', got {gt_coverage!r}.")
+        self.gt_coverage = gt_coverage
         if split not in _SPLIT_OFFSET:
             raise ValueError(f"split must be one of {tuple(_SPLIT_OFFSET)}, got {split!r}.")
         if isinstance(size, bool) or not isinstance(size, int) or not 1 <= size <= 100_000:
@@ -139,6 +163,7 @@ class SyntheticDepthCompletion(Dataset):
             self.num_samples,
             self.strength,
             self.d_max,
+            self.gt_coverage,
         )
         return {**frame, "key": self.keys[index]}
 
