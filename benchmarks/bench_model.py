@@ -47,10 +47,10 @@ from torch.nn import functional as nnf
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
-from lightning_app.demo import lidar_like, monocular_like, street_scene  # noqa: E402
 from oasis_modules.losses import DepthCompletionLoss  # noqa: E402
 from oasis_modules.oasisdc import OASISDC  # noqa: E402
 from oasis_modules.poisson import anchor_mask  # noqa: E402
+from oasis_modules.synthetic import SyntheticDepthCompletion  # noqa: E402
 
 
 # ------------------------------------------------------------------------------------------ the reference
@@ -144,17 +144,13 @@ class _Peak:
 
 
 def _inputs(height: int, width: int, batch: int, device: torch.device):
-    depth = street_scene(352, 1216, seed=0)
-    sparse = lidar_like(depth, lines=64, density=0.35, seed=0)
-    relative = monocular_like(depth, seed=0)
-    if (height, width) != (352, 1216):
-        depth = nnf.interpolate(depth, size=(height, width), mode="nearest")
-        sparse = nnf.interpolate(sparse, size=(height, width), mode="nearest")
-        relative = nnf.interpolate(relative, size=(height, width), mode="bilinear", align_corners=False)
-    g = torch.Generator().manual_seed(0)
-    image = (depth / 80.0).expand(1, 3, height, width) * (0.8 + 0.2 * torch.rand(1, 3, height, width, generator=g))
-    rep = lambda x: x.repeat(batch, 1, 1, 1).contiguous().to(device)  # noqa: E731
-    return rep(image), rep(sparse), rep(relative), rep(depth)
+    kind = "street" if width > 2 * height else "indoor"  # 352x1216 KITTI-like, 240x320 NYU-like
+    item = SyntheticDepthCompletion(kind, "test", 1, height=height, width=width)[0]
+
+    def rep(x):
+        return x.unsqueeze(0).repeat(batch, 1, 1, 1).contiguous().to(device)
+
+    return rep(item["image"]), rep(item["sparse"]), rep(item["relative"]), rep(item["gt"])
 
 
 def measure(height: int, width: int, batch: int, device: torch.device, repeats: int) -> dict:

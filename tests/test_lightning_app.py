@@ -196,3 +196,33 @@ def test_fit_with_two_cpu_processes(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     ckpt = next(p for p in _ckpts(tmp_path) if p.name == "last.ckpt")
     assert torch.load(ckpt, map_location="cpu", weights_only=False)["global_step"] == 2
+
+
+def _depth_folder(root: Path, frames: int = 2):
+    ds = SyntheticDepthCompletion("street", split="test", size=frames, height=48, width=160)
+    for sub in ("rgb", "sparse", "gt", "maps"):
+        (root / sub).mkdir(parents=True, exist_ok=True)
+    for i in range(frames):
+        item = ds[i]
+        img = (item["image"].permute(1, 2, 0).numpy()[:, :, ::-1] * 255).round().astype(np.uint8)
+        cv2.imwrite(str(root / "rgb" / f"f{i}.png"), img)
+        for name in ("sparse", "gt"):
+            cv2.imwrite(str(root / name / f"f{i}.png"), np.round(item[name][0].numpy() * 256).astype(np.uint16))
+        np.save(root / "maps" / f"f{i}.npy", item["relative"][0].numpy())
+    return ds
+
+
+def test_evaluate_on_a_depth_folder(tmp_path, capsys):
+    _depth_folder(tmp_path / "data")
+    out = tmp_path / "eval"
+    assert main(["evaluate", "--data", str(tmp_path / "data"), "--relative", str(tmp_path / "data" / "maps"),
+                 "--space", "disparity", "--out", str(out)]) == 0  # fmt: skip
+    table = (out / "table.md").read_text()
+    for method in ("nearest-neighbour fill", "Laplace interpolation", "Poisson prior (training-free)"):
+        assert method in table and method in capsys.readouterr().out + table
+    import json
+
+    results = json.loads((out / "results.json").read_text())
+    assert results["Poisson prior (training-free)"]["frames"] == 2
+    assert results["Poisson prior (training-free)"]["rmse_m"] < results["aligned monocular map"]["rmse_m"]
+    assert main(["evaluate", "--data", str(tmp_path / "data"), "--surrogate", "1.0", "--out", str(out)]) == 0
