@@ -77,3 +77,14 @@ def test_atomic_write_leaves_the_old_file_when_writing_fails(tmp_path):
         atomic_write(dest, broken)
     assert np.array_equal(read_map(dest), MAP)
     assert [p.name for p in tmp_path.iterdir()] == ["m.npy"]  # the temporary file is gone
+
+
+def test_atomic_writes_get_the_usual_file_permissions(tmp_path):
+    import os
+    import stat
+
+    from oasis_modules.mde.maps_io import FILE_MODE, atomic_write
+
+    dest = atomic_write(tmp_path / "x.bin", lambda f: f.write(b"1"))
+    assert stat.S_IMODE(os.stat(dest).st_mode) == FILE_MODE
+    assert FILE_MODE & stat.S_IRGRP or os.umask(os.umask(0)) & stat.S_IRGRP  # readable unless the umask forbids it

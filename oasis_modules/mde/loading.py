@@ -17,6 +17,7 @@ import torch
 from safetensors.torch import save_file
 
 from oasis_modules.mde.depth_anything import DEPTH_ANYTHING_V2_CONFIGS, KINDS, DepthAnythingV2
+from oasis_modules.mde.maps_io import FILE_MODE
 from oasis_modules.mde.reading import _SAFETENSORS, _WIDTH_KEYS, CheckpointError, _Hints, _read, file_sha256
 
 __all__ = ["convert_checkpoint", "detect_encoder", "load_depth_anything_v2"]
@@ -280,6 +281,7 @@ def convert_checkpoint(
         save_file(tensors, tmp, metadata=metadata)
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
+        os.chmod(tmp, FILE_MODE)
         os.replace(tmp, dst_p)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
