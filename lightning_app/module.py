@@ -14,9 +14,43 @@ from oasis_modules.losses import DepthCompletionLoss
 from oasis_modules.metrics import KITTIMetrics, PooledMAE, PooledRMSE
 from oasis_modules.oasisdc import OASISDC, OASISDCOutput
 
-__all__ = ["OASISLitModule"]
+__all__ = ["OASISLitModule", "build_model", "model_spec_of"]
 
 _SCHEDULES = ("onecycle", "cosine", "constant")
+
+
+def model_spec_of(model: OASISDC) -> dict:
+    """The architecture of ``model`` as plain data (initial values of learned quantities are not needed)."""
+    head, refiner, prior = model.head, model.refiner, model.prior
+    return {
+        "d_max": model.d_max,
+        "use_residual": model.use_residual,
+        "use_scale": model.use_scale,
+        "prior": {"space": prior.space, "robust": prior.robust, "tol": prior.tol, "max_iter": prior.max_iter},
+        "head": {
+            "in_image_channels": head.in_image_channels,
+            "features": list(head.features),
+            "residual_gain": head.residual_gain,
+        },
+        "refiner": {
+            "kernel_sizes": list(refiner.kernel_sizes),
+            "iterations": refiner.iterations,
+            "embed_dim": refiner.embed_dim,
+        },
+    }
+
+
+def build_model(spec: dict) -> OASISDC:
+    """An :class:`OASISDC` of the architecture ``spec`` (see :func:`model_spec_of`)."""
+    from oasis_modules import HyperbolicAffinityRefiner, PoissonPrior, ResidualHead
+
+    d_max = float(spec["d_max"])
+    head = ResidualHead(d_max=d_max, **{**spec["head"], "features": tuple(spec["head"]["features"])})
+    refiner = HyperbolicAffinityRefiner(
+        head.out_channels, d_max=d_max, **{**spec["refiner"], "kernel_sizes": tuple(spec["refiner"]["kernel_sizes"])}
+    )
+    prior = PoissonPrior(d_max=d_max, **spec["prior"])
+    return OASISDC(prior, head, refiner, spec["use_residual"], spec["use_scale"], d_max=d_max)
 
 
 def _warmup_cosine(step: int, warmup: int, total: int) -> float:
@@ -77,6 +111,8 @@ class OASISLitModule(pl.LightningModule):
         prior_cache: how many training frames' priors to keep, per orientation (0 disables the cache).
         train_crop: ``(height, width)`` of random training crops, taken after the prior of the whole frame was
             computed (so the crop sees the same prior as inference does); ``None`` trains on whole frames.
+        model_spec: the architecture as a dict (what :func:`model_spec` returns); it is saved with the
+            hyper-parameters, so that ``load_from_checkpoint`` rebuilds a custom ``model`` without being given it.
 
     """
 
@@ -93,6 +129,7 @@ class OASISLitModule(pl.LightningModule):
         hflip: bool = True,
         prior_cache: int = 512,
         train_crop: tuple[int, int] | None = None,
+        model_spec: dict | None = None,
     ) -> None:
         super().__init__()
         if schedule not in _SCHEDULES:
@@ -103,8 +140,11 @@ class OASISLitModule(pl.LightningModule):
             raise ValueError(f"prior_cache must be a non-negative integer, got {prior_cache!r}.")
         if train_crop is not None and (len(train_crop) != 2 or min(train_crop) < 8):
             raise ValueError(f"train_crop must be (height, width) of at least 8 pixels each, got {train_crop!r}.")
-        self.save_hyperparameters(ignore=["model"])
-        self.model = model if model is not None else OASISDC(d_max=d_max)
+        if model is None:
+            model = build_model(model_spec) if model_spec is not None else OASISDC(d_max=d_max)
+        self.save_hyperparameters(ignore=["model", "model_spec"])
+        self.hparams["model_spec"] = model_spec_of(model)
+        self.model = model
         self.criterion = DepthCompletionLoss(w_l1l2=w_l1l2, w_silog=w_silog)
         self._cache = _PriorCache(prior_cache)
         self.val_metrics = self._make_metrics()

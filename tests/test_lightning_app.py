@@ -226,3 +226,23 @@ def test_evaluate_on_a_depth_folder(tmp_path, capsys):
     assert results["Poisson prior (training-free)"]["frames"] == 2
     assert results["Poisson prior (training-free)"]["rmse_m"] < results["aligned monocular map"]["rmse_m"]
     assert main(["evaluate", "--data", str(tmp_path / "data"), "--surrogate", "1.0", "--out", str(out)]) == 0
+
+
+def test_a_custom_architecture_survives_a_checkpoint(tmp_path):
+    import lightning.pytorch as pl
+
+    from oasis_modules import OASISDC, HyperbolicAffinityRefiner, PoissonPrior, ResidualHead
+
+    head = ResidualHead(features=(8, 16), d_max=10.0)
+    refiner = HyperbolicAffinityRefiner(head.out_channels, kernel_sizes=(3, 5), iterations=2, d_max=10.0)
+    model = OASISDC(PoissonPrior(space="depth", d_max=10.0), head, refiner, use_residual=True, d_max=10.0)
+    lit = OASISLitModule(model=model)
+    trainer = pl.Trainer(max_steps=0, logger=False, enable_progress_bar=False, enable_model_summary=False)
+    trainer.strategy.connect(lit)
+    path = tmp_path / "custom.ckpt"
+    trainer.save_checkpoint(path)
+    back = OASISLitModule.load_from_checkpoint(path, map_location="cpu")
+    assert back.model.refiner.kernel_sizes == (3, 5) and back.model.prior.space == "depth"
+    assert back.model.head.features == (8, 16)
+    for a, b in zip(lit.state_dict().values(), back.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
