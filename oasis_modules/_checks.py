@@ -1,13 +1,22 @@
-"""Input validation shared by the public functions, built on :mod:`kornia.core.check`.
+"""Argument and input checks shared by the whole package, on the errors of :mod:`kornia.core.exceptions`.
 
-Every error names the argument, what was expected and what was found.
+Every error names the argument, what was expected and what was found. The shape, type and device checks never look
+at values, so they cost no host synchronisation and trace cleanly under ``torch.compile`` and ``torch.export``; the
+value checks (:func:`check_finite`) say so.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
+
 import torch
-from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
+from kornia.core.check import KORNIA_CHECK
 from kornia.core.exceptions import DeviceError, ShapeError, TypeCheckError
+
+
+def _is_positive_number(value: object) -> bool:
+    return not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value) and value > 0
 
 
 def check_depth_map(x: object, name: str, min_size: int = 3) -> torch.Tensor:
@@ -18,11 +27,7 @@ def check_depth_map(x: object, name: str, min_size: int = 3) -> torch.Tensor:
         ValueError: if the shape is wrong.
 
     """
-    if not isinstance(x, torch.Tensor):
-        raise TypeCheckError(f"{name} must be a torch.Tensor of shape (B, 1, H, W), got {type(x).__name__}.")
-    if not x.is_floating_point():
-        raise TypeCheckError(f"{name} must be a floating point tensor, got dtype {x.dtype}.")
-    KORNIA_CHECK_SHAPE(x, ["B", "1", "H", "W"], msg=f"{name} must have shape (B, 1, H, W), got {tuple(x.shape)}.")
+    tensor_4d(x, name, 1)
     h, w = x.shape[-2:]
     if h < min_size or w < min_size:
         raise ShapeError(
@@ -75,7 +80,7 @@ def check_positive(value: float | None, name: str, allow_none: bool = True) -> N
     if value is None:
         KORNIA_CHECK(allow_none, f"{name} must be a positive number, got None.")
         return
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0 or value != value:
+    if not _is_positive_number(value):
         raise ValueError(f"{name} must be a positive number, got {value!r}.")
 
 
@@ -86,3 +91,102 @@ def compute_dtype(*tensors: torch.Tensor) -> tuple[torch.dtype, torch.dtype]:
         out = torch.promote_types(out, t.dtype)
     work = torch.float64 if out == torch.float64 else torch.float32
     return out, work
+
+
+def positive_float(value: object, name: str) -> float:
+    """``value`` as a float, or a ``ValueError`` unless it is a finite number above 0."""
+    if not _is_positive_number(value):
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}.")
+    return float(value)
+
+
+def non_negative_float(value: object, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+        raise ValueError(f"{name} must be a non-negative finite number, got {value!r}.")
+    return float(value)
+
+
+def int_at_least(value: object, name: str, low: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        kind = "a positive integer" if low == 1 else f"an integer >= {low}"
+        raise ValueError(f"{name} must be {kind}, got {value!r}.")
+    return int(value)
+
+
+def open_unit(value: object, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < 1:
+        raise ValueError(f"{name} must be a number in (0, 1), got {value!r}.")
+    return float(value)
+
+
+def kernel_sizes(value: object, name: str = "kernel_sizes") -> tuple[int, ...]:
+    """A non-empty sequence of distinct odd positive window sizes."""
+    if isinstance(value, int) and not isinstance(value, bool):
+        value = (value,)
+    if not isinstance(value, Sequence) or isinstance(value, str) or len(value) == 0:
+        raise ValueError(f"{name} must be a non-empty sequence of odd positive integers, got {value!r}.")
+    for k in value:
+        if isinstance(k, bool) or not isinstance(k, int) or k < 1 or k % 2 == 0:
+            raise ValueError(
+                f"{name} must hold odd positive integers (a window needs a centre pixel), got {k!r} in {value!r}."
+            )
+    if len(set(value)) != len(value):
+        raise ValueError(f"{name} must not repeat a size, got {value!r}.")
+    return tuple(int(k) for k in value)
+
+
+def channels(value: object, name: str) -> tuple[int, ...]:
+    """A non-empty sequence of positive channel counts."""
+    if not isinstance(value, Sequence) or isinstance(value, str) or len(value) == 0:
+        raise ValueError(f"{name} must be a non-empty sequence of positive integers, got {value!r}.")
+    for v in value:
+        int_at_least(v, f"every entry of {name}", 1)
+    return tuple(int(v) for v in value)
+
+
+def tensor_4d(x: object, name: str, channels: int | None = None, what: str = "") -> torch.Tensor:
+    """Check a floating ``(B, C, H, W)`` tensor, with ``C == channels`` when given."""
+    expected = f"(B, {channels if channels is not None else 'C'}, H, W)"
+    if not isinstance(x, torch.Tensor):
+        raise TypeCheckError(f"{name} must be a torch.Tensor of shape {expected}{what}, got {type(x).__name__}.")
+    if not x.is_floating_point():
+        raise TypeCheckError(f"{name} must be a floating point tensor, got dtype {x.dtype}.")
+    if x.ndim != 4 or (channels is not None and x.shape[1] != channels):
+        raise ShapeError(
+            f"{name} must have shape {expected}{what}, got {tuple(x.shape)}.",
+            actual_shape=list(x.shape),
+            expected_shape=["B", str(channels) if channels is not None else "C", "H", "W"],
+        )
+    return x
+
+
+def mask_4d(x: object, name: str) -> torch.Tensor:
+    """Check a ``(B, 1, H, W)`` bool or floating (0 / 1) mask."""
+    if not isinstance(x, torch.Tensor):
+        raise TypeCheckError(f"{name} must be a bool or floating torch.Tensor of shape (B, 1, H, W).")
+    if not (x.dtype == torch.bool or x.is_floating_point()):
+        raise TypeCheckError(f"{name} must be a bool or floating point tensor, got dtype {x.dtype}.")
+    if x.ndim != 4 or x.shape[1] != 1:
+        raise ShapeError(
+            f"{name} must have shape (B, 1, H, W), got {tuple(x.shape)}.",
+            actual_shape=list(x.shape),
+            expected_shape=["B", "1", "H", "W"],
+        )
+    return x
+
+
+def same_grid(ref: torch.Tensor, x: torch.Tensor, ref_name: str, name: str) -> None:
+    """``x`` has the batch size, height, width and device of ``ref``."""
+    if x.shape[0] != ref.shape[0] or x.shape[-2:] != ref.shape[-2:]:
+        raise ShapeError(
+            f"{name} must have the batch size and spatial size of {ref_name}: {ref_name} has shape "
+            f"{tuple(ref.shape)}, {name} has shape {tuple(x.shape)}.",
+            actual_shape=list(x.shape),
+            expected_shape=[ref.shape[0], x.shape[1], *ref.shape[-2:]],
+        )
+    if x.device != ref.device:
+        raise DeviceError(
+            f"{name} must be on the same device as {ref_name}: {ref_name} is on {ref.device}, {name} is on {x.device}.",
+            actual_devices=[ref.device, x.device],
+            expected_device=ref.device,
+        )

@@ -20,7 +20,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from oasis_modules import _model_checks as chk
+from oasis_modules import _checks as chk
 
 __all__ = ["DepthCompletionLoss", "l1_l2_loss", "silog_loss"]
 

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from oasis_modules import _model_checks as chk
+from oasis_modules import _checks as chk
 from oasis_modules.alignment import MIN_DEPTH
 from oasis_modules.poisson import anchor_mask, poisson_prior
 from oasis_modules.prior import PoissonPrior

@@ -9,7 +9,7 @@ import torch
 from torch import nn
 from torch.nn import functional as nnf
 
-from oasis_modules import _model_checks as chk
+from oasis_modules import _checks as chk
 from oasis_modules.hyperbolic import _arcosh1p, _ball_factor, _no_autocast, expmap0
 
 __all__ = ["HyperbolicAffinityRefiner", "RefinerExtras"]

@@ -6,7 +6,7 @@ import torch
 from torch import nn
 from torch.nn import functional as nnf
 
-from oasis_modules import _model_checks as chk
+from oasis_modules import _checks as chk
 
 __all__ = ["ResidualHead"]
 
