@@ -20,8 +20,9 @@ import torch
 
 from lightning_app.writer import atomic_write
 from oasis_modules import PoissonPrior, align_scale_shift
+from oasis_modules.alignment import MIN_DEPTH
 from oasis_modules.baselines import laplace_fill, morphological_fill, nearest_fill
-from oasis_modules.metrics import valid_depth_mask
+from oasis_modules.metrics import KITTIMetrics, valid_depth_mask
 
 __all__ = ["CLASSICAL_METHODS", "evaluate_dataset", "evaluate_main", "format_table", "method_table"]
 
@@ -49,16 +50,14 @@ def method_table(d_max: float, space: str = "disparity", models: dict | None = N
     return methods
 
 
-def _scores(pred: torch.Tensor, gt: torch.Tensor) -> tuple[float, float]:
-    valid = valid_depth_mask(gt)
-    err = (pred.double() - gt.double())[valid]
-    return float(err.square().mean().sqrt()), float(err.abs().mean())
-
-
 def evaluate_dataset(dataset, methods: dict[str, Method], limit: int | None = None) -> dict[str, dict]:
-    """Run every method on every frame (up to ``limit``); per method: RMSE, MAE (m, per-image mean), time (s)."""
+    """Run every method on every frame (up to ``limit``); per method: RMSE, MAE (m, per-image mean), time (s).
+
+    The errors are :class:`~oasis_modules.metrics.KITTIMetrics` (the devkit convention), converted to metres.
+    """
     n = len(dataset) if limit is None else min(limit, len(dataset))
-    acc = {name: {"rmse": [], "mae": [], "time": []} for name in methods}
+    scores = {name: KITTIMetrics(clamp_pred=MIN_DEPTH) for name in methods}
+    times: dict[str, list[float]] = {name: [] for name in methods}
     for i in range(n):
         item = dataset[i]
         if "relative" not in item or "gt" not in item:
@@ -70,20 +69,18 @@ def evaluate_dataset(dataset, methods: dict[str, Method], limit: int | None = No
             t0 = time.perf_counter()
             with torch.no_grad():
                 pred = fn(batch)
-            acc[name]["time"].append(time.perf_counter() - t0)
-            rmse, mae = _scores(pred, batch["gt"])
-            acc[name]["rmse"].append(rmse)
-            acc[name]["mae"].append(mae)
+            times[name].append(time.perf_counter() - t0)
+            scores[name].update(pred, batch["gt"])
     out = {}
-    for name, a in acc.items():
-        if not a["rmse"]:
+    for name, metric in scores.items():
+        if not times[name]:
             continue
+        result = metric.compute()
         out[name] = {
-            "rmse_m": statistics.fmean(a["rmse"]),
-            "mae_m": statistics.fmean(a["mae"]),
-            "rmse_std_m": statistics.stdev(a["rmse"]) if len(a["rmse"]) > 1 else 0.0,
-            "seconds_per_frame": statistics.median(a["time"]),
-            "frames": len(a["rmse"]),
+            "rmse_m": float(result["rmse_mm"]) / 1000.0,
+            "mae_m": float(result["mae_mm"]) / 1000.0,
+            "seconds_per_frame": statistics.median(times[name]),
+            "frames": len(times[name]),
         }
     return out
 
