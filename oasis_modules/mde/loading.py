@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import os
 import re
-import tempfile
 import warnings
 from pathlib import Path
 
@@ -17,7 +16,7 @@ import torch
 from safetensors.torch import save_file
 
 from oasis_modules.mde.depth_anything import DEPTH_ANYTHING_V2_CONFIGS, KINDS, DepthAnythingV2
-from oasis_modules.mde.maps_io import FILE_MODE
+from oasis_modules.mde.maps_io import atomic_path
 from oasis_modules.mde.reading import _SAFETENSORS, _WIDTH_KEYS, CheckpointError, _Hints, _read, file_sha256
 
 __all__ = ["convert_checkpoint", "detect_encoder", "load_depth_anything_v2"]
@@ -275,15 +274,6 @@ def convert_checkpoint(
         ptr = t.untyped_storage().data_ptr()
         tensors[k] = t.clone() if ptr in seen else t
         seen.add(ptr)
-    fd, tmp = tempfile.mkstemp(prefix=f".{dst_p.name}.", suffix=".tmp", dir=dst_p.parent)
-    try:
-        os.close(fd)
-        save_file(tensors, tmp, metadata=metadata)
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.chmod(tmp, FILE_MODE)
-        os.replace(tmp, dst_p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(dst_p) as tmp:
+        save_file(tensors, str(tmp), metadata=metadata)
     return metadata
