@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 from oasis_modules import align_scale_shift, poisson_prior  # noqa: E402
 from oasis_modules.reference import laplacian_system, poisson_prior_scipy  # noqa: E402
@@ -35,8 +36,6 @@ from oasis_modules.synthetic import (  # noqa: E402
     street_scene,
     uniform_samples,
 )
-
-SHARED = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
 def _sync(device: torch.device) -> None:
@@ -127,23 +126,11 @@ def nyu_like(seed: int = 0):
 
 
 def kitti_real():
-    import cv2
+    """Frame 5 of ``../shared/data/kitti_dc``: its real LiDAR, with the simulated map of ``real_samples.py``."""
+    from real_samples import real_tasks
 
-    root = SHARED / "kitti_dc"
-    img = root / "velodyne_raw" / "0000000005.png"
-    if not img.exists():
-        return None
-    lidar = cv2.imread(str(img), cv2.IMREAD_UNCHANGED).astype(np.float32) / 256.0
-    gt = cv2.imread(str(root / "groundtruth" / "0000000005.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 256.0
-    h, w = lidar.shape
-    top, left = h - 352, (w - 1216) // 2
-    crop = (slice(top, top + 352), slice(left, left + 1216))
-    sparse = torch.from_numpy(lidar[crop]).view(1, 1, 352, 1216)
-    # a smooth pseudo-monocular disparity from the semi-dense GT, so that the guide is realistic; the solve does not
-    # care where the guide comes from, only the real anchor pattern matters here
-    gt_t = torch.from_numpy(gt[crop]).view(1, 1, 352, 1216)
-    filled = torch.where(gt_t > 0, gt_t, torch.full_like(gt_t, 40.0))
-    return filled, sparse, simulate_relative_depth(filled, seed=0)
+    tasks = [t for t in real_tasks(sets=("kitti_dc",)) if t["name"] == "0000000005"]
+    return (tasks[0]["gt"], tasks[0]["sparse"], tasks[0]["relative"]) if tasks else None
 
 
 def run_case(name: str, depth, sparse, relative, repeats: int, rows: list):

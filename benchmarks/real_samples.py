@@ -27,6 +27,7 @@ import torch
 
 from oasis_modules.baselines import laplace_fill
 from oasis_modules.data._io import read_depth_png, read_rgb
+from oasis_modules.data.crop import KITTI_CROP, crop_window
 from oasis_modules.data.formats import (
     kitti_object_velo_to_camera,
     project_lidar,
@@ -39,7 +40,6 @@ from oasis_modules.synthetic import simulate_relative_depth, uniform_samples
 __all__ = ["SHARED", "real_tasks"]
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
-KITTI_CROP = (352, 1216)
 
 
 def _t(a: np.ndarray) -> torch.Tensor:
@@ -52,8 +52,7 @@ def _relative(dense_from: torch.Tensor, seed: int) -> torch.Tensor:
 
 
 def _crop(a: np.ndarray) -> np.ndarray:
-    h, w = a.shape[:2]
-    top, left = h - KITTI_CROP[0], (w - KITTI_CROP[1]) // 2
+    top, left = crop_window(a.shape[0], a.shape[1], KITTI_CROP, mode="bottom")
     return a[top : top + KITTI_CROP[0], left : left + KITTI_CROP[1]]
 
 
