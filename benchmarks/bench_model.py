@@ -8,6 +8,9 @@ For each image size and batch size it reports, for the default ``OASISDC()`` (KI
   ``head``: the residual head; ``refiner``: the hyperbolic affinity refiner), and of the whole model;
 * the forward + backward time of one training step (model forward, loss, backward to every parameter; the prior's
   inputs do not require gradients, as with a frozen monocular model);
+* the operations each stage of the inference forward dispatches, counted with a ``TorchDispatchMode`` (all ATen
+  calls, and those that are not views or bare allocations): on a GPU each of the latter is at least one kernel
+  launch, so this count, not the arithmetic, bounds a small frame's latency there;
 * the peak memory of the forward (inference) and of the training step: on the GPU ``torch.cuda.max_memory_allocated``;
   on the CPU the growth of the process's peak resident set over its size before the first run (each configuration
   runs in its own process, so the numbers do not mix);
@@ -44,6 +47,7 @@ import time
 import torch
 from torch import nn
 from torch.nn import functional as nnf
+from torch.utils._python_dispatch import TorchDispatchMode
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
@@ -88,6 +92,31 @@ class CSPNRefiner(nn.Module):
 
 
 # ------------------------------------------------------------------------------------------ measuring
+_NO_KERNEL = {"aten::empty", "aten::empty_like", "aten::empty_strided", "aten::new_empty", "aten::lift_fresh"}
+
+
+class _OpCounter(TorchDispatchMode):
+    """Counts the ATen operations a block dispatches: all of them, and those that launch work (not views)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.calls = 0
+        self.kernels = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        self.calls += 1
+        if not func.is_view and func.name() not in _NO_KERNEL:
+            self.kernels += 1
+        return func(*args, **(kwargs or {}))
+
+
+def _count_ops(fn) -> dict:
+    """Operations of one run of ``fn``: on a GPU each ``kernels`` entry is at least one kernel launch."""
+    with _OpCounter() as counter:
+        fn()
+    return {"calls": counter.calls, "kernels": counter.kernels}
+
+
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
@@ -188,6 +217,13 @@ def measure(height: int, width: int, batch: int, device: torch.device, repeats: 
         init, feats = model.head(image, prior, guide, mask)
     model.eval()
     with torch.no_grad():
+        res["ops"] = {
+            "prior": _count_ops(lambda: model.compute_prior(sparse, relative)),
+            "head": _count_ops(lambda: model.head(image, prior, guide, mask)),
+            "refiner": _count_ops(lambda: model.refiner(feats, init, sparse)),
+            "forward": _count_ops(lambda: model(image, sparse, relative)),
+            "cspn": _count_ops(lambda: cspn(feats, init, sparse)),
+        }
         res["prior_ms"] = _time_ms(lambda: model.compute_prior(sparse, relative), repeats, device)
         res["head_ms"] = _time_ms(lambda: model.head(image, prior, guide, mask), repeats, device)
         res["refiner_ms"] = _time_ms(lambda: model.refiner(feats, init, sparse), repeats, device)
@@ -241,6 +277,17 @@ def _table(rows: list[dict], device: str, stat: str) -> None:
         )
 
 
+def _ops_table(rows: list[dict]) -> None:
+    print("\n## Operations per inference forward (kernel-launching / all ATen calls, views included)")
+    print("| size | batch | prior | head | refiner | **forward** | CSPN refiner |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    for row in rows:
+        o = row["ops"]
+        cells = [f"{o[k]['kernels']:,} / {o[k]['calls']:,}" for k in ("prior", "head", "refiner", "forward", "cspn")]
+        cells[3] = f"**{cells[3]}**"
+        print(f"| {row['size']} | {row['batch']} | " + " | ".join(cells) + " |")
+
+
 def _summary(rows: list[dict]) -> None:
     r = rows[0]
     print(
@@ -290,6 +337,7 @@ def main() -> None:
     if rows:
         _table(rows, name, "median")
         _table(rows, name, "min")
+        _ops_table(rows)
         _summary(rows)
     load = max(load_before, os.getloadavg()[0])
     print(f"\nLoad average (1 min) around the run: {load_before:.1f} before, {os.getloadavg()[0]:.1f} after.")

@@ -10,12 +10,14 @@ bottom-centre 1216x352 crop). Methods:
 * ``Jacobi-CG``: the paper's solver, a plain Jacobi-preconditioned CG at tol 1e-5, written simply in torch.
 
 Run: ``python benchmarks/bench_poisson.py`` (about two minutes on a 2-core CPU); ``--quick`` for fewer repeats;
-``--large`` adds the 2048x2048 convergence table. Times are medians; ratios are against ``poisson_prior``.
+``--large`` adds the 2048x2048 convergence table; ``--device cuda`` runs ``poisson_prior`` and Jacobi-CG on a GPU
+(synchronised before every clock reading). Times are medians; ratios are against ``poisson_prior``.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import pathlib
 import statistics
 import sys
@@ -133,26 +135,37 @@ def kitti_real():
     return (tasks[0]["gt"], tasks[0]["sparse"], tasks[0]["relative"]) if tasks else None
 
 
-def run_case(name: str, depth, sparse, relative, repeats: int, rows: list):
+def run_case(name: str, depth, sparse, relative, repeats: int, rows: list, device: torch.device):
     guide, _, _ = align_scale_shift(relative, sparse, d_max=80.0)
     exact = torch.from_numpy(poisson_prior_scipy(guide, sparse)).float()
     frac = float((sparse > 0).float().mean())
     print(f"\n## {name}: {tuple(guide.shape[-2:])}, {100 * frac:.1f} % of pixels known")
     results = []
-    t_ours, (out, info) = _median_time(lambda: poisson_prior(guide, sparse, return_info=True), repeats)
-    results.append(("poisson_prior (tol 1e-6)", t_ours, (out - exact).abs().max().item(), int(info.iterations[0])))
-    t, (out, info) = _median_time(lambda: poisson_prior(guide, sparse, tol=1e-4, return_info=True), repeats)
-    results.append(("poisson_prior (tol 1e-4)", t, (out - exact).abs().max().item(), int(info.iterations[0])))
+    gd, sd = guide.to(device), sparse.to(device)
+
+    def err(out):
+        return (out.cpu() - exact).abs().max().item()
+
+    def ours(**kw):
+        return poisson_prior(gd, sd, return_info=True, **kw)
+
+    t_ours, (out, info) = _median_time(ours, repeats, device)
+    results.append(("poisson_prior (tol 1e-6)", t_ours, err(out), int(info.iterations[0])))
+    t, (out, info) = _median_time(lambda: ours(tol=1e-4), repeats, device)
+    results.append(("poisson_prior (tol 1e-4)", t, err(out), int(info.iterations[0])))
     batch = 8
-    gb, sb = guide.expand(batch, -1, -1, -1).contiguous(), sparse.expand(batch, -1, -1, -1).contiguous()
-    t, outb = _median_time(lambda: poisson_prior(gb, sb), max(repeats // 2, 1))
-    results.append((f"poisson_prior batch {batch}, per frame", t / batch, (outb - exact).abs().max().item(), None))
+    gb, sb = gd.expand(batch, -1, -1, -1).contiguous(), sd.expand(batch, -1, -1, -1).contiguous()
+    t, outb = _median_time(lambda: poisson_prior(gb, sb), max(repeats // 2, 1), device)
+    results.append((f"poisson_prior batch {batch}, per frame", t / batch, err(outb), None))
     t, _ = _median_time(lambda: poisson_prior_scipy(guide, sparse), max(repeats // 2, 1))
     results.append(("scipy spsolve (exact)", t, 0.0, None))
-    t, (out, its) = _median_time(lambda: pyamg_solve(guide, sparse), max(repeats // 2, 1))
-    results.append(("pyamg SA + CG, tol 1e-5", t, (out - exact).abs().max().item(), its))
-    t, (out, its) = _median_time(lambda: jacobi_cg(guide, sparse), max(repeats // 2, 1))
-    results.append(("Jacobi-CG (paper), tol 1e-5", t, (out - exact).abs().max().item(), its))
+    if importlib.util.find_spec("pyamg") is not None:
+        t, (out, its) = _median_time(lambda: pyamg_solve(guide, sparse), max(repeats // 2, 1))
+        results.append(("pyamg SA + CG, tol 1e-5", t, (out - exact).abs().max().item(), its))
+    else:
+        print("(pyamg is not installed: its row is left out)")
+    t, (out, its) = _median_time(lambda: jacobi_cg(gd, sd), max(repeats // 2, 1), device)
+    results.append(("Jacobi-CG (paper), tol 1e-5", t, err(out), its))
     print("| method | time [ms] | ratio to poisson_prior | max error vs exact [mm] | iterations |")
     print("| --- | ---: | ---: | ---: | ---: |")
     for label, t, err, its in results:
@@ -194,16 +207,19 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer repeats")
     parser.add_argument("--large", action="store_true", help="add the 2048x2048 convergence table")
+    parser.add_argument("--device", default="cpu", help="where poisson_prior and Jacobi-CG run (scipy, pyamg: CPU)")
     args = parser.parse_args()
     repeats = 3 if args.quick else 9
+    device = torch.device(args.device)
     torch.set_num_threads(max(torch.get_num_threads(), 1))
-    print(f"# bench_poisson: torch {torch.__version__}, {torch.get_num_threads()} threads, CPU")
+    where = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
+    print(f"# bench_poisson: torch {torch.__version__}, {torch.get_num_threads()} threads, {where}")
     rows: list = []
-    run_case("KITTI-like (generated street, simulated 64-beam LiDAR)", *kitti_like(), repeats, rows)
-    run_case("NYU-like (generated room, 500 random points)", *nyu_like(), repeats, rows)
+    run_case("KITTI-like (generated street, simulated 64-beam LiDAR)", *kitti_like(), repeats, rows, device)
+    run_case("NYU-like (generated room, 500 random points)", *nyu_like(), repeats, rows, device)
     real = kitti_real()
     if real is not None:
-        run_case("KITTI real LiDAR pattern (shared/data frame 5)", *real, repeats, rows)
+        run_case("KITTI real LiDAR pattern (shared/data frame 5)", *real, repeats, rows, device)
     else:
         print("\n(../shared/data absent: the real KITTI case is skipped)")
     if args.large:

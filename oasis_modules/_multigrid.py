@@ -15,8 +15,9 @@ The preconditioner is one symmetric V(1,1)-cycle of an aggregation multigrid:
 
 * levels are built by summing 2x2 blocks of cells (1x2 or 2x1 once a side is down to two cells);
 * the coarse operator is the exact Galerkin product :math:`P^T A P` for the piecewise-constant prolongation ``P``,
-  which stays a 5-point operator with variable edge weights and an extra Dirichlet diagonal, scaled by
-  ``_COARSE_SCALE`` (piecewise-constant aggregation over-estimates the coarse operator by about two);
+  which stays a 5-point operator with variable edge weights and an extra Dirichlet diagonal, with the edges scaled by
+  ``_EDGE_SCALE`` and the Dirichlet mass by ``_DIRICHLET_SCALE`` (piecewise-constant aggregation over-estimates the
+  coarse operator by about two);
 * the smoother is red-black Gauss-Seidel, red then black before the coarse correction and black then red after it,
   which keeps the cycle symmetric; the coarsest level (at most ``_MAX_DENSE`` cells) is solved exactly by a dense
   inverse.
@@ -27,6 +28,12 @@ V-cycle, so the conjugate-gradient iteration is guaranteed to converge; the scal
 Vectors live in a flat, padded layout per level: ``(B, (Hs + 2) * (Ws + 1))``, one zero row above and below the
 ``Hs x Ws`` cells and one zero column after each row, so that the four neighbours of every cell are contiguous slices
 at offsets ``+-1`` and ``+-(Ws + 1)``. Values at padding and at inactive cells are always zero.
+
+The cycle is written for few, fixed operations, since on a GPU each one is a kernel launch and the small levels cost
+nothing but launches: every level owns zero-initialised work vectors whose neighbour views are made once, the
+smoother's weights are stored already divided by the diagonal of their colour (a Gauss-Seidel half-sweep is then four
+fused multiply-adds), and every operation writes into a work vector (``out=``). One V-cycle costs 24 operations per
+level and none to make views; the coarsest level is one batched matrix product.
 """
 
 from __future__ import annotations
@@ -40,6 +47,40 @@ _DIRICHLET_SCALE = 0.9
 _MAX_DENSE = 512
 
 
+class _Vec:
+    """A zero-initialised flat padded work vector of one level, with its core and its four neighbour views."""
+
+    def __init__(self, batch: int, hs: int, ws: int, like: torch.Tensor) -> None:
+        wp = ws + 1
+        n = hs * wp
+        self.data = like.new_zeros(batch, (hs + 2) * wp)
+        d = self.data
+        self.core = d[:, wp : wp + n]
+        self.nbrs = (d[:, wp + 1 : wp + 1 + n], d[:, wp - 1 : wp - 1 + n], d[:, 2 * wp : 2 * wp + n], d[:, :n])
+        self.cells = d.view(batch, hs + 2, wp)[:, 1 : hs + 1, :ws]
+
+
+def _stencil(out: torch.Tensor, base: torch.Tensor | None, weights, nbrs) -> None:
+    """``out = base + sum_q w_q x_q`` over the east, west, south and north neighbour views ``nbrs``."""
+    (w_e, w_w, w_s, w_n), (x_e, x_w, x_s, x_n) = weights, nbrs
+    if base is None:
+        torch.mul(w_e, x_e, out=out)
+    else:
+        torch.addcmul(base, w_e, x_e, out=out)
+    out.addcmul_(w_w, x_w).addcmul_(w_s, x_s).addcmul_(w_n, x_n)
+
+
+def _unit_stencil(out: torch.Tensor, base: torch.Tensor | None, scale: torch.Tensor, nbrs, scratch) -> None:
+    """``out = base + scale * sum_q x_q``: the finest level, whose edges all weigh 1 between unknown cells."""
+    x_e, x_w, x_s, x_n = nbrs
+    torch.add(x_e, x_w, out=scratch)
+    scratch.add_(x_s).add_(x_n)
+    if base is None:
+        torch.mul(scale, scratch, out=out)
+    else:
+        torch.addcmul(base, scale, scratch, out=out)
+
+
 @dataclass
 class _Level:
     """One level of the hierarchy in the flat padded layout (see the module docstring)."""
@@ -49,12 +90,15 @@ class _Level:
     fy: int = 1
     fx: int = 1
     act: torch.Tensor = field(default=None)  # (B, L) 1 at active cells
-    act_r: torch.Tensor = field(default=None)  # (B, L) 1 at active red cells
     diag: torch.Tensor = field(default=None)  # (B, L)
     inv_r: torch.Tensor = field(default=None)  # (B, L) 1 / diag at active red cells
     inv_b: torch.Tensor = field(default=None)  # (B, L) 1 / diag at active black cells
-    weights: tuple[torch.Tensor, ...] | None = None  # core-length (E, W, S, N) edge weights; None: unit weights
+    # core-length (E, W, S, N) edge weights divided by the diagonal, at black and at red cells; None: unit weights
+    w_black: tuple[torch.Tensor, ...] | None = None
+    w_red: tuple[torch.Tensor, ...] | None = None
     dense_inv: torch.Tensor | None = None  # (B, n, n) exact inverse on the coarsest level
+    rin: object = None  # the level's input work vector (a _Vec; (B, n) on the coarsest level); None on the finest
+    ec: torch.Tensor | None = None  # (B, n, 1) the coarsest level's solution
 
     @property
     def wp(self) -> int:
@@ -78,37 +122,8 @@ class _Level:
         self.cells(out).copy_(cells)
         return out
 
-    def neighbour_sum(self, x: torch.Tensor, base: torch.Tensor | None = None) -> torch.Tensor:
-        """``base + sum_q w_pq x_q`` over the 4 neighbours ``q`` of every cell.
-
-        ``x`` must be zero at padding. The result has zero padding rows and junk at the padding columns and at
-        inactive cells: callers mask it.
-        """
-        wp, n = self.wp, self.n
-        out = torch.empty_like(x)
-        out[:, :wp].zero_()
-        out[:, wp + n :].zero_()
-        core = out[:, wp : wp + n]
-        east, west = x[:, wp + 1 : wp + 1 + n], x[:, wp - 1 : wp - 1 + n]
-        south, north = x[:, 2 * wp : 2 * wp + n], x[:, :n]
-        if self.weights is None:
-            if base is None:
-                torch.add(east, west, out=core)
-            else:
-                torch.add(base[:, wp : wp + n], east, out=core).add_(west)
-            core.add_(south).add_(north)
-        else:
-            w_e, w_w, w_s, w_n = self.weights
-            if base is None:
-                torch.mul(w_e, east, out=core)
-            else:
-                torch.addcmul(base[:, wp : wp + n], w_e, east, out=core)
-            core.addcmul_(w_w, west).addcmul_(w_s, south).addcmul_(w_n, north)
-        return out
-
-    def apply(self, x: torch.Tensor) -> torch.Tensor:
-        """``A x`` for a vector that is zero off the active cells; zero off the active cells."""
-        return (self.diag * x).sub_(self.neighbour_sum(x).mul_(self.act))
+    def core(self, x: torch.Tensor) -> torch.Tensor:
+        return x[:, self.wp : self.wp + self.n]
 
 
 def _edge_total(w_e: torch.Tensor, w_s: torch.Tensor) -> torch.Tensor:
@@ -126,7 +141,6 @@ def _finish_level(lv: _Level, act, diag, w_e, w_s) -> None:
     cols = torch.arange(lv.wp, device=dev, dtype=torch.int32).view(1, -1)
     red = ((rows + cols + 1) & 1).to(act.dtype).view(1, -1)  # cell (i, j) sits on row i + 1: red when i + j even
     lv.act = lv.flat(act)
-    lv.act_r = lv.act * red
     lv.diag = lv.flat(diag)
     inv = lv.act / lv.diag.clamp_min(torch.finfo(act.dtype).tiny)
     lv.inv_r = inv * red
@@ -134,14 +148,11 @@ def _finish_level(lv: _Level, act, diag, w_e, w_s) -> None:
     if w_e is None:  # finest level: unit weights between unknown neighbours
         return
     wp, n = lv.wp, lv.n
-    e_full = lv.flat(w_e)
-    s_full = lv.flat(w_s)
-    lv.weights = (
-        e_full[:, wp : wp + n].contiguous(),
-        e_full[:, wp - 1 : wp - 1 + n].contiguous(),
-        s_full[:, wp : wp + n].contiguous(),
-        s_full[:, :n].contiguous(),
-    )
+    e_full, s_full = lv.flat(w_e), lv.flat(w_s)
+    raw = (e_full[:, wp : wp + n], e_full[:, wp - 1 : wp - 1 + n], s_full[:, wp : wp + n], s_full[:, :n])
+    inv_b, inv_r = lv.core(lv.inv_b), lv.core(lv.inv_r)
+    lv.w_black = tuple(w * inv_b for w in raw)
+    lv.w_red = tuple(w * inv_r for w in raw)
 
 
 def _build_dense_inverse(lv: _Level, act: torch.Tensor, diag: torch.Tensor, w_e: torch.Tensor, w_s: torch.Tensor):
@@ -160,8 +171,47 @@ def _build_dense_inverse(lv: _Level, act: torch.Tensor, diag: torch.Tensor, w_e:
     lv.dense_inv = inv * a[:, :, None] * a[:, None, :]
 
 
+class _Work:
+    """The work vectors of one level and the views of them one V-cycle uses (made once, at build time)."""
+
+    def __init__(self, lv: _Level, coarse: _Level, batch: int) -> None:
+        like = lv.act
+        self.zr, self.rb, self.zb, self.z, self.t = (_Vec(batch, lv.hs, lv.ws, like) for _ in range(5))
+        self.scratch = like.new_zeros(batch, lv.n) if lv.w_black is None else None
+        self.inv_r_core, self.inv_b_core = lv.core(lv.inv_r), lv.core(lv.inv_b)
+        hc, wc = lv.hs // lv.fy, lv.ws // lv.fx
+
+        def blocks(cells: torch.Tensor) -> torch.Tensor:
+            return cells.unflatten(2, (wc, lv.fx)).unflatten(1, (hc, lv.fy))
+
+        t_blocks, d_blocks = blocks(self.t.cells), blocks(lv.cells(lv.diag))
+        # the (a, c) child of every block, for the restriction: sum over a block of D t
+        self.children = [(d_blocks[:, :, a, :, c], t_blocks[:, :, a, :, c]) for a in range(lv.fy) for c in range(lv.fx)]
+        self.z_blocks, self.act_blocks = blocks(self.z.cells), blocks(lv.cells(lv.act))
+        if coarse.dense_inv is not None:  # the coarsest level: plain (B, n) vectors, no padding
+            coarse.rin = like.new_zeros(batch, coarse.hs * coarse.ws)
+            coarse.ec = like.new_zeros(batch, coarse.hs * coarse.ws, 1)
+            self.restricted = coarse.rin.view(batch, coarse.hs, coarse.ws)[:, :hc, :wc]
+            ec_cells = coarse.ec.view(batch, coarse.hs, coarse.ws)
+        else:
+            coarse.rin = _Vec(batch, coarse.hs, coarse.ws, like)
+            self.restricted = coarse.rin.cells[:, :hc, :wc]
+            ec_cells = None  # set by the coarse level's own _Work: its t vector holds its result
+        self.ec_cells = ec_cells
+        self.hc, self.wc = hc, wc
+
+    def link(self, coarse_work: _Work) -> None:
+        self.ec_cells = coarse_work.t.cells
+
+    @property
+    def ec(self) -> torch.Tensor:
+        return self.ec_cells[:, : self.hc, : self.wc].unsqueeze(2).unsqueeze(4)
+
+
 class MultigridHierarchy:
     """The multigrid hierarchy of a batch of unknown masks.
+
+    It owns work vectors, so one hierarchy serves one solve at a time.
 
     Args:
         unknown: ``(B, H, W)`` bool, the unknown pixels; the caller guarantees that every connected part touches a
@@ -211,6 +261,12 @@ class MultigridHierarchy:
                 break
             act, dirichlet, w_e, w_s = self._coarsen(act, dirichlet, w_e, w_s, fy, fx)
             hs, ws = hs // fy, ws // fx
+        self._work = [_Work(self.levels[k], self.levels[k + 1], b) for k in range(len(self.levels) - 1)]
+        for fine, coarse in zip(self._work[:-1], self._work[1:], strict=True):
+            fine.link(coarse)
+        self._ec = [wk.ec for wk in self._work]
+        lv0 = self.levels[0]
+        self._act_core = lv0.core(lv0.act)
 
     @staticmethod
     def _coarsen(act, dirichlet, w_e, w_s, fy, fx):
@@ -242,48 +298,62 @@ class MultigridHierarchy:
         return self.levels[0].cells(x)[:, : self.height, : self.width]
 
     # ---------------------------------------------------------------------------------------------- cycle
-    def _restrict(self, k: int, res: torch.Tensor) -> torch.Tensor:
-        lv, lc = self.levels[k], self.levels[k + 1]
-        fine = lv.cells(res)
-        out = res.new_zeros(res.shape[0], lc.length)
-        view = lc.cells(out)[:, : lv.hs // lv.fy, : lv.ws // lv.fx]
-        parts = [fine[:, a :: lv.fy, c :: lv.fx] for a in range(lv.fy) for c in range(lv.fx)]
-        if len(parts) == 1:
-            view.copy_(parts[0])
-            return out
-        torch.add(parts[0], parts[1], out=view)
-        for p in parts[2:]:
-            view.add_(p)
-        return out
+    def _half_sweep(self, k: int, out: _Vec, base: torch.Tensor | None, black: bool, src: _Vec) -> None:
+        """One colour's Gauss-Seidel update ``out = base + D^-1 sum_q w_q src_q`` on that colour's cells."""
+        lv, wk = self.levels[k], self._work[k]
+        if lv.w_black is None:
+            scale = wk.inv_b_core if black else wk.inv_r_core
+            _unit_stencil(out.core, base, scale, src.nbrs, wk.scratch)
+        else:
+            _stencil(out.core, base, lv.w_black if black else lv.w_red, src.nbrs)
 
-    def _prolong_add(self, k: int, z: torch.Tensor, ec: torch.Tensor) -> None:
-        lv, lc = self.levels[k], self.levels[k + 1]
-        b = z.shape[0]
-        hc, wc = lv.hs // lv.fy, lv.ws // lv.fx
-        zc = lv.cells(z).unflatten(2, (wc, lv.fx)).unflatten(1, (hc, lv.fy))
-        ac = lv.cells(lv.act).unflatten(2, (wc, lv.fx)).unflatten(1, (hc, lv.fy))
-        ecv = lc.cells(ec)[:, :hc, :wc].reshape(b, hc, 1, wc, 1)
-        zc.addcmul_(ac, ecv)
-
-    def vcycle(self, r: torch.Tensor, k: int = 0) -> torch.Tensor:
-        """One symmetric V(1,1)-cycle applied to ``r`` (zero off the active cells), from a zero initial guess."""
+    def _cycle(self, k: int, r: torch.Tensor) -> torch.Tensor:
+        """The V-cycle from level ``k`` for ``r`` (flat padded, zero off the active cells); returns a work vector."""
         lv = self.levels[k]
         if lv.dense_inv is not None:
+            return torch.bmm(lv.dense_inv, lv.rin.unsqueeze(2), out=lv.ec)
+        wk = self._work[k]
+        # pre-smoothing from z = 0: red cells, then black cells
+        torch.mul(lv.inv_r, r, out=wk.zr.data)
+        torch.mul(lv.inv_b, r, out=wk.rb.data)
+        self._half_sweep(k, wk.zb, wk.rb.core, True, wk.zr)
+        # the residual is zero at black cells; at red cells it is D (D^-1 sum_q w_q zb_q)
+        self._half_sweep(k, wk.t, None, False, wk.zb)
+        (d0, t0), *rest = wk.children
+        torch.mul(d0, t0, out=wk.restricted)
+        for d, t in rest:
+            wk.restricted.addcmul_(d, t)
+        nxt = self.levels[k + 1]
+        self._cycle(k + 1, nxt.rin if nxt.dense_inv is not None else nxt.rin.data)
+        # coarse correction, then post-smoothing: black cells, then red cells
+        torch.add(wk.zr.data, wk.zb.data, out=wk.z.data)
+        wk.z_blocks.addcmul_(wk.act_blocks, self._ec[k])
+        self._half_sweep(k, wk.zb, wk.rb.core, True, wk.z)
+        self._half_sweep(k, wk.t, wk.zr.core, False, wk.zb)
+        if k == 0:
+            return torch.add(wk.t.data, wk.zb.data)
+        return wk.t.data.add_(wk.zb.data)
+
+    def vcycle(self, r: torch.Tensor) -> torch.Tensor:
+        """One symmetric V(1,1)-cycle applied to ``r`` (zero off the active cells), from a zero initial guess.
+
+        Returns a new vector.
+        """
+        if self.levels[0].dense_inv is not None:
+            lv = self.levels[0]
             cells = lv.cells(r).reshape(r.shape[0], -1, 1)
-            sol = torch.bmm(lv.dense_inv, cells).reshape(r.shape[0], lv.hs, lv.ws)
-            return lv.flat(sol)
-        zr = lv.inv_r * r
-        zb = lv.neighbour_sum(zr, base=r).mul_(lv.inv_b)
-        res = lv.neighbour_sum(zb).mul_(lv.act_r)
-        z = zr.add_(zb)
-        ec = self.vcycle(self._restrict(k, res), k + 1)
-        self._prolong_add(k, z, ec)
-        zb = lv.neighbour_sum(z, base=r).mul_(lv.inv_b)
-        zr = lv.neighbour_sum(zb, base=r).mul_(lv.inv_r)
-        return zr.add_(zb)
+            return lv.flat(torch.bmm(lv.dense_inv, cells).view(r.shape[0], lv.hs, lv.ws))
+        return self._cycle(0, r)
 
     def apply(self, x: torch.Tensor) -> torch.Tensor:
-        return self.levels[0].apply(x)
+        """``A x`` on the finest level for ``x`` zero off the active cells; zero off the active cells."""
+        lv = self.levels[0]
+        wp, n = lv.wp, lv.n
+        out = lv.diag * x
+        nb = torch.add(x[:, wp + 1 : wp + 1 + n], x[:, wp - 1 : wp - 1 + n])
+        nb.add_(x[:, 2 * wp : 2 * wp + n]).add_(x[:, :n])
+        out[:, wp : wp + n].addcmul_(self._act_core, nb, value=-1.0)
+        return out
 
 
 @dataclass
@@ -311,7 +381,7 @@ def pcg_solve(
     stopped (checked on the host every ``check_every`` iterations) or after ``max_iter`` iterations.
     """
     h = hierarchy
-    b = h.to_flat(rhs) * h.levels[0].act
+    b = h.to_flat(rhs).mul_(h.levels[0].act)
     x = torch.zeros_like(b)
     r = b.clone()
     b_norm2 = _vecdot(b, b)
@@ -322,19 +392,20 @@ def pcg_solve(
     p = z.clone()
     rz = _vecdot(r, z)
     tiny = torch.finfo(b.dtype).tiny
+    zero = torch.zeros((), dtype=b.dtype, device=b.device)
     for it in range(max_iter):
         if it % check_every == 0 and not bool(active.any()):
             break
         ap = h.apply(p)
-        p_ap = _vecdot(p, ap)
-        alpha = torch.where(active, rz / p_ap.clamp_min(tiny), torch.zeros_like(rz))
+        # a sample that has stopped takes steps of length 0: alpha = beta = 0 keeps x and r as they are
+        alpha = torch.where(active, rz / _vecdot(p, ap).clamp_min_(tiny), zero)
         x.addcmul_(alpha, p)
         r.addcmul_(alpha, ap, value=-1.0)
         iterations += active.squeeze(1)
-        active = active & (_vecdot(r, r) > threshold)
+        active &= _vecdot(r, r) > threshold
         z = h.vcycle(r)
         rz_new = _vecdot(r, z)
-        beta = torch.where(active, rz_new / rz.clamp_min(tiny), torch.zeros_like(rz))
+        beta = torch.where(active, rz_new / rz.clamp_min_(tiny), zero)
         p = z.addcmul_(beta, p)
         rz = rz_new
     true_r = b - h.apply(x)

@@ -40,6 +40,22 @@ def _weighted_fit(x: torch.Tensor, y: torch.Tensor, w: torch.Tensor) -> tuple[to
     return a, my - a * mx
 
 
+def _moment_fit(moments: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`_weighted_fit` from the columns ``[1, x, y, x^2, x y]`` ``(B, N, 5)`` of centred ``x, y``.
+
+    One matrix product gives the five weighted sums, so a reweighting step costs a handful of operations; ``x`` and
+    ``y`` are centred beforehand so that the sums do not cancel.
+    """
+    s = torch.bmm(w.unsqueeze(1), moments).squeeze(1)  # (B, 5)
+    s0 = s[:, :1].clamp_min(torch.finfo(s.dtype).tiny)
+    # s0 * [sum w x^2, sum w x y] - sum w x * [sum w x, sum w y] = s0^2 * [var, cov]
+    var_cov = torch.addcmul(s0 * s[:, 3:5], s[:, 1:2], s[:, 1:3], value=-1.0)
+    var, cov = var_cov.unbind(1)
+    degenerate = var <= torch.finfo(s.dtype).eps * (s0[:, 0] * s[:, 3]).clamp_min(torch.finfo(s.dtype).tiny)
+    a = torch.where(degenerate, 0.0, cov / var)
+    return a, (s[:, 2] - a * s[:, 1]) / s0[:, 0]
+
+
 def _pack_anchors(
     rel: torch.Tensor, s: torch.Tensor, valid: torch.Tensor, n: int
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -149,17 +165,22 @@ def align_scale_shift(
     w0 = valid.to(work)
     if robust:
         with torch.no_grad():
+            y_size = y.abs().amax(1, keepdim=True)
+            floor = (1e-6 * y_size).clamp_min(torch.finfo(work).tiny)  # of |residual|, in the L1 start
+            sigma_floor = (1e-9 * y_size).clamp_min(torch.finfo(work).tiny)  # of the Cauchy scale
+            n_valid = w0.sum(1, keepdim=True)
+            xc = (x - (w0 * x).sum(1, keepdim=True) / n_valid) * w0
+            yc = (y - (w0 * y).sum(1, keepdim=True) / n_valid) * w0
+            moments = torch.stack([w0, xc, yc, xc * xc, xc * yc], 2)
             w = w0
             for step in range(_ROBUST_STEPS):
-                a, c = _weighted_fit(x, y, w)
-                res = y - (a[:, None] * x + c[:, None])
+                a, c = _moment_fit(moments, w)
+                res = yc - torch.addcmul(c[:, None], a[:, None], xc)
                 if step < _ROBUST_STEPS // 3:  # L1 start: robust, no scale estimate needed
-                    floor = 1e-6 * y.abs().amax(1, keepdim=True).clamp_min(torch.finfo(work).tiny)
-                    w = w0 / res.abs().clamp_min(floor)
+                    w = w0 / res.abs().clamp_min_(floor)
                 else:
-                    sigma = _robust_scale(res, valid)[:, None]
-                    sigma = sigma.clamp_min(1e-9 * y.abs().amax(1, keepdim=True)).clamp_min(torch.finfo(work).tiny)
-                    w = w0 / (1.0 + (res / (_CAUCHY_C * sigma)) ** 2)
+                    scale = (_CAUCHY_C * _robust_scale(res, valid)[:, None]).clamp_min_(_CAUCHY_C * sigma_floor)
+                    w = w0 / res.div_(scale).square_().add_(1.0)
         scale, shift = _weighted_fit(x, y, w)
     else:
         scale, shift = _weighted_fit(x, y, w0)

@@ -238,20 +238,33 @@ class HyperbolicAffinityRefiner(nn.Module):
         r = n // 2
         h, w = init.shape[-2:]
         centre = (n * n) // 2
-        taps = weights.unbind(1)  # one (B, H, W) map per window offset
-        tether = (taps[centre] * init[:, 0]).unsqueeze(1)  # W(p, p) D0(p), the same every iteration
+        taps = [tap.unsqueeze(1) for tap in weights.unbind(1)]  # one (B, 1, H, W) map per window offset
+        tether = taps[centre] * init  # W(p, p) D0(p), the same every iteration
         keep = 1 - anchor_w
         anchored = anchor_w * sparse
+        offsets = [divmod(j, n) for j in range(n * n) if j != centre]
+        taps = [taps[j] for j in range(n * n) if j != centre]
         depth = init
-        for _ in range(steps):
-            padded = nnf.pad(depth, (r, r, r, r))
-            mixed = tether
-            for j, tap in enumerate(taps):
-                if j == centre:
-                    continue
-                dy, dx = divmod(j, n)
-                mixed = torch.addcmul(mixed, tap.unsqueeze(1), padded[..., dy : dy + h, dx : dx + w])
-            depth = keep * mixed + anchored
+        if torch.is_grad_enabled() and any(t.requires_grad for t in (weights, init, sparse, anchor_w)):
+            # autograd keeps every step's shifted views: a new padded map per step
+            for _ in range(steps):
+                padded = nnf.pad(depth, (r, r, r, r))
+                mixed = tether
+                for tap, (dy, dx) in zip(taps, offsets, strict=True):
+                    mixed = torch.addcmul(mixed, tap, padded[..., dy : dy + h, dx : dx + w])
+                depth = torch.addcmul(anchored, keep, mixed)
+            return depth
+        # no graph: one padded buffer whose shifted views are made once, refilled in place every step
+        padded = nnf.pad(depth, (r, r, r, r))
+        interior = padded[..., r : r + h, r : r + w]
+        shifted = [padded[..., dy : dy + h, dx : dx + w] for dy, dx in offsets]
+        for step in range(steps):
+            if step:
+                interior.copy_(depth)
+            mixed = torch.addcmul(tether, taps[0], shifted[0])
+            for tap, view in zip(taps[1:], shifted[1:], strict=True):
+                mixed.addcmul_(tap, view)
+            depth = torch.addcmul(anchored, keep, mixed)
         return depth
 
     def forward(

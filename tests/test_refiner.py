@@ -98,16 +98,24 @@ def _reference(refiner, features, init, sparse, steps):
     return out
 
 
+_GRAD_MODES = {"graph": torch.enable_grad, "no_grad": torch.no_grad, "inference_mode": torch.inference_mode}
+
+
+@pytest.mark.parametrize("mode", list(_GRAD_MODES))
 @pytest.mark.parametrize("kernel_sizes", [(3, 5), (3,), (5, 1, 3)])
-def test_matches_a_naive_pixel_loop(kernel_sizes):
+def test_matches_a_naive_pixel_loop(kernel_sizes, mode):
+    # without a graph the propagation refills one padded buffer in place; with one it builds a new map per step
     torch.manual_seed(0)
     refiner = _randomise(HyperbolicAffinityRefiner(4, kernel_sizes=kernel_sizes, iterations=3, embed_dim=3))
     features, init, sparse = _inputs(b=2, c=4, h=5, w=7)
-    ours = refiner(features, init, sparse)
+    with _GRAD_MODES[mode]():
+        ours = refiner(features, init, sparse)
+    assert ours.requires_grad == (mode == "graph")
     np.testing.assert_allclose(
         ours.detach().double().numpy(), _reference(refiner, features, init, sparse, 3), rtol=2e-5
     )
-    ours64 = refiner.double()(features.double(), init.double(), sparse.double())
+    with _GRAD_MODES[mode]():
+        ours64 = refiner.double()(features.double(), init.double(), sparse.double())
     assert ours64.dtype == torch.float64
     np.testing.assert_allclose(ours64.detach().numpy(), _reference(refiner, features, init, sparse, 3), rtol=1e-10)
 
