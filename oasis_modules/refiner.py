@@ -184,30 +184,28 @@ class HyperbolicAffinityRefiner(nn.Module):
             emb_pad = nnf.pad(emb, (r, r, r, r))
             inv_pad = nnf.pad(inv, (r, r, r, r))
 
-            # u = sqrt(c) d_c(h_p, h_{p+o}) on the n x n window, computed once per unordered pair of pixels:
-            # u_{-o}(p) = u_o(p - o).
-            zero = torch.zeros_like(inv)
-            dist: dict[tuple[int, int], torch.Tensor] = {(0, 0): zero}
-            for dy in range(0, r + 1):
-                for dx in range(-r, r + 1):
-                    if dy == 0 and dx <= 0:
-                        continue
+            # u_o(p) = sqrt(c) d_c(h_p, h_{p+o}) on the n x n window, computed once per unordered pair of pixels:
+            # for the half window o > 0 (row-major after the centre), then u_{-o}(p) = u_o(p - o) by symmetry.
+            half = [(dy, dx) for dy in range(r + 1) for dx in range(-r, r + 1) if dy > 0 or dx > 0]
+            # a neighbour outside the image gets u = _FAR, so its weight exp(-huge) is 0 (a finite value: no
+            # inf * 0 in the gradients): the bias of p + o is 0 inside the image and _FAR outside
+            outside = nnf.pad(torch.zeros_like(inv), (r, r, r, r), value=_FAR)
+            upper = []
+            for dy in range(r + 1):  # one window row at a time: few operations, temporaries of n maps
+                args, bias = [], []
+                for dx in range(-r, r + 1) if dy > 0 else range(1, r + 1):
                     ys, xs = slice(r + dy, r + dy + h), slice(r + dx, r + dx + w)
                     diff_sq = (emb - emb_pad[..., ys, xs]).square().sum(1, keepdim=True)
-                    u = _arcosh1p(diff_sq * inv * inv_pad[..., ys, xs])
-                    dist[(dy, dx)] = u
-                    dist[(-dy, -dx)] = nnf.pad(u, (r, r, r, r))[..., r - dy : r - dy + h, r - dx : r - dx + w]
-            u_all = torch.cat([dist[(dy, dx)] for dy in range(-r, r + 1) for dx in range(-r, r + 1)], 1)
-            u_all = u_all.view(b, n, n, h, w)
-
-            # neighbours inside the image, per window offset: (n, n, H, W)
-            offs = torch.arange(-r, r + 1, device=features.device)
-            rows = torch.arange(h, device=features.device).view(1, h) + offs.view(n, 1)
-            cols = torch.arange(w, device=features.device).view(1, w) + offs.view(n, 1)
-            inside = ((rows >= 0) & (rows < h)).view(n, 1, h, 1) & ((cols >= 0) & (cols < w)).view(1, n, 1, w)
-
-            # out-of-image neighbours get weight exp(-huge) = 0 (a finite value: no inf * 0 in the gradients)
-            u_all = torch.where(inside, u_all, _FAR)
+                    args.append(diff_sq * inv * inv_pad[..., ys, xs])
+                    bias.append(outside[..., ys, xs])
+                upper.append(_arcosh1p(torch.cat(args, 1)) + torch.cat(bias, 1))
+            upper = torch.cat(upper, 1)  # (B, n^2 // 2, H, W)
+            # u_{-o}(p) = u_o(p - o), and _FAR where p - o is outside the image
+            upper_pad = nnf.pad(upper, (r, r, r, r), value=_FAR)
+            lower = [
+                upper_pad[:, i : i + 1, r - dy : r - dy + h, r - dx : r - dx + w] for i, (dy, dx) in enumerate(half)
+            ]
+            u_all = torch.cat([*lower[::-1], torch.zeros_like(inv), upper], 1).view(b, n, n, h, w)
 
             # softmax_q(-d / tau_k) without the max shift: the centre's logit is 0 and every other one is <= 0, so
             # every row sum is >= 1. Largest kernel first; the smaller ones add into the centre of its window.
