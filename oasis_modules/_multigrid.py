@@ -32,7 +32,7 @@ at offsets ``+-1`` and ``+-(Ws + 1)``. Values at padding and at inactive cells a
 The cycle is written for few, fixed operations, since on a GPU each one is a kernel launch and the small levels cost
 nothing but launches: every level owns zero-initialised work vectors whose neighbour views are made once, the
 smoother's weights are stored already divided by the diagonal of their colour (a Gauss-Seidel half-sweep is then four
-fused multiply-adds), and every operation writes into a work vector (``out=``). One V-cycle costs 24 operations per
+fused multiply-adds), and every operation writes into a work vector (``out=``). One V-cycle costs 23 operations per
 level and none to make views; the coarsest level is one batched matrix product.
 """
 
@@ -93,6 +93,7 @@ class _Level:
     diag: torch.Tensor = field(default=None)  # (B, L)
     inv_r: torch.Tensor = field(default=None)  # (B, L) 1 / diag at active red cells
     inv_b: torch.Tensor = field(default=None)  # (B, L) 1 / diag at active black cells
+    inv: torch.Tensor = field(default=None)  # (B, L) 1 / diag at active cells
     # core-length (E, W, S, N) edge weights divided by the diagonal, at black and at red cells; None: unit weights
     w_black: tuple[torch.Tensor, ...] | None = None
     w_red: tuple[torch.Tensor, ...] | None = None
@@ -142,9 +143,9 @@ def _finish_level(lv: _Level, act, diag, w_e, w_s) -> None:
     red = ((rows + cols + 1) & 1).to(act.dtype).view(1, -1)  # cell (i, j) sits on row i + 1: red when i + j even
     lv.act = lv.flat(act)
     lv.diag = lv.flat(diag)
-    inv = lv.act / lv.diag.clamp_min(torch.finfo(act.dtype).tiny)
-    lv.inv_r = inv * red
-    lv.inv_b = inv.sub_(lv.inv_r)
+    lv.inv = lv.act / lv.diag.clamp_min(torch.finfo(act.dtype).tiny)
+    lv.inv_r = lv.inv * red
+    lv.inv_b = lv.inv - lv.inv_r
     if w_e is None:  # finest level: unit weights between unknown neighbours
         return
     wp, n = lv.wp, lv.n
@@ -176,7 +177,7 @@ class _Work:
 
     def __init__(self, lv: _Level, coarse: _Level, batch: int) -> None:
         like = lv.act
-        self.zr, self.rb, self.zb, self.z, self.t = (_Vec(batch, lv.hs, lv.ws, like) for _ in range(5))
+        self.zr, self.q, self.z, self.t, self.y = (_Vec(batch, lv.hs, lv.ws, like) for _ in range(5))
         self.scratch = like.new_zeros(batch, lv.n) if lv.w_black is None else None
         self.inv_r_core, self.inv_b_core = lv.core(lv.inv_r), lv.core(lv.inv_b)
         hc, wc = lv.hs // lv.fy, lv.ws // lv.fx
@@ -298,14 +299,14 @@ class MultigridHierarchy:
         return self.levels[0].cells(x)[:, : self.height, : self.width]
 
     # ---------------------------------------------------------------------------------------------- cycle
-    def _half_sweep(self, k: int, out: _Vec, base: torch.Tensor | None, black: bool, src: _Vec) -> None:
-        """One colour's Gauss-Seidel update ``out = base + D^-1 sum_q w_q src_q`` on that colour's cells."""
+    def _half_sweep(self, k: int, out: torch.Tensor, base: torch.Tensor | None, black: bool, src: _Vec) -> None:
+        """One colour's Gauss-Seidel update ``out = base + D^-1 sum_q w_q src_q`` (cores) on that colour's cells."""
         lv, wk = self.levels[k], self._work[k]
         if lv.w_black is None:
             scale = wk.inv_b_core if black else wk.inv_r_core
-            _unit_stencil(out.core, base, scale, src.nbrs, wk.scratch)
+            _unit_stencil(out, base, scale, src.nbrs, wk.scratch)
         else:
-            _stencil(out.core, base, lv.w_black if black else lv.w_red, src.nbrs)
+            _stencil(out, base, lv.w_black if black else lv.w_red, src.nbrs)
 
     def _cycle(self, k: int, r: torch.Tensor) -> torch.Tensor:
         """The V-cycle from level ``k`` for ``r`` (flat padded, zero off the active cells); returns a work vector."""
@@ -313,26 +314,26 @@ class MultigridHierarchy:
         if lv.dense_inv is not None:
             return torch.bmm(lv.dense_inv, lv.rin.unsqueeze(2), out=lv.ec)
         wk = self._work[k]
-        # pre-smoothing from z = 0: red cells, then black cells
+        # pre-smoothing from z = 0, red cells then black cells, into one vector: z = q + D^-1 sum_q w_q zr_q with
+        # q = D^-1 r and zr its red part (the neighbours of a black cell are red, and the weights at red cells are 0)
         torch.mul(lv.inv_r, r, out=wk.zr.data)
-        torch.mul(lv.inv_b, r, out=wk.rb.data)
-        self._half_sweep(k, wk.zb, wk.rb.core, True, wk.zr)
-        # the residual is zero at black cells; at red cells it is D (D^-1 sum_q w_q zb_q)
-        self._half_sweep(k, wk.t, None, False, wk.zb)
+        torch.mul(lv.inv, r, out=wk.q.data)
+        self._half_sweep(k, wk.z.core, wk.q.core, True, wk.zr)
+        # the residual is zero at black cells; at red cells it is D (D^-1 sum_q w_q z_q)
+        self._half_sweep(k, wk.t.core, None, False, wk.z)
         (d0, t0), *rest = wk.children
         torch.mul(d0, t0, out=wk.restricted)
         for d, t in rest:
             wk.restricted.addcmul_(d, t)
         nxt = self.levels[k + 1]
         self._cycle(k + 1, nxt.rin if nxt.dense_inv is not None else nxt.rin.data)
-        # coarse correction, then post-smoothing: black cells, then red cells
-        torch.add(wk.zr.data, wk.zb.data, out=wk.z.data)
+        # coarse correction, then post-smoothing: black cells (y: new black values, q = D^-1 r at red cells), then
+        # red cells, y + D^-1 sum_q w_q y_q, which keeps the black values
         wk.z_blocks.addcmul_(wk.act_blocks, self._ec[k])
-        self._half_sweep(k, wk.zb, wk.rb.core, True, wk.z)
-        self._half_sweep(k, wk.t, wk.zr.core, False, wk.zb)
-        if k == 0:
-            return torch.add(wk.t.data, wk.zb.data)
-        return wk.t.data.add_(wk.zb.data)
+        self._half_sweep(k, wk.y.core, wk.q.core, True, wk.z)
+        out = wk.y.data.clone() if k == 0 else wk.t.data  # the caller of level 0 keeps the result: a new vector
+        self._half_sweep(k, lv.core(out), wk.y.core, False, wk.y)
+        return out
 
     def vcycle(self, r: torch.Tensor) -> torch.Tensor:
         """One symmetric V(1,1)-cycle applied to ``r`` (zero off the active cells), from a zero initial guess.
