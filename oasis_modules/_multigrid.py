@@ -19,8 +19,8 @@ The preconditioner is one symmetric V(1,1)-cycle of an aggregation multigrid:
   ``_EDGE_SCALE`` and the Dirichlet mass by ``_DIRICHLET_SCALE`` (piecewise-constant aggregation over-estimates the
   coarse operator by about two);
 * the smoother is red-black Gauss-Seidel, red then black before the coarse correction and black then red after it,
-  which keeps the cycle symmetric; the coarsest level (at most ``_MAX_DENSE`` cells) is solved exactly by a dense
-  inverse.
+  which keeps the cycle symmetric; the coarsest level (at most ``_MAX_DENSE`` cells) is solved exactly with the
+  Cholesky factor of its dense matrix.
 
 Any symmetric positive definite coarse operator with a convergent symmetric smoother gives a symmetric positive definite
 V-cycle, so the conjugate-gradient iteration is guaranteed to converge; the scaling only changes its speed.
@@ -33,7 +33,7 @@ The cycle is written for few, fixed operations, since on a GPU each one is a ker
 nothing but launches: every level owns zero-initialised work vectors whose neighbour views are made once, the
 smoother's weights are stored already divided by the diagonal of their colour (a Gauss-Seidel half-sweep is then four
 fused multiply-adds), and every operation writes into a work vector (``out=``). One V-cycle costs 23 operations per
-level and none to make views; the coarsest level is one batched matrix product.
+level and none to make views; the coarsest level is one batched pair of triangular solves.
 """
 
 from __future__ import annotations
@@ -97,7 +97,7 @@ class _Level:
     # core-length (E, W, S, N) edge weights divided by the diagonal, at black and at red cells; None: unit weights
     w_black: tuple[torch.Tensor, ...] | None = None
     w_red: tuple[torch.Tensor, ...] | None = None
-    dense_inv: torch.Tensor | None = None  # (B, n, n) exact inverse on the coarsest level
+    dense_chol: torch.Tensor | None = None  # (B, n, n) Cholesky factor of the coarsest level's operator
     rin: object = None  # the level's input work vector (a _Vec; (B, n) on the coarsest level); None on the finest
     ec: torch.Tensor | None = None  # (B, n, 1) the coarsest level's solution
 
@@ -156,7 +156,7 @@ def _finish_level(lv: _Level, act, diag, w_e, w_s) -> None:
     lv.w_red = tuple(w * inv_r for w in raw)
 
 
-def _build_dense_inverse(lv: _Level, act: torch.Tensor, diag: torch.Tensor, w_e: torch.Tensor, w_s: torch.Tensor):
+def _build_dense_factor(lv: _Level, act: torch.Tensor, diag: torch.Tensor, w_e: torch.Tensor, w_s: torch.Tensor):
     b, hs, ws = diag.shape
     n = hs * ws
     a = act.reshape(b, n)
@@ -167,9 +167,10 @@ def _build_dense_inverse(lv: _Level, act: torch.Tensor, diag: torch.Tensor, w_e:
     if s is not None and s.shape[1] > 0:
         off = off + torch.diag_embed(s, offset=ws)
     mat = mat - off - off.transpose(1, 2)
-    # Cholesky, not LU: the matrix is SPD, and batched LU in some MKL builds fails once torch.set_num_threads was called
-    inv = torch.cholesky_inverse(torch.linalg.cholesky(mat))
-    lv.dense_inv = inv * a[:, :, None] * a[:, None, :]
+    # Cholesky, not LU: the matrix is SPD, and batched LU in some MKL builds fails after torch.set_num_threads.
+    # Inactive cells have identity rows and no edges, so their solution is 0 for the 0 right-hand side they get. The
+    # factor is kept, not an inverse: two triangular solves per cycle cost less than inverting once (O(n^3)).
+    lv.dense_chol = torch.linalg.cholesky(mat)
 
 
 class _Work:
@@ -189,7 +190,7 @@ class _Work:
         # the (a, c) child of every block, for the restriction: sum over a block of D t
         self.children = [(d_blocks[:, :, a, :, c], t_blocks[:, :, a, :, c]) for a in range(lv.fy) for c in range(lv.fx)]
         self.z_blocks, self.act_blocks = blocks(self.z.cells), blocks(lv.cells(lv.act))
-        if coarse.dense_inv is not None:  # the coarsest level: plain (B, n) vectors, no padding
+        if coarse.dense_chol is not None:  # the coarsest level: plain (B, n) vectors, no padding
             coarse.rin = like.new_zeros(batch, coarse.hs * coarse.ws)
             coarse.ec = like.new_zeros(batch, coarse.hs * coarse.ws, 1)
             self.restricted = coarse.rin.view(batch, coarse.hs, coarse.ws)[:, :hc, :wc]
@@ -258,7 +259,7 @@ class MultigridHierarchy:
             _finish_level(lv, act, diag, None if unit else w_e, None if unit else w_s)
             self.levels.append(lv)
             if dense:
-                _build_dense_inverse(lv, act, diag, w_e, w_s)
+                _build_dense_factor(lv, act, diag, w_e, w_s)
                 break
             act, dirichlet, w_e, w_s = self._coarsen(act, dirichlet, w_e, w_s, fy, fx)
             hs, ws = hs // fy, ws // fx
@@ -311,8 +312,8 @@ class MultigridHierarchy:
     def _cycle(self, k: int, r: torch.Tensor) -> torch.Tensor:
         """The V-cycle from level ``k`` for ``r`` (flat padded, zero off the active cells); returns a work vector."""
         lv = self.levels[k]
-        if lv.dense_inv is not None:
-            return torch.bmm(lv.dense_inv, lv.rin.unsqueeze(2), out=lv.ec)
+        if lv.dense_chol is not None:
+            return torch.cholesky_solve(lv.rin.unsqueeze(2), lv.dense_chol, out=lv.ec)
         wk = self._work[k]
         # pre-smoothing from z = 0, red cells then black cells, into one vector: z = q + D^-1 sum_q w_q zr_q with
         # q = D^-1 r and zr its red part (the neighbours of a black cell are red, and the weights at red cells are 0)
@@ -326,7 +327,7 @@ class MultigridHierarchy:
         for d, t in rest:
             wk.restricted.addcmul_(d, t)
         nxt = self.levels[k + 1]
-        self._cycle(k + 1, nxt.rin if nxt.dense_inv is not None else nxt.rin.data)
+        self._cycle(k + 1, nxt.rin if nxt.dense_chol is not None else nxt.rin.data)
         # coarse correction, then post-smoothing: black cells (y: new black values, q = D^-1 r at red cells), then
         # red cells, y + D^-1 sum_q w_q y_q, which keeps the black values
         wk.z_blocks.addcmul_(wk.act_blocks, self._ec[k])
@@ -340,10 +341,10 @@ class MultigridHierarchy:
 
         Returns a new vector.
         """
-        if self.levels[0].dense_inv is not None:
+        if self.levels[0].dense_chol is not None:
             lv = self.levels[0]
             cells = lv.cells(r).reshape(r.shape[0], -1, 1)
-            return lv.flat(torch.bmm(lv.dense_inv, cells).view(r.shape[0], lv.hs, lv.ws))
+            return lv.flat(torch.cholesky_solve(cells, lv.dense_chol).view(r.shape[0], lv.hs, lv.ws))
         return self._cycle(0, r)
 
     def apply(self, x: torch.Tensor) -> torch.Tensor:
