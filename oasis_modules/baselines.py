@@ -11,7 +11,8 @@ import numpy as np
 import torch
 
 from oasis_modules._checks import check_depth_map
-from oasis_modules._multigrid import MultigridHierarchy, pcg_solve
+from oasis_modules._multigrid import MultigridHierarchy
+from oasis_modules._pcg import pcg_solve
 from oasis_modules.poisson import _check_every, _neighbour_sum, anchor_mask
 
 __all__ = ["laplace_fill", "morphological_fill", "nearest_fill"]

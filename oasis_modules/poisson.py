@@ -14,7 +14,8 @@ from oasis_modules._checks import (
     check_same_shape_device,
     compute_dtype,
 )
-from oasis_modules._multigrid import MultigridHierarchy, pcg_solve
+from oasis_modules._multigrid import MultigridHierarchy
+from oasis_modules._pcg import pcg_solve
 
 __all__ = ["DEFAULT_MAX_ITER", "PoissonInfo", "poisson_prior"]
 
