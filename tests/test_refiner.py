@@ -331,11 +331,14 @@ def _tiny():
     return refiner, _inputs(b=1, c=5, h=10, w=13)
 
 
-def test_torch_export_with_dynamic_size():
+@pytest.mark.parametrize("grad", [True, False], ids=["graph", "no_grad"])
+def test_torch_export_with_dynamic_size(grad):
+    # without autograd the propagation refills a padded buffer in place: export must trace that too
     refiner, (features, init, sparse) = _tiny()
     h, w = torch.export.Dim("h", min=2, max=1024), torch.export.Dim("w", min=2, max=2048)
     spec = {2: h, 3: w}
-    program = torch.export.export(refiner, (features, init, sparse), dynamic_shapes=(spec, spec, spec))
+    with torch.set_grad_enabled(grad):
+        program = torch.export.export(refiner, (features, init, sparse), dynamic_shapes=(spec, spec, spec))
     for size in ((10, 13), (17, 6)):
         f, d, s = _inputs(b=1, c=5, h=size[0], w=size[1], seed=3)
         torch.testing.assert_close(program.module()(f, d, s), refiner(f, d, s))
@@ -356,6 +359,13 @@ def test_torch_compile_inductor():
     refiner = HyperbolicAffinityRefiner(5, kernel_sizes=(3,), iterations=2, embed_dim=3).eval()
     compiled = torch.compile(refiner, fullgraph=True)
     torch.testing.assert_close(compiled(features, init, sparse), refiner(features, init, sparse))
+
+
+def test_torch_compile_without_autograd():
+    refiner, (features, init, sparse) = _tiny()
+    compiled = torch.compile(refiner, backend="aot_eager", fullgraph=True)
+    with torch.no_grad():
+        torch.testing.assert_close(compiled(features, init, sparse), refiner(features, init, sparse))
 
 
 def test_onnx_export_matches(tmp_path):
