@@ -48,13 +48,12 @@ _MAX_DENSE = 512
 
 
 class _Vec:
-    """A zero-initialised flat padded work vector of one level, with its core and its four neighbour views."""
+    """A flat padded work vector ``data`` ``(B, L)`` of one level (zero), with its core and its four neighbour views."""
 
-    def __init__(self, batch: int, hs: int, ws: int, like: torch.Tensor) -> None:
-        wp = ws + 1
+    def __init__(self, data: torch.Tensor, hs: int, ws: int) -> None:
+        batch, wp = data.shape[0], ws + 1
         n = hs * wp
-        self.data = like.new_zeros(batch, (hs + 2) * wp)
-        d = self.data
+        self.data = d = data
         self.core = d[:, wp : wp + n]
         self.nbrs = (d[:, wp + 1 : wp + 1 + n], d[:, wp - 1 : wp - 1 + n], d[:, 2 * wp : 2 * wp + n], d[:, :n])
         self.cells = d.view(batch, hs + 2, wp)[:, 1 : hs + 1, :ws]
@@ -118,10 +117,9 @@ class _Level:
         return x.view(x.shape[0], self.hs + 2, self.wp)[:, 1 : self.hs + 1, : self.ws]
 
     def flat(self, cells: torch.Tensor) -> torch.Tensor:
-        """A new flat padded vector holding ``cells`` ``(B, Hs, Ws)``."""
-        out = cells.new_zeros(cells.shape[0], self.length)
-        self.cells(out).copy_(cells)
-        return out
+        """A new flat padded vector holding ``cells`` ``(B, Hs', Ws')`` (at most ``Hs x Ws``, zero beyond)."""
+        b, h, w = cells.shape
+        return torch.nn.functional.pad(cells, (0, self.wp - w, 1, self.hs + 1 - h)).view(b, self.length)
 
     def core(self, x: torch.Tensor) -> torch.Tensor:
         return x[:, self.wp : self.wp + self.n]
@@ -150,10 +148,9 @@ def _finish_level(lv: _Level, act, diag, w_e, w_s) -> None:
         return
     wp, n = lv.wp, lv.n
     e_full, s_full = lv.flat(w_e), lv.flat(w_s)
-    raw = (e_full[:, wp : wp + n], e_full[:, wp - 1 : wp - 1 + n], s_full[:, wp : wp + n], s_full[:, :n])
-    inv_b, inv_r = lv.core(lv.inv_b), lv.core(lv.inv_r)
-    lv.w_black = tuple(w * inv_b for w in raw)
-    lv.w_red = tuple(w * inv_r for w in raw)
+    raw = torch.stack([e_full[:, wp : wp + n], e_full[:, wp - 1 : wp - 1 + n], s_full[:, wp : wp + n], s_full[:, :n]])
+    lv.w_black = tuple(raw * lv.core(lv.inv_b))  # four (B, n) views each
+    lv.w_red = tuple(raw * lv.core(lv.inv_r))
 
 
 def _build_dense_factor(lv: _Level, act: torch.Tensor, diag: torch.Tensor, w_e: torch.Tensor, w_s: torch.Tensor):
@@ -178,7 +175,7 @@ class _Work:
 
     def __init__(self, lv: _Level, coarse: _Level, batch: int) -> None:
         like = lv.act
-        self.zr, self.q, self.z, self.t, self.y = (_Vec(batch, lv.hs, lv.ws, like) for _ in range(5))
+        self.zr, self.q, self.z, self.t, self.y = (_Vec(v, lv.hs, lv.ws) for v in like.new_zeros(5, batch, lv.length))
         self.scratch = like.new_zeros(batch, lv.n) if lv.w_black is None else None
         self.inv_r_core, self.inv_b_core = lv.core(lv.inv_r), lv.core(lv.inv_b)
         hc, wc = lv.hs // lv.fy, lv.ws // lv.fx
@@ -196,7 +193,7 @@ class _Work:
             self.restricted = coarse.rin.view(batch, coarse.hs, coarse.ws)[:, :hc, :wc]
             ec_cells = coarse.ec.view(batch, coarse.hs, coarse.ws)
         else:
-            coarse.rin = _Vec(batch, coarse.hs, coarse.ws, like)
+            coarse.rin = _Vec(like.new_zeros(batch, coarse.length), coarse.hs, coarse.ws)
             self.restricted = coarse.rin.cells[:, :hc, :wc]
             ec_cells = None  # set by the coarse level's own _Work: its t vector holds its result
         self.ec_cells = ec_cells
@@ -290,10 +287,7 @@ class MultigridHierarchy:
     # ---------------------------------------------------------------------------------------------- layout
     def to_flat(self, image: torch.Tensor) -> torch.Tensor:
         """``(B, H, W)`` image to the finest level's flat padded vector."""
-        lv = self.levels[0]
-        out = image.new_zeros(image.shape[0], lv.length)
-        lv.cells(out)[:, : self.height, : self.width].copy_(image)
-        return out
+        return self.levels[0].flat(image)
 
     def from_flat(self, x: torch.Tensor) -> torch.Tensor:
         """The finest level's flat padded vector to a ``(B, H, W)`` image."""

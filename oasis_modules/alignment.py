@@ -46,14 +46,15 @@ def _moment_fit(moments: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, t
     One matrix product gives the five weighted sums, so a reweighting step costs a handful of operations; ``x`` and
     ``y`` are centred beforehand so that the sums do not cancel.
     """
+    tiny = torch.finfo(moments.dtype).tiny
     s = torch.bmm(w.unsqueeze(1), moments).squeeze(1)  # (B, 5)
-    s0 = s[:, :1].clamp_min(torch.finfo(s.dtype).tiny)
+    s0 = s[:, 0].clamp_min(tiny)
     # s0 * [sum w x^2, sum w x y] - sum w x * [sum w x, sum w y] = s0^2 * [var, cov]
-    var_cov = torch.addcmul(s0 * s[:, 3:5], s[:, 1:2], s[:, 1:3], value=-1.0)
+    var_cov = torch.addcmul(s0[:, None] * s[:, 3:5], s[:, 1:2], s[:, 1:3], value=-1.0)
     var, cov = var_cov.unbind(1)
-    degenerate = var <= torch.finfo(s.dtype).eps * (s0[:, 0] * s[:, 3]).clamp_min(torch.finfo(s.dtype).tiny)
-    a = torch.where(degenerate, 0.0, cov / var)
-    return a, (s[:, 2] - a * s[:, 1]) / s0[:, 0]
+    # a constant x has xc = 0 exactly, so var = cov = 0 and a = 0 (the final fit treats near-constant x exactly)
+    a = cov / var.clamp_min(tiny)
+    return a, torch.addcmul(s[:, 2], a, s[:, 1], value=-1.0) / s0
 
 
 def _pack_anchors(
@@ -76,8 +77,7 @@ def _farthest(s: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:
 
 def _robust_scale(res: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """1.4826 * median absolute residual over the valid entries of every row (a robust standard deviation)."""
-    med = torch.where(valid, res.abs(), torch.full_like(res, float("nan"))).nanmedian(dim=1).values
-    return 1.4826 * med
+    return 1.4826 * torch.where(valid, res.abs(), float("nan")).nanmedian(dim=1).values
 
 
 def align_scale_shift(
@@ -179,7 +179,7 @@ def align_scale_shift(
                 if step < _ROBUST_STEPS // 3:  # L1 start: robust, no scale estimate needed
                     w = w0 / res.abs().clamp_min_(floor)
                 else:
-                    scale = (_CAUCHY_C * _robust_scale(res, valid)[:, None]).clamp_min_(_CAUCHY_C * sigma_floor)
+                    scale = _robust_scale(res, valid)[:, None].mul_(_CAUCHY_C).clamp_min_(_CAUCHY_C * sigma_floor)
                     w = w0 / res.div_(scale).square_().add_(1.0)
         scale, shift = _weighted_fit(x, y, w)
     else:
