@@ -244,6 +244,22 @@ def test_gradient_matches_dense_adjoint():
     np.testing.assert_allclose(sparse.grad.numpy().ravel(), (ms.T @ wn) * mask.numpy().ravel(), atol=1e-8)
 
 
+def test_repeated_backward_through_one_solve_is_exact():
+    # forward and every backward reuse the solver's work vectors: no state may carry over from one solve to the next
+    guide, sparse, mask = _case("lidar64", h=40, w=72)
+    guide.requires_grad_()
+    out = poisson_prior(guide, sparse, tol=1e-12)
+    grads = []
+    for seed in (1, 2, 1):
+        w = torch.randn(out.shape, generator=torch.Generator().manual_seed(seed), dtype=out.dtype)
+        (g,) = torch.autograd.grad((out * w).sum(), guide, retain_graph=True)
+        grads.append(g)
+    torch.testing.assert_close(grads[2], grads[0], rtol=0, atol=1e-12)
+    assert not torch.allclose(grads[1], grads[0])
+    # a second forward on the same inputs gives the first one's result
+    torch.testing.assert_close(poisson_prior(guide, sparse, tol=1e-12), out, rtol=0, atol=1e-12)
+
+
 def test_gradient_is_zero_at_missing_sparse_and_finite_with_nan_holes():
     guide, sparse, mask = _case("uniform500", h=24, w=30)
     sparse = sparse.clone()
