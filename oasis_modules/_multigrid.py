@@ -304,7 +304,10 @@ class MultigridHierarchy:
             _stencil(out, base, lv.w_black if black else lv.w_red, src.nbrs)
 
     def _cycle(self, k: int, r: torch.Tensor) -> torch.Tensor:
-        """The V-cycle from level ``k`` for ``r`` (flat padded, zero off the active cells); returns a work vector."""
+        """The V-cycle from level ``k`` for ``r`` (flat padded, zero off the active cells).
+
+        Returns a work vector of the level, except at level 0, whose caller keeps the result: a new vector there.
+        """
         lv = self.levels[k]
         if lv.dense_chol is not None:
             return torch.cholesky_solve(lv.rin.unsqueeze(2), lv.dense_chol, out=lv.ec)
@@ -326,7 +329,7 @@ class MultigridHierarchy:
         # red cells, y + D^-1 sum_q w_q y_q, which keeps the black values
         wk.z_blocks.addcmul_(wk.act_blocks, self._ec[k])
         self._half_sweep(k, wk.y.core, wk.q.core, True, wk.z)
-        out = wk.y.data.clone() if k == 0 else wk.t.data  # the caller of level 0 keeps the result: a new vector
+        out = wk.y.data.clone() if k == 0 else wk.t.data
         self._half_sweep(k, lv.core(out), wk.y.core, False, wk.y)
         return out
 

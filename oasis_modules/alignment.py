@@ -179,8 +179,8 @@ def align_scale_shift(
                 if step < _ROBUST_STEPS // 3:  # L1 start: robust, no scale estimate needed
                     w = w0 / res.abs().clamp_min_(floor)
                 else:
-                    scale = _robust_scale(res, valid)[:, None].mul_(_CAUCHY_C).clamp_min_(_CAUCHY_C * sigma_floor)
-                    w = w0 / res.div_(scale).square_().add_(1.0)
+                    cauchy = _robust_scale(res, valid)[:, None].mul_(_CAUCHY_C).clamp_min_(_CAUCHY_C * sigma_floor)
+                    w = w0 / res.div_(cauchy).square_().add_(1.0)
         scale, shift = _weighted_fit(x, y, w)
     else:
         scale, shift = _weighted_fit(x, y, w0)
