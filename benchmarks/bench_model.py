@@ -47,9 +47,10 @@ import time
 import torch
 from torch import nn
 from torch.nn import functional as nnf
-from torch.utils._python_dispatch import TorchDispatchMode
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+
+from _opcount import count_ops  # noqa: E402
 
 from oasis_modules.losses import DepthCompletionLoss  # noqa: E402
 from oasis_modules.oasisdc import OASISDC  # noqa: E402
@@ -92,31 +93,6 @@ class CSPNRefiner(nn.Module):
 
 
 # ------------------------------------------------------------------------------------------ measuring
-_NO_KERNEL = {"aten::empty", "aten::empty_like", "aten::empty_strided", "aten::new_empty", "aten::lift_fresh"}
-
-
-class _OpCounter(TorchDispatchMode):
-    """Counts the ATen operations a block dispatches: all of them, and those that launch work (not views)."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.calls = 0
-        self.kernels = 0
-
-    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        self.calls += 1
-        if not func.is_view and func.name() not in _NO_KERNEL:
-            self.kernels += 1
-        return func(*args, **(kwargs or {}))
-
-
-def _count_ops(fn) -> dict:
-    """Operations of one run of ``fn``: on a GPU each ``kernels`` entry is at least one kernel launch."""
-    with _OpCounter() as counter:
-        fn()
-    return {"calls": counter.calls, "kernels": counter.kernels}
-
-
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
@@ -218,11 +194,11 @@ def measure(height: int, width: int, batch: int, device: torch.device, repeats: 
     model.eval()
     with torch.no_grad():
         res["ops"] = {
-            "prior": _count_ops(lambda: model.compute_prior(sparse, relative)),
-            "head": _count_ops(lambda: model.head(image, prior, guide, mask)),
-            "refiner": _count_ops(lambda: model.refiner(feats, init, sparse)),
-            "forward": _count_ops(lambda: model(image, sparse, relative)),
-            "cspn": _count_ops(lambda: cspn(feats, init, sparse)),
+            "prior": count_ops(lambda: model.compute_prior(sparse, relative)),
+            "head": count_ops(lambda: model.head(image, prior, guide, mask)),
+            "refiner": count_ops(lambda: model.refiner(feats, init, sparse)),
+            "forward": count_ops(lambda: model(image, sparse, relative)),
+            "cspn": count_ops(lambda: cspn(feats, init, sparse)),
         }
         res["prior_ms"] = _time_ms(lambda: model.compute_prior(sparse, relative), repeats, device)
         res["head_ms"] = _time_ms(lambda: model.head(image, prior, guide, mask), repeats, device)

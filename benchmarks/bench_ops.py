@@ -29,31 +29,19 @@ _STAGES = ("align", "poisson", "refiner", "forward")
 
 
 def _worker(repo: str, size: str) -> dict:
+    from _opcount import count_ops  # this checkout's counter: it imports only torch
+
     sys.path[:0] = [repo, str(pathlib.Path(repo) / "benchmarks")]
     import torch
-    from torch.utils._python_dispatch import TorchDispatchMode
 
     from oasis_modules.alignment import align_scale_shift
     from oasis_modules.oasisdc import OASISDC
     from oasis_modules.poisson import anchor_mask, poisson_prior
     from oasis_modules.synthetic import SyntheticDepthCompletion
 
-    no_kernel = {"aten::empty", "aten::empty_like", "aten::empty_strided", "aten::new_empty", "aten::lift_fresh"}
-
-    class Counter(TorchDispatchMode):
-        def __init__(self) -> None:
-            super().__init__()
-            self.calls = self.kernels = 0
-
-        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            self.calls += 1
-            self.kernels += not func.is_view and func.name() not in no_kernel
-            return func(*args, **(kwargs or {}))
-
     def count(fn) -> list[int]:
-        with Counter() as c:
-            fn()
-        return [c.kernels, c.calls]
+        ops = count_ops(fn)
+        return [ops["kernels"], ops["calls"]]
 
     def median_ms(fn, n: int) -> float:
         fn()

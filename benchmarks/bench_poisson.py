@@ -143,20 +143,20 @@ def run_case(name: str, depth, sparse, relative, repeats: int, rows: list, devic
     results = []
     gd, sd = guide.to(device), sparse.to(device)
 
-    def err(out):
+    def max_err(out):
         return (out.cpu() - exact).abs().max().item()
 
     def ours(**kw):
         return poisson_prior(gd, sd, return_info=True, **kw)
 
     t_ours, (out, info) = _median_time(ours, repeats, device)
-    results.append(("poisson_prior (tol 1e-6)", t_ours, err(out), int(info.iterations[0])))
+    results.append(("poisson_prior (tol 1e-6)", t_ours, max_err(out), int(info.iterations[0])))
     t, (out, info) = _median_time(lambda: ours(tol=1e-4), repeats, device)
-    results.append(("poisson_prior (tol 1e-4)", t, err(out), int(info.iterations[0])))
+    results.append(("poisson_prior (tol 1e-4)", t, max_err(out), int(info.iterations[0])))
     batch = 8
     gb, sb = gd.expand(batch, -1, -1, -1).contiguous(), sd.expand(batch, -1, -1, -1).contiguous()
     t, outb = _median_time(lambda: poisson_prior(gb, sb), max(repeats // 2, 1), device)
-    results.append((f"poisson_prior batch {batch}, per frame", t / batch, err(outb), None))
+    results.append((f"poisson_prior batch {batch}, per frame", t / batch, max_err(outb), None))
     t, _ = _median_time(lambda: poisson_prior_scipy(guide, sparse), max(repeats // 2, 1))
     results.append(("scipy spsolve (exact)", t, 0.0, None))
     if importlib.util.find_spec("pyamg") is not None:
@@ -165,7 +165,7 @@ def run_case(name: str, depth, sparse, relative, repeats: int, rows: list, devic
     else:
         print("(pyamg is not installed: its row is left out)")
     t, (out, its) = _median_time(lambda: jacobi_cg(gd, sd), max(repeats // 2, 1), device)
-    results.append(("Jacobi-CG (paper), tol 1e-5", t, err(out), its))
+    results.append(("Jacobi-CG (paper), tol 1e-5", t, max_err(out), its))
     print("| method | time [ms] | ratio to poisson_prior | max error vs exact [mm] | iterations |")
     print("| --- | ---: | ---: | ---: | ---: |")
     for label, t, err, its in results:
