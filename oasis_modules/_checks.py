@@ -144,19 +144,25 @@ def channels(value: object, name: str) -> tuple[int, ...]:
     return tuple(int(v) for v in value)
 
 
-def tensor_4d(x: object, name: str, channels: int | None = None, what: str = "") -> torch.Tensor:
-    """Check a floating ``(B, C, H, W)`` tensor, with ``C == channels`` when given."""
-    expected = f"(B, {channels if channels is not None else 'C'}, H, W)"
-    if not isinstance(x, torch.Tensor):
-        raise TypeCheckError(f"{name} must be a torch.Tensor of shape {expected}{what}, got {type(x).__name__}.")
-    if not x.is_floating_point():
-        raise TypeCheckError(f"{name} must be a floating point tensor, got dtype {x.dtype}.")
+def _shape_4d(x: torch.Tensor, name: str, channels: int | None, what: str = "") -> None:
+    """The ``(B, C, H, W)`` shape test of a tensor, with ``C == channels`` when given."""
     if x.ndim != 4 or (channels is not None and x.shape[1] != channels):
+        c = str(channels) if channels is not None else "C"
         raise ShapeError(
-            f"{name} must have shape {expected}{what}, got {tuple(x.shape)}.",
+            f"{name} must have shape (B, {c}, H, W){what}, got {tuple(x.shape)}.",
             actual_shape=list(x.shape),
-            expected_shape=["B", str(channels) if channels is not None else "C", "H", "W"],
+            expected_shape=["B", c, "H", "W"],
         )
+
+
+def tensor_4d(x: object, name: str, channels: int | None = None, what: str = "", floating: bool = True) -> torch.Tensor:
+    """Check a ``(B, C, H, W)`` tensor, with ``C == channels`` when given, floating unless ``floating=False``."""
+    if not isinstance(x, torch.Tensor):
+        c = channels if channels is not None else "C"
+        raise TypeCheckError(f"{name} must be a torch.Tensor of shape (B, {c}, H, W){what}, got {type(x).__name__}.")
+    if floating and not x.is_floating_point():
+        raise TypeCheckError(f"{name} must be a floating point tensor, got dtype {x.dtype}.")
+    _shape_4d(x, name, channels, what)
     return x
 
 
@@ -166,12 +172,7 @@ def mask_4d(x: object, name: str) -> torch.Tensor:
         raise TypeCheckError(f"{name} must be a bool or floating torch.Tensor of shape (B, 1, H, W).")
     if not (x.dtype == torch.bool or x.is_floating_point()):
         raise TypeCheckError(f"{name} must be a bool or floating point tensor, got dtype {x.dtype}.")
-    if x.ndim != 4 or x.shape[1] != 1:
-        raise ShapeError(
-            f"{name} must have shape (B, 1, H, W), got {tuple(x.shape)}.",
-            actual_shape=list(x.shape),
-            expected_shape=["B", "1", "H", "W"],
-        )
+    _shape_4d(x, name, 1)
     return x
 
 

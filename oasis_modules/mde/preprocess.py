@@ -9,6 +9,8 @@ from kornia.core.exceptions import ShapeError, TypeCheckError
 from kornia.enhance import normalize
 from kornia.geometry.transform import resize
 
+from oasis_modules import _checks as chk
+
 __all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "PATCH_SIZE", "depth_anything_input_size", "depth_anything_preprocess"]
 
 PATCH_SIZE = 14
@@ -68,14 +70,7 @@ def depth_anything_input_size(height: int, width: int, input_size: int = 518) ->
 
 def _check_images(images: object, name: str = "images") -> torch.Tensor:
     """Check a ``(B, 3, H, W)`` RGB batch: uint8, or floating in ``[0, 1]``; return it as a floating tensor."""
-    if not isinstance(images, torch.Tensor):
-        raise TypeCheckError(f"{name} must be a torch.Tensor of shape (B, 3, H, W), got {type(images).__name__}.")
-    if images.ndim != 4 or images.shape[1] != 3:
-        raise ShapeError(
-            f"{name} must have shape (B, 3, H, W) (RGB), got {tuple(images.shape)}.",
-            actual_shape=list(images.shape),
-            expected_shape=["B", "3", "H", "W"],
-        )
+    chk.tensor_4d(images, name, 3, " (RGB)", floating=False)
     if images.shape[0] == 0 or images.shape[-1] == 0 or images.shape[-2] == 0:
         raise ShapeError(
             f"{name} must not be empty, got shape {tuple(images.shape)}.",

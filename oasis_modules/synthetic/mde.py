@@ -21,6 +21,8 @@ import math
 import kornia
 import torch
 
+from oasis_modules import _checks as chk
+
 __all__ = ["SURROGATE_ABSREL", "fitted_absrel", "simulate_relative_depth"]
 
 SURROGATE_ABSREL = 0.08
@@ -68,8 +70,7 @@ def simulate_relative_depth(depth: torch.Tensor, strength: float = 1.0, seed: in
         True
 
     """
-    if depth.ndim != 4 or depth.shape[1] != 1:
-        raise ValueError(f"depth must have shape (B, 1, H, W), got {tuple(depth.shape)}.")
+    chk.tensor_4d(depth, "depth", 1)
     if not strength >= 0:
         raise ValueError(f"strength must be >= 0, got {strength!r}.")
     g = torch.Generator().manual_seed(seed)
