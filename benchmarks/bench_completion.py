@@ -1,16 +1,14 @@
-"""Completion accuracy and speed of every method: generated street scenes (several seeds) and the real samples.
+"""Completion accuracy and speed of every method on generated street scenes (several seeds).
 
-Synthetic part: for each seed, 20 training and ``--test`` held-out street scenes (176x608 by default, simulated LiDAR
-and monocular map); OASIS-DC is fine-tuned on 1 and on 10 of the training frames (100 / 300 steps on 96x192 crops,
-as in the demo); every method is scored on the held-out frames. The table gives the mean and the standard deviation
-over the seeds of the per-seed mean errors, and the median time per frame.
-
-Real part (when ``../shared/data`` exists): the tasks of ``benchmarks/real_samples.py`` (real images, real depth
-and LiDAR; the relative map is simulated, see that file), scored per set; the OASIS-DC rows use the models
-fine-tuned on the synthetic streets of the first seed (outdoor sets only): a simulation-to-real transfer.
+For each seed, 20 training and ``--test`` held-out street scenes (176x608 by default, simulated LiDAR and monocular
+map); OASIS-DC is fine-tuned on 1 and on 10 of the training frames with the recipe of
+:func:`lightning_app.recipe.finetune` (100 / 300 steps on 96x192 crops, as in the demo); every method is scored on
+the held-out frames. The table gives the mean and the standard deviation over the seeds of the per-seed mean errors,
+and the median time per frame. The real samples have their own script, ``benchmarks/bench_real_samples.py``, and the
+ablation and the 100-shot regime ``benchmarks/bench_ablation.py``.
 
 Run: ``python benchmarks/bench_completion.py`` (about 15 minutes on a quiet 2-core CPU); ``--quick`` for one seed
-and tiny scenes. It prints Markdown tables (paste them into docs/results.md).
+and tiny scenes. It prints a Markdown table (paste it into docs/results.md).
 """
 
 from __future__ import annotations
@@ -28,8 +26,8 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from lightning_app.demo import _finetune  # noqa: E402
 from lightning_app.evaluate import evaluate_dataset, method_table  # noqa: E402
+from lightning_app.recipe import finetune  # noqa: E402
 from oasis_modules.synthetic import SyntheticDepthCompletion  # noqa: E402
 
 
@@ -50,17 +48,6 @@ def _table(rows: dict[str, list[dict]], time_key: str = "seconds_per_frame") -> 
     return "\n".join(lines)
 
 
-class _Frames(torch.utils.data.Dataset):
-    def __init__(self, tasks):
-        self.tasks = tasks
-
-    def __len__(self):
-        return len(self.tasks)
-
-    def __getitem__(self, i):
-        return {k: (v[0] if isinstance(v, torch.Tensor) else v) for k, v in self.tasks[i].items()}
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
@@ -74,13 +61,13 @@ def main() -> None:
     h, w = size
     print(f"# bench_completion: torch {torch.__version__}, {torch.get_num_threads()} threads, CPU, {h}x{w} streets")
     rows: dict[str, list[dict]] = {}
-    first_models = None
     work = pathlib.Path(tempfile.mkdtemp(prefix="bench_completion_"))
     for seed in args.seeds:
         models, fit_time = {}, {}
         for shots in (1, 10):
             train = {"kind": "street", "height": h, "width": w, "size": 20, "seed": seed}
-            model, seconds = _finetune(shots, train, steps[shots], crop, seed, work / f"seed{seed}")
+            run_dir = work / f"seed{seed}" / str(shots)
+            model, seconds = finetune(shots, train, seed, run_dir, steps=steps[shots], crop=crop)
             models[f"OASIS-DC {shots}-shot"] = model
             fit_time[shots] = seconds
         test = SyntheticDepthCompletion("street", "test", args.test, height=h, width=w, seed=seed)
@@ -90,30 +77,8 @@ def main() -> None:
               f"evaluation {time.perf_counter() - t0:.0f} s")  # fmt: skip
         for name, r in results.items():
             rows.setdefault(name, []).append(r)
-        first_models = first_models or models
     print(f"\n## Synthetic streets: {len(args.seeds)} seeds x {args.test} held-out frames (mean ± std over seeds)\n")
     print(_table(rows))
-
-    from real_samples import real_tasks
-
-    tasks = real_tasks()
-    if not tasks:
-        print("\n(../shared/data absent: the real part is skipped)")
-        return
-    print("\n## Real samples (relative map simulated; OASIS-DC trained on synthetic streets, seed 0)\n")
-    lines = [
-        "| set | frames | method | RMSE [m] | MAE [m] | time per frame [ms] |",
-        "| --- | ---: | --- | ---: | ---: | ---: |",
-    ]
-    for set_name in dict.fromkeys(t["set"] for t in tasks):
-        mine = [t for t in tasks if t["set"] == set_name]
-        outdoor = set_name.startswith("kitti")
-        methods = method_table(mine[0]["d_max"], "disparity", first_models if outdoor else None)
-        res = evaluate_dataset(_Frames(mine), methods)
-        for name, r in res.items():
-            lines.append(f"| {set_name} | {r['frames']} | {name} | {r['rmse_m']:.3f} | {r['mae_m']:.3f} | "
-                         f"{1e3 * r['seconds_per_frame']:.0f} |")  # fmt: skip
-    print("\n".join(lines))
 
 
 if __name__ == "__main__":

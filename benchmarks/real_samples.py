@@ -1,7 +1,8 @@
 """The real RGB-D and LiDAR samples of ``../shared/data``, decoded with their documented units, as completion tasks.
 
-Each task is a dict of ``(1, C, H, W)`` tensors: ``image``, ``sparse`` (the input), ``gt`` (what is scored) and
-``relative``, plus ``name``, ``set`` and ``d_max``. What is real and what is simulated:
+Each task is a dict of ``(1, C, H, W)`` tensors: ``image``, ``sparse`` (the input), ``gt`` (what is scored),
+``relative`` (the leak-free simulated monocular map) and ``relative_oracle`` (the oracle-structure one), plus
+``name``, ``set``, ``d_max`` and ``seed`` (the surrogate's). What is real and what is simulated:
 
 * ``kitti_dc`` frames 5 and 82: real RGB, real 64-beam LiDAR (``velodyne_raw``) and real semi-dense ground truth, in
   the bottom-centre 1216x352 crop.
@@ -10,11 +11,17 @@ Each task is a dict of ``(1, C, H, W)`` tensors: ``image``, ``sparse`` (the inpu
   clipped at 10 m; those saturated pixels are not scored.
 * ``kitti_object`` (3 scans): real LiDAR projected with the frame's calibration; 80 % of the projected pixels are the
   input and the other 20 % are scored (hold-out evaluation: only LiDAR-visible surfaces are scored).
-* The **relative map is always simulated**: no monocular network can be run here. It is the surrogate of
-  :func:`oasis_modules.synthetic.simulate_relative_depth` applied to a harmonic densification of the ground truth
-  (of the 80 % input for the KITTI object scans, so that nothing of the scored points leaks in). It carries the
-  scene's structure the way a good monocular model would, with the surrogate's calibrated errors: a comparison with
-  it shows the machinery working on real geometry and real sensor patterns, not how a real network would do.
+* The **relative map is always simulated**: no monocular network can be run here. Both maps come from
+  :func:`oasis_modules.synthetic.surrogate_relative_map` at strength 1 (the recipe ``oasis-dc evaluate --surrogate``
+  uses too):
+
+  - ``relative`` (leak-free, what every method row uses): the surrogate of a harmonic densification of the
+    **sparse input**. Nothing that is scored enters it, but it also carries no structure the Laplace fill of the
+    input lacks, so the Poisson prior guided by it can at best match that fill; a real monocular network would add
+    the image's structure.
+  - ``relative_oracle`` (an upper bound, never a method result): the surrogate of a harmonic densification of the
+    **ground truth** (completed by the input where the ground truth is missing). It carries the scene's true
+    structure, the way a monocular model with perfect structure would, and has seen the scored pixels.
 """
 
 from __future__ import annotations
@@ -25,7 +32,6 @@ import cv2
 import numpy as np
 import torch
 
-from oasis_modules.baselines import laplace_fill
 from oasis_modules.data._io import read_depth_png, read_rgb
 from oasis_modules.data.crop import KITTI_CROP, crop_window
 from oasis_modules.data.formats import (
@@ -35,7 +41,7 @@ from oasis_modules.data.formats import (
     read_kitti_object_calib,
     read_kitti_velodyne,
 )
-from oasis_modules.synthetic import simulate_relative_depth, uniform_samples
+from oasis_modules.synthetic import surrogate_relative_map, uniform_samples
 
 __all__ = ["SHARED", "real_tasks"]
 
@@ -47,8 +53,13 @@ def _t(a: np.ndarray) -> torch.Tensor:
     return t.permute(2, 0, 1)[None] / 255.0 if t.ndim == 3 else t[None, None]
 
 
-def _relative(dense_from: torch.Tensor, seed: int) -> torch.Tensor:
-    return simulate_relative_depth(laplace_fill(dense_from), 1.0, seed=seed)
+def _maps(sparse: torch.Tensor, gt: torch.Tensor, seed: int) -> dict:
+    """The leak-free map (from ``sparse`` only), the oracle-structure map (from ``gt``) and their common seed."""
+    return {
+        "relative": surrogate_relative_map(sparse, 1.0, seed),
+        "relative_oracle": surrogate_relative_map(sparse, 1.0, seed, source="gt", gt=gt),
+        "seed": seed,
+    }
 
 
 def _crop(a: np.ndarray) -> np.ndarray:
@@ -63,7 +74,7 @@ def _kitti_dc(root: Path) -> list[dict]:
         sparse = _t(_crop(read_depth_png(root / "velodyne_raw" / f"{frame}.png", 256.0)))
         gt = _t(_crop(read_depth_png(root / "groundtruth" / f"{frame}.png", 256.0)))
         out.append(dict(set="kitti_dc", name=frame, image=image, sparse=sparse, gt=gt, d_max=80.0,
-                        relative=_relative(gt, i)))  # fmt: skip
+                        **_maps(sparse, gt, i)))  # fmt: skip
     return out
 
 
@@ -71,7 +82,7 @@ def _indoor(name: str, rgb: Path, gt: np.ndarray, d_max: float, seed: int, set_n
     gt_t = _t(gt)
     sparse = uniform_samples(gt_t, 500, seed=seed)
     return dict(set=set_name, name=name, image=_t(read_rgb(rgb)), sparse=sparse, gt=gt_t, d_max=d_max,
-                relative=_relative(gt_t, seed))  # fmt: skip
+                **_maps(sparse, gt_t, seed))  # fmt: skip
 
 
 def _nyu(root: Path) -> list[dict]:
@@ -104,9 +115,9 @@ def _kitti_object(root: Path) -> list[dict]:
         held = torch.rand(depth.shape, generator=g).numpy() < 0.2
         sparse = np.where(~held, depth, 0.0).astype(np.float32)
         target = np.where(held, depth, 0.0).astype(np.float32)
-        sparse_t = _t(sparse)
-        out.append(dict(set="kitti_object (hold-out)", name=frame, image=_t(rgb), sparse=sparse_t, gt=_t(target),
-                        d_max=80.0, relative=_relative(sparse_t, 20 + i)))  # fmt: skip
+        sparse_t, target_t = _t(sparse), _t(target)
+        out.append(dict(set="kitti_object (hold-out)", name=frame, image=_t(rgb), sparse=sparse_t, gt=target_t,
+                        d_max=80.0, **_maps(sparse_t, target_t, 20 + i)))  # fmt: skip
     return out
 
 

@@ -27,39 +27,6 @@ import torch
 __all__ = ["main"]
 
 
-def _finetune(shots: int, train_set_args: dict, steps: int, crop: tuple[int, int], seed: int, workdir: Path):
-    import lightning.pytorch as pl
-
-    from lightning_app.datamodule import DepthCompletionDataModule
-    from lightning_app.module import OASISLitModule
-
-    pl.seed_everything(seed, verbose=False)
-    data = DepthCompletionDataModule(
-        "synthetic",
-        dataset_args=train_set_args,
-        shots=shots,
-        subset_seed=seed,
-        subset_dir=str(workdir / "subsets"),
-        batch_size=2,
-        steps_per_epoch=max(steps // 4, 1),
-    )
-    module = OASISLitModule(d_max=80.0, train_crop=crop, lr=3e-3)
-    trainer = pl.Trainer(
-        max_steps=steps,
-        max_epochs=-1,
-        accelerator="cpu",
-        logger=False,
-        enable_checkpointing=False,
-        enable_progress_bar=False,
-        enable_model_summary=False,
-        limit_val_batches=0,
-        default_root_dir=str(workdir),
-    )
-    t0 = time.perf_counter()
-    trainer.fit(module, data)
-    return module.model.eval(), time.perf_counter() - t0
-
-
 def _panel(array: np.ndarray, title: str) -> np.ndarray:
     out = array.copy()
     cv2.rectangle(out, (0, 0), (8 + 9 * len(title), 20), (0, 0, 0), -1)
@@ -98,6 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fast", action="store_true", help="small scenes and short training, for CI (about 1 min)")
     args = parser.parse_args(argv)
     from lightning_app.evaluate import evaluate_dataset, format_table, method_table, write_results
+    from lightning_app.recipe import finetune, recipe_steps
     from lightning_app.writer import write_png_atomic
     from oasis_modules import PoissonPrior, poisson_prior
     from oasis_modules.synthetic import SyntheticDepthCompletion
@@ -106,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.fast:
         size, steps, crop, n_train, n_test = (48, 160), {1: 10, 10: 20}, (32, 64), 12, 2
     else:
-        size, steps, crop, n_train, n_test = (176, 608), {1: 100, 10: 300}, (96, 192), 20, 6
+        size, steps, crop, n_train, n_test = (176, 608), {1: recipe_steps(1), 10: recipe_steps(10)}, (96, 192), 20, 6
     h, w = size
     d_max = 80.0
     train_args = {"kind": "street", "height": h, "width": w, "size": n_train, "seed": args.seed}
@@ -131,7 +99,8 @@ def main(argv: list[str] | None = None) -> int:
 
     models = {}
     for shots in (1, 10):
-        model, seconds = _finetune(shots, train_args, steps[shots], crop, args.seed, args.out / "work")
+        workdir = args.out / "work" / f"{shots}shot"
+        model, seconds = finetune(shots, train_args, args.seed, workdir, steps=steps[shots], crop=crop)
         models[f"OASIS-DC {shots}-shot"] = model
         print(f"2. fine-tuned OASIS-DC on {shots} frame(s): {steps[shots]} steps in {seconds:.0f} s")
 

@@ -100,17 +100,27 @@ def format_table(results: dict[str, dict], reference: str = "Poisson prior (trai
     return "\n".join(lines) + "\n"
 
 
-def write_results(out: Path, results: dict[str, dict], header: str = "") -> tuple[Path, Path]:
+def write_results(
+    out: Path, results: dict[str, dict], header: str = "", reference: str = "Poisson prior (training-free)"
+) -> tuple[Path, Path]:
     """``table.md`` and ``results.json`` in ``out``, atomically."""
     out.mkdir(parents=True, exist_ok=True)
-    table = header + format_table(results)
+    table = header + format_table(results, reference)
     md = atomic_write(out / "table.md", lambda f: f.write(table.encode()))
     js = atomic_write(out / "results.json", lambda f: f.write(json.dumps(results, indent=2).encode()))
     return md, js
 
 
-def _surrogate(dataset, strength: float):
-    from oasis_modules.synthetic import simulate_relative_depth
+ORACLE_LABEL = "oracle structure: surrogate map made from the ground truth, an upper bound, not a result"
+"""How ``--surrogate-source gt`` labels the table header and every row that uses the map."""
+
+
+def _surrogate(dataset, strength: float, source: str = "sparse"):
+    """``dataset`` with ``relative`` replaced by :func:`~oasis_modules.synthetic.surrogate_relative_map`.
+
+    Frame ``i`` is seeded with ``i``; with ``source="sparse"`` (the default) the ground truth is not even passed on.
+    """
+    from oasis_modules.synthetic import surrogate_relative_map
 
     class _WithSurrogate(torch.utils.data.Dataset):
         def __len__(self):
@@ -118,10 +128,16 @@ def _surrogate(dataset, strength: float):
 
         def __getitem__(self, i):
             item = dict(dataset[i])
-            item["relative"] = simulate_relative_depth(item["gt"][None], strength, seed=i)[0]
+            gt = item["gt"][None] if source == "gt" else None
+            item["relative"] = surrogate_relative_map(item["sparse"][None], strength, i, source=source, gt=gt)[0]
             return item
 
     return _WithSurrogate()
+
+
+def _label_oracle(methods: dict[str, Method]) -> dict[str, Method]:
+    """The methods that read the map, renamed so that an oracle-structure row cannot pass for a result."""
+    return {(n if n in CLASSICAL_METHODS else f"{n} [oracle structure]"): fn for n, fn in methods.items()}
 
 
 def evaluate_main(argv: list[str]) -> int:
@@ -137,7 +153,15 @@ def evaluate_main(argv: list[str]) -> int:
         "--surrogate",
         type=float,
         metavar="STRENGTH",
-        help="simulate the maps from the ground truth (a simulation, for testing only; 1.0 = AbsRel 0.08)",
+        help="simulate the maps with oasis_modules.synthetic.surrogate_relative_map (a simulation, no network; "
+        "1.0 = AbsRel 0.08); made from the sparse input unless --surrogate-source gt",
+    )
+    p.add_argument(
+        "--surrogate-source",
+        choices=("sparse", "gt"),
+        default="sparse",
+        help="what the surrogate is made from: the sparse input (default, leak-free) or the ground truth (an oracle: "
+        "the scene's true structure, an upper bound; its rows are labelled [oracle structure])",
     )
     p.add_argument("--space", choices=("disparity", "depth"), default=None, help="the maps' space")
     p.add_argument("--checkpoint", action="append", default=[], help="a fitted OASIS-DC checkpoint (repeatable)")
@@ -162,16 +186,27 @@ def evaluate_main(argv: list[str]) -> int:
     if not ds.has_gt:
         p.error(f"{args.data} has no gt/ folder: there is nothing to score against")
     space = ds.relative_space or args.space or "disparity"
+    maps = f"relative maps: {space}"
     if args.surrogate is not None:
-        ds, space = _surrogate(ds, args.surrogate), "disparity"
+        ds, space = _surrogate(ds, args.surrogate, args.surrogate_source), "disparity"
+        maps = f"relative maps: surrogate of strength {args.surrogate:g} made from the sparse input (leak-free)"
+        if args.surrogate_source == "gt":
+            maps = f"relative maps: surrogate of strength {args.surrogate:g}, ORACLE ({ORACLE_LABEL})"
+    elif args.surrogate_source != "sparse":
+        p.error("--surrogate-source needs --surrogate STRENGTH")
     models = {}
     for ckpt in args.checkpoint:
         from lightning_app.module import OASISLitModule
 
         module = OASISLitModule.load_from_checkpoint(ckpt, map_location="cpu").eval()
         models[f"OASIS-DC ({Path(ckpt).name})"] = module.model
-    results = evaluate_dataset(ds, method_table(args.d_max, space, models), args.limit)
-    md, js = write_results(args.out, results, header=f"Data: {args.data} (relative maps: {space})\n\n")
-    print(format_table(results))
+    methods = method_table(args.d_max, space, models)
+    reference = "Poisson prior (training-free)"
+    if args.surrogate is not None and args.surrogate_source == "gt":
+        methods, reference = _label_oracle(methods), f"{reference} [oracle structure]"
+    results = evaluate_dataset(ds, methods, args.limit)
+    header = f"Data: {args.data} ({maps})\n\n"
+    md, js = write_results(args.out, results, header=header, reference=reference)
+    print(header + format_table(results, reference))
     print(f"wrote {md} and {js}")
     return 0

@@ -17,12 +17,15 @@ from oasis_modules.oasisdc import OASISDC, OASISDCOutput
 __all__ = ["OASISLitModule", "build_model", "model_spec_of"]
 
 _SCHEDULES = ("onecycle", "cosine", "constant")
+MODEL_SPEC_VERSION = 2
+"""Architecture version saved with every checkpoint; 2: E at the encoder input and the bounded residual."""
 
 
 def model_spec_of(model: OASISDC) -> dict:
     """The architecture of ``model`` as plain data (initial values of learned quantities are not needed)."""
     head, refiner, prior = model.head, model.refiner, model.prior
     return {
+        "version": MODEL_SPEC_VERSION,
         "d_max": model.d_max,
         "use_residual": model.use_residual,
         "use_scale": model.use_scale,
@@ -41,8 +44,22 @@ def model_spec_of(model: OASISDC) -> dict:
 
 
 def build_model(spec: dict) -> OASISDC:
-    """An :class:`OASISDC` of the architecture ``spec`` (see :func:`model_spec_of`)."""
+    """An :class:`OASISDC` of the architecture ``spec`` (see :func:`model_spec_of`).
+
+    Raises:
+        ValueError: for a spec of an older, incompatible architecture (a checkpoint saved before the monocular map
+            entered the head's encoder and the residual was bounded, issue 10).
+
+    """
     from oasis_modules import HyperbolicAffinityRefiner, PoissonPrior, ResidualHead
+
+    version = spec.get("version", 1)
+    if version != MODEL_SPEC_VERSION:
+        raise ValueError(
+            f"this checkpoint holds an OASIS-DC of architecture version {version}, but this oasis-dc builds version "
+            f"{MODEL_SPEC_VERSION} (since issue 10 the head's encoder also reads the monocular map and its residual "
+            "is tanh-bounded): its weights do not fit; fine-tune again with this version."
+        )
 
     d_max = float(spec["d_max"])
     head = ResidualHead(d_max=d_max, **{**spec["head"], "features": tuple(spec["head"]["features"])})
@@ -93,18 +110,34 @@ class _PriorCache:
 class OASISLitModule(pl.LightningModule):
     """Train the learnable core of OASIS-DC on a few labelled frames; evaluate with the KITTI devkit metrics.
 
+    What follows the paper:
+
+    * the objective, by default: masked L1 + L2 plus the variance-form scale-invariant log loss, both on depths
+      divided by ``d_max``, summed 1:1 (:class:`~oasis_modules.DepthCompletionLoss` with ``d_max``; the knobs
+      ``w_l1l2``, ``w_silog``, ``loss_normalised``, ``silog_variance_focus`` and ``silog_sqrt`` reach the metre /
+      square-root form this package used before, a deviation);
+    * training only on the few-shot subset, with a step budget that grows with the subset size (the paper: "from
+      ~100 iterations for 1-shot up to 3,000 for 100-shot"; the configs set ``max_steps``);
+    * the frozen prior: it has no parameters and no gradient reaches it during training.
+
+    Our choices, where the paper gives nothing: AdamW with weight decay, the warm-up + cosine schedule, the learning
+    rate, the batch size (in the configs), random crops (``train_crop``) and horizontal flips (``hflip``). They are
+    measured in ``docs/results.md`` (the ablation and the shot sweep of ``benchmarks/bench_ablation.py``).
+
     The Poisson prior is training-free: during training it is computed once per frame (and per horizontal flip) and
-    cached, so that the steps only run the residual head and the refiner. Everything else follows the paper's
-    protocol: masked L1 + L2 plus a weighted scale-invariant log loss on the valid ground truth, AdamW, and a
-    schedule over a fixed step budget that the configs scale with the subset size.
+    cached, so that the steps only run the residual head and the refiner.
 
     Args:
         model: the network; ``None`` builds ``OASISDC(d_max=d_max)``.
         d_max: largest depth in metres (80 for KITTI, 10 for NYUv2), used when ``model`` is ``None``.
         lr: peak learning rate of AdamW.
         weight_decay: AdamW weight decay.
-        w_l1l2: weight of the L1 + L2 loss.
-        w_silog: weight of the scale-invariant log loss.
+        w_l1l2: weight of the L1 + L2 loss (the paper: 1).
+        w_silog: weight of the scale-invariant log loss (the paper: 1).
+        loss_normalised: compute the losses on depths divided by the model's ``d_max`` (the paper); ``False``
+            computes them in metres (a deviation).
+        silog_variance_focus: lambda of the SI-log loss (the paper: 1, fully scale-invariant).
+        silog_sqrt: take the square root of the SI-log variance (a deviation; the paper has none).
         schedule: ``"onecycle"`` (warm-up then cosine decay), ``"cosine"`` or ``"constant"``.
         warmup_fraction: share of the steps spent warming up with ``"onecycle"``.
         hflip: randomly flip training frames left-right (the prior is flip-equivariant, so the cache stays exact).
@@ -123,7 +156,10 @@ class OASISLitModule(pl.LightningModule):
         lr: float = 2e-3,
         weight_decay: float = 1e-4,
         w_l1l2: float = 1.0,
-        w_silog: float = 0.1,
+        w_silog: float = 1.0,
+        loss_normalised: bool = True,
+        silog_variance_focus: float = 1.0,
+        silog_sqrt: bool = False,
         schedule: str = "onecycle",
         warmup_fraction: float = 0.1,
         hflip: bool = True,
@@ -145,7 +181,14 @@ class OASISLitModule(pl.LightningModule):
         self.save_hyperparameters(ignore=["model", "model_spec"])
         self.hparams["model_spec"] = model_spec_of(model)
         self.model = model
-        self.criterion = DepthCompletionLoss(w_l1l2=w_l1l2, w_silog=w_silog)
+        self.criterion = DepthCompletionLoss(
+            w_l1l2=w_l1l2,
+            w_silog=w_silog,
+            d_max=model.d_max if loss_normalised else None,
+            variance_focus=silog_variance_focus,
+            sqrt=silog_sqrt,
+            eps=1e-4 if loss_normalised else 1e-3,
+        )
         self._cache = _PriorCache(prior_cache)
         self.val_metrics = self._make_metrics()
         self.test_metrics = self._make_metrics()

@@ -21,7 +21,12 @@ MIN_DEPTH = 1e-3
 
 _FAR_FACTOR = 10.0  # without d_max, depth is capped at this multiple of the farthest anchor
 _ROBUST_STEPS = 12
+_L1_STEPS = 4  # the first steps: an L1 start, with residuals floored at _L1_FLOOR robust standard deviations
+_L1_FLOOR = 0.1
 _CAUCHY_C = 2.385  # 95% efficiency of the Cauchy estimator under Gaussian noise
+_MAD_TO_SIGMA = 1.4826  # median |residual| -> standard deviation under Gaussian noise
+_MEDIAN_BANDWIDTH = 0.03  # of the smoothed median, relative to the previous step's median |residual|
+_MEDIAN_NEWTON_STEPS = 2
 _SPACES = ("disparity", "depth")
 
 
@@ -41,13 +46,13 @@ def _weighted_fit(x: torch.Tensor, y: torch.Tensor, w: torch.Tensor) -> tuple[to
 
 
 def _moment_fit(moments: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`_weighted_fit` from the columns ``[1, x, y, x^2, x y]`` ``(B, N, 5)`` of centred ``x, y``.
+    """:func:`_weighted_fit` from the rows ``[1, x, y, x^2, x y]`` ``(B, 5, N)`` of centred ``x, y``.
 
     One matrix product gives the five weighted sums, so a reweighting step costs a handful of operations; ``x`` and
     ``y`` are centred beforehand so that the sums do not cancel.
     """
     tiny = torch.finfo(moments.dtype).tiny
-    s = torch.bmm(w.unsqueeze(1), moments).squeeze(1)  # (B, 5)
+    s = torch.bmm(moments, w.unsqueeze(2)).squeeze(2)  # (B, 5); faster on the CPU than (B, 1, N) @ (B, N, 5)
     s0 = s[:, 0].clamp_min(tiny)
     # s0 * [sum w x^2, sum w x y] - sum w x * [sum w x, sum w y] = s0^2 * [var, cov]
     var_cov = torch.addcmul(s0[:, None] * s[:, 3:5], s[:, 1:2], s[:, 1:3], value=-1.0)
@@ -75,9 +80,72 @@ def _farthest(s: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:
     return torch.where(anchors, s, torch.zeros_like(s)).flatten(1).amax(1)
 
 
-def _robust_scale(res: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """1.4826 * median absolute residual over the valid entries of every row (a robust standard deviation)."""
-    return 1.4826 * torch.where(valid, res.abs(), float("nan")).nanmedian(dim=1).values
+def _smoothed_median(
+    res: torch.Tensor,
+    valid: torch.Tensor,
+    padding: torch.Tensor,
+    previous: torch.Tensor | None,
+    min_bandwidth: torch.Tensor,
+) -> torch.Tensor:
+    """A smooth median of ``|res|`` over the valid entries of every row of ``(B, N)``, as ``(B, 1)``.
+
+    The root ``t`` of ``mean_i sigmoid((t - |res_i|) / h) = 1/2`` (the median of the logistic-smoothed empirical
+    distribution), by Newton steps from the exact median, each clamped to ``[-h, h]``. The exact median is piecewise
+    linear and passes its whole derivative to the one residual it selects; after the Newton steps the result depends
+    on it only to second order and spreads its derivative over the residuals within a few ``h`` of it. ``h`` is
+    ``_MEDIAN_BANDWIDTH`` times ``previous`` (the previous step's smoothed median, itself smooth) or, without it,
+    times the exact median; at least ``min_bandwidth``. ``padding`` is 0 at the valid entries and huge elsewhere.
+    """
+    tiny = torch.finfo(res.dtype).tiny
+    r = res.abs()
+    t = torch.where(valid, r, float("nan")).nanmedian(dim=1, keepdim=True).values
+    h = (_MEDIAN_BANDWIDTH * (t if previous is None else previous)).clamp_min(min_bandwidth)
+    r_h = r / h + padding  # the padding far beyond every t / h: its sigmoid and the sigmoid's derivative are exactly 0
+    half = 0.5 * valid.sum(1, keepdim=True).to(res.dtype)
+    for _ in range(_MEDIAN_NEWTON_STEPS):
+        p = torch.sigmoid(t / h - r_h)
+        s1 = p.sum(1, keepdim=True)
+        # Newton: (cdf - 1/2) / density = h (sum p - n/2) / sum p (1 - p)
+        t = t - h * ((s1 - half) / (s1 - (p * p).sum(1, keepdim=True)).clamp_min(tiny)).clamp(-1.0, 1.0)
+    return t
+
+
+def _robust_weights(x: torch.Tensor, y: torch.Tensor, w0: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """IRLS weights of the packed anchors ``(B, N)``: an L1 start, then Cauchy weights on MAD-normalised residuals.
+
+    The robust standard deviation is ``1.4826`` times a smoothed median of ``|residual|`` (:func:`_smoothed_median`);
+    the L1 steps floor ``|residual|`` at ``_L1_FLOOR`` of it, so that their weights and the derivatives of the weights
+    stay bounded (``docs/poisson.md``). Every step is an out-of-place torch operation on ``(B, N)`` arrays, so when
+    ``x`` or ``y`` requires grad autograd records the unrolled iteration and the weights carry their exact derivative
+    (of one side at the kinks of the floors and clamps); otherwise no graph is built. The loop reads nothing on the
+    host.
+    """
+    tiny = torch.finfo(x.dtype).tiny
+    y_size = torch.where(valid, y.abs(), 0.0).amax(1, keepdim=True)  # over the anchors: not the padding
+    floor = (1e-6 * y_size).clamp_min(tiny)  # of |residual|, in the L1 start
+    sigma_floor = (1e-9 * y_size).clamp_min(tiny)  # of the Cauchy scale
+    n_valid = w0.sum(1, keepdim=True)
+    # the mean kept within the anchors' range: a constant x then gives xc = 0 exactly, hence a = 0 and no gradient
+    # through the slope, rather than a slope fitted to the rounding error of the mean
+    x_lo = torch.where(valid, x, torch.inf).amin(1, keepdim=True)
+    x_hi = torch.where(valid, x, -torch.inf).amax(1, keepdim=True)
+    xc = (x - ((w0 * x).sum(1, keepdim=True) / n_valid).clamp(x_lo, x_hi)) * w0
+    yc = (y - (w0 * y).sum(1, keepdim=True) / n_valid) * w0
+    moments = torch.stack([w0, xc, yc, xc * xc, xc * yc], 1)
+    padding = torch.zeros_like(x).masked_fill(~valid, torch.finfo(x.dtype).max / 4)
+    w = w0
+    median = None
+    for step in range(_ROBUST_STEPS):
+        a, c = _moment_fit(moments, w)
+        res = yc - torch.addcmul(c[:, None], a[:, None], xc)
+        median = _smoothed_median(res, valid, padding, median, _MEDIAN_BANDWIDTH * sigma_floor)
+        sigma = _MAD_TO_SIGMA * median
+        if step < _L1_STEPS:  # L1 start (Huber with a threshold of 0.1 sigma): robust, bounded weights
+            w = w0 / res.abs().clamp_min(torch.maximum(_L1_FLOOR * sigma, floor))
+        else:
+            cauchy = (_CAUCHY_C * sigma).clamp_min(_CAUCHY_C * sigma_floor)
+            w = w0 / (res / cauchy).square().add(1.0)
+    return w
 
 
 def align_scale_shift(
@@ -96,7 +164,13 @@ def align_scale_shift(
     ``space="depth"`` it fits :math:`a\,r + b \approx s` and returns :math:`a\,r + b`. Only the anchors enter the fit,
     never ground truth. With ``robust=True`` the fit is iteratively reweighted with Cauchy weights on residuals
     normalised by their median absolute deviation, starting from an L1 fit, so that outliers such as LiDAR returns
-    bleeding through at depth edges lose their pull.
+    bleeding through at depth edges lose their pull. Twelve reweighting steps: four L1 steps with weights
+    :math:`1 / \max(|r_i|, 0.1\,\sigma)` (a Huber start: bounded by :math:`10 / \sigma`), then eight Cauchy steps with
+    weights :math:`1 / (1 + (r_i / 2.385\,\sigma)^2)`, where :math:`\sigma` is 1.4826 times a smoothed median of
+    :math:`|r_i|`: the root of :math:`\frac{1}{N} \sum_i \mathrm{sigmoid}((t - |r_i|) / h) = \frac{1}{2}`, two
+    Newton steps from the exact median, with :math:`h` 3 % of the previous step's median. Both bound the derivatives
+    of the weights, so the fit is a smooth function of its inputs but for the kinks of a few floors and clamps, whose
+    effect is negligible (``docs/poisson.md`` has the measurements).
 
     The returned depth lies in ``[MIN_DEPTH, d_max]``; without ``d_max`` the upper bound is ten times the farthest
     anchor of the sample (a disparity at or below zero, "beyond infinity", maps to that bound).
@@ -111,8 +185,16 @@ def align_scale_shift(
 
     Returns:
         ``(metric, scale, shift)``: the aligned map ``(B, 1, H, W)`` in metres and the per-sample ``(B,)`` scale and
-        shift in the chosen space. Differentiable with respect to ``relative`` and the anchor values (the robust
-        weights are treated as constants).
+        shift in the chosen space. Differentiable with respect to ``relative`` and the anchor values, with the exact
+        gradient of the returned values: with ``robust=True`` autograd differentiates through all the reweighting
+        steps (unrolled on the packed anchors; when no input requires grad no graph is recorded). The floors of the
+        L1 weights, of the Cauchy scale and the clamps of the Newton steps are piecewise differentiable; at their
+        kinks autograd takes the derivative of one side. This gradient is well-behaved also on a KITTI frame (23,548
+        anchors, 1 % noise, 5 % outliers): within 0.4 % of the gradient of the robust fit run to convergence, equal
+        to central finite differences to 6e-5 (relative) at a step of 1e-4 and to 6e-8 at 1e-6, and the same in
+        float32 as in float64 to 5e-5. Without the floor of the L1 weights it was 1400 times too large and its
+        finite differences never settled; with the exact median most of it went to the one anchor the median
+        selected (``docs/poisson.md``).
 
     Raises:
         ValueError: on bad shapes or devices, a non-finite ``relative``, an unknown ``space``, a non-positive
@@ -163,27 +245,7 @@ def align_scale_shift(
     if space == "disparity":
         y = 1.0 / y
     w0 = valid.to(work)
-    if robust:
-        with torch.no_grad():
-            y_size = y.abs().amax(1, keepdim=True)
-            floor = (1e-6 * y_size).clamp_min(torch.finfo(work).tiny)  # of |residual|, in the L1 start
-            sigma_floor = (1e-9 * y_size).clamp_min(torch.finfo(work).tiny)  # of the Cauchy scale
-            n_valid = w0.sum(1, keepdim=True)
-            xc = (x - (w0 * x).sum(1, keepdim=True) / n_valid) * w0
-            yc = (y - (w0 * y).sum(1, keepdim=True) / n_valid) * w0
-            moments = torch.stack([w0, xc, yc, xc * xc, xc * yc], 2)
-            w = w0
-            for step in range(_ROBUST_STEPS):
-                a, c = _moment_fit(moments, w)
-                res = yc - torch.addcmul(c[:, None], a[:, None], xc)
-                if step < _ROBUST_STEPS // 3:  # L1 start: robust, no scale estimate needed
-                    w = w0 / res.abs().clamp_min_(floor)
-                else:
-                    cauchy = _robust_scale(res, valid)[:, None].mul_(_CAUCHY_C).clamp_min_(_CAUCHY_C * sigma_floor)
-                    w = w0 / res.div_(cauchy).square_().add_(1.0)
-        scale, shift = _weighted_fit(x, y, w)
-    else:
-        scale, shift = _weighted_fit(x, y, w0)
+    scale, shift = _weighted_fit(x, y, _robust_weights(x, y, w0, valid) if robust else w0)
     far = _farthest(s, anchors) * _FAR_FACTOR if d_max is None else torch.full((b,), float(d_max))
     far = far.to(device=rel.device, dtype=work).view(b, 1, 1, 1)
     fitted = scale.view(b, 1, 1, 1) * rel + shift.view(b, 1, 1, 1)

@@ -17,7 +17,8 @@ class PoissonPrior(nn.Module):
 
     ``forward`` runs :func:`~oasis_modules.align_scale_shift` (scale and shift fitted on the anchors) and then
     :func:`~oasis_modules.poisson_prior` with the aligned map as the guide. The module has no parameters and is
-    differentiable with respect to both inputs.
+    differentiable with respect to both inputs; through the robust alignment the gradient is the exact one of the
+    reweighting steps it runs, see :func:`~oasis_modules.align_scale_shift`.
 
     Args:
         space: ``"disparity"`` (Depth Anything, MiDaS) or ``"depth"``: where the relative map is affine to the truth.

@@ -42,17 +42,24 @@ class ResidualHead(nn.Module):
 
     Architecture, with ``features = (c_0, ..., c_L)``: an encoder of ``L + 1`` levels (level 0 at full resolution,
     each further level at half the previous one, by a stride-2 convolution), each a block of two 3x3 convolutions
-    with LeakyReLU(0.1), taking ``[image - 0.5, P/d_max, M]`` at level 0; a decoder that, from the deepest level up,
-    upsamples bilinearly by 2, concatenates the encoder's skip features of that level **and** :math:`\bar E`
-    average-pooled to that level (the monocular map is injected through the skips), and applies one 3x3 convolution
-    with LeakyReLU to ``c_l`` channels. The decoder's full-resolution output (``c_0`` channels) is ``F``; a last 3x3
-    convolution ``r`` maps it to the residual :math:`R = g\, d_{max}\, r(F)`, with the fixed gain
-    :math:`g` = ``residual_gain``. That last layer is **zero-initialised**, so an untrained head returns
-    ``D0 = clamp(P, 0, d_max)``, which is ``P`` exactly wherever ``0 <= P <= d_max``.
+    with LeakyReLU(0.1), taking the paper's :math:`X = [I, P, E, M_L]`, here ``[image - 0.5, P/d_max, E/d_max, M]``,
+    at level 0; a decoder that, from the deepest level up, upsamples bilinearly by 2, concatenates the encoder's skip
+    features of that level **and** :math:`\bar E` average-pooled to that level, and applies one 3x3 convolution
+    with LeakyReLU to ``c_l`` channels. So :math:`E` is injected "via the vision encoder and skip connections", as
+    the paper writes. The paper gives no widths, depths or activations: those are our choices (``docs/model.md``).
+    The decoder's full-resolution output (``c_0`` channels) is ``F``; a last 3x3 convolution ``r`` maps it to the
+    residual, **bounded**: :math:`R = g\, d_{max} \tanh(r(F))`, with the fixed gain
+    :math:`g` = ``residual_gain`` (so :math:`|R| < g\, d_{max}`: 8 m at KITTI's 80 m with the default 0.1). That last
+    layer is **zero-initialised**, so an untrained head returns ``D0 = clamp(P, 0, d_max)``, which is ``P`` exactly
+    wherever ``0 <= P <= d_max``.
 
-    The gain sets the step size of the residual in metres: an adaptive optimiser (Adam) moves each weight of ``r`` by
-    about the learning rate per step, which without it (``g = 1``) would move ``D0`` by metres in the first step on
-    KITTI's 80 m range; with the default ``g = 0.02`` the first steps stay at centimetres to decimetres.
+    The paper writes :math:`D_0 = P + R` with :math:`R = f_{dec}(F)` and clamps to ``[0, d_max]`` "in
+    implementation"; how the decoder's last layer produces ``R`` is not given. The bound and the gain are our choice,
+    for two measured reasons (``docs/model.md``): an unbounded residual can leave ``[0, d_max]``, where the clamp has a
+    zero gradient, so a pixel pushed out never comes back; at a learning rate of 5e-3, 10-shot streets diverged that
+    way (the residual reached 1.3e6 m, RMSE 12.4 m against the prior's 1.5 m), and with the bound they trained to
+    0.77x the prior's RMSE. The gain sets the step size in metres: an adaptive optimiser (Adam) moves each weight of
+    ``r`` by about the learning rate per step, so :math:`g\, d_{max}` scales how far ``D0`` moves per step.
 
     Inputs of any ``H, W`` are padded (edge replication) to a multiple of the encoder's stride ``2^L`` and the
     outputs cropped back.
@@ -61,7 +68,7 @@ class ResidualHead(nn.Module):
         in_image_channels: channels of the image (3 for RGB, 1 for grey).
         features: channels per encoder level, from full resolution down.
         d_max: largest depth in metres (80 for KITTI, 10 for NYUv2); the normaliser and the upper clamp.
-        residual_gain: the fixed factor :math:`g` of the residual, :math:`R = g\, d_{max}\, r(F)`.
+        residual_gain: the fixed factor :math:`g` of the residual, :math:`R = g\, d_{max} \tanh(r(F))`.
 
     Shape:
         - image: :math:`(B, C_{in}, H, W)`, in ``[0, 1]``
@@ -85,7 +92,7 @@ class ResidualHead(nn.Module):
         in_image_channels: int = 3,
         features: tuple[int, ...] = (16, 32, 48, 64),
         d_max: float = 80.0,
-        residual_gain: float = 0.02,
+        residual_gain: float = 0.1,
     ) -> None:
         super().__init__()
         self.in_image_channels = chk.int_at_least(in_image_channels, "in_image_channels", 1)
@@ -94,7 +101,7 @@ class ResidualHead(nn.Module):
         self.residual_gain = chk.positive_float(residual_gain, "residual_gain")
         levels = len(self.features)
         self.stride = 2 ** (levels - 1)
-        cin = self.in_image_channels + 2  # image, P / d_max, M
+        cin = self.in_image_channels + 3  # X = [I, P, E, M_L]
         self.encoder = nn.ModuleList()
         for level, cout in enumerate(self.features):
             self.encoder.append(_Block(cin, cout, stride=1 if level == 0 else 2))
@@ -134,7 +141,7 @@ class ResidualHead(nn.Module):
         dtype = self.residual.weight.dtype
         p = prior.clamp(0.0, self.d_max).to(dtype) / self.d_max
         e = relative.clamp(0.0, self.d_max).to(dtype) / self.d_max
-        x = torch.cat([image.to(dtype) - 0.5, p, mask.to(dtype)], 1)
+        x = torch.cat([image.to(dtype) - 0.5, p, e, mask.to(dtype)], 1)
         pad_h, pad_w = (-h) % self.stride, (-w) % self.stride
         if pad_h or pad_w:
             x = nnf.pad(x, (0, pad_w, 0, pad_h), mode="replicate")
@@ -162,7 +169,7 @@ class ResidualHead(nn.Module):
         """Return ``(init, features)``, and the residual ``R`` (metres) too with ``return_residual=True``."""
         self._check(image, prior, relative, mask)
         feats = self._features(image, prior, relative, mask)
-        residual = self.residual(feats) * (self.residual_gain * self.d_max)
+        residual = torch.tanh(self.residual(feats)) * (self.residual_gain * self.d_max)
         out_dtype = torch.promote_types(prior.dtype, torch.float32)
         init = (prior.to(out_dtype) + residual.to(out_dtype)).clamp(0.0, self.d_max)
         if return_residual:

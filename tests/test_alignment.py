@@ -3,7 +3,7 @@ import pytest
 import torch
 from _scenes import smooth_depth, uniform_points
 
-from oasis_modules import MIN_DEPTH, align_scale_shift
+from oasis_modules import MIN_DEPTH, align_scale_shift, alignment
 
 
 def _scene(b=3, h=40, w=50, seed=0, dtype=torch.float64):
@@ -108,14 +108,196 @@ def test_gradcheck_least_squares(space):
     )
 
 
-def test_robust_gradient_is_that_of_the_final_weighted_fit():
-    # the robust weights are constants for autograd: the gradient equals the one of a weighted least-squares fit
+def _outlier_inputs():
     rel, sparse, mask = _grad_inputs()
-    metric, _, _ = align_scale_shift(rel, sparse, mask, robust=True)
-    metric.sum().backward()
-    assert torch.isfinite(rel.grad).all() and torch.isfinite(sparse.grad).all()
-    assert rel.grad.abs().sum() > 0 and sparse.grad[mask].abs().sum() > 0
-    assert torch.equal(sparse.grad[~mask], torch.zeros_like(sparse.grad[~mask]))
+    with torch.no_grad():
+        sparse[0, 0, 2, 2] *= 3  # an outlier: the robust weights are far from uniform
+    return rel, sparse, mask
+
+
+@pytest.mark.parametrize("space", ["disparity", "depth"])
+def test_gradcheck_robust(space):
+    rel, sparse, mask = _outlier_inputs()
+    assert torch.autograd.gradcheck(lambda r, s: align_scale_shift(r, s, mask, space=space, robust=True), (rel, sparse))
+
+
+def _upstream_problem(space, seed=0, h=12, w=16, n=30, n_outliers=4):
+    """A float64 conv producing the relative map, ~30 anchors (a few of them outliers) and a fixed loss weighting."""
+    g = torch.Generator().manual_seed(seed)
+    depth = smooth_depth(h, w, seed, torch.float64)
+    truth = 1 / depth if space == "disparity" else depth
+    image = truth + 0.05 * truth.mean() * torch.randn(depth.shape, generator=g, dtype=torch.float64)
+    mask = uniform_points(h, w, n, seed)
+    sparse = torch.where(mask, depth * (1 + 0.01 * torch.randn(depth.shape, generator=g, dtype=torch.float64)), 0)
+    outlier = torch.zeros(h * w, dtype=torch.bool)
+    outlier[mask.flatten().nonzero().flatten()[:n_outliers]] = True
+    sparse = torch.where(outlier.view(mask.shape), 2.5 * sparse + 3, sparse)  # background bleeding through
+    conv = torch.nn.Conv2d(1, 1, 3, padding=1).double()
+    with torch.no_grad():
+        conv.weight.copy_(0.2 * torch.randn(conv.weight.shape, generator=g, dtype=torch.float64))
+        conv.weight[0, 0, 1, 1] += 1.0
+        conv.bias.fill_(0.1 * float(truth.mean()))
+    loss_weights = torch.rand(depth.shape, generator=g, dtype=torch.float64)
+
+    def loss(robust):
+        metric, _, _ = align_scale_shift(conv(image), sparse, mask, space=space, robust=robust)
+        return (metric * loss_weights).sum()
+
+    return conv.weight, loss
+
+
+def _autograd_and_finite_differences(weight, loss, robust, step=1e-6):
+    weight.grad = None
+    loss(robust).backward()
+    numeric = torch.zeros(weight.numel(), dtype=torch.float64)
+    with torch.no_grad():
+        flat = weight.view(-1)
+        for i in range(flat.numel()):
+            value = float(flat[i])
+            flat[i] = value + step
+            up = loss(robust)
+            flat[i] = value - step
+            down = loss(robust)
+            flat[i] = value
+            numeric[i] = (up - down) / (2 * step)
+    return weight.grad.flatten().clone(), numeric
+
+
+def _relative_error(got, want):
+    return float((got - want).norm() / want.norm())
+
+
+@pytest.mark.parametrize("space", ["disparity", "depth"])
+@pytest.mark.parametrize("robust", [False, True])
+def test_upstream_gradient_matches_finite_differences(space, robust):
+    # the gradient reaching an upstream network is that of the function computed, also through the robust IRLS
+    weight, loss = _upstream_problem(space)
+    analytic, numeric = _autograd_and_finite_differences(weight, loss, robust)
+    assert _relative_error(analytic, numeric) < 1e-6
+
+
+@pytest.mark.parametrize("space", ["disparity", "depth"])
+def test_finite_difference_check_catches_constant_robust_weights(space, monkeypatch):
+    # the old gradient (IRLS weights held constant in the final fit) fails the check above by far: it has teeth
+    weight, loss = _upstream_problem(space)
+    _, numeric = _autograd_and_finite_differences(weight, loss, True)
+    robust_weights = alignment._robust_weights
+    monkeypatch.setattr(alignment, "_robust_weights", lambda *args: robust_weights(*args).detach())
+    constant_weights, numeric_again = _autograd_and_finite_differences(weight, loss, True)
+    torch.testing.assert_close(numeric_again, numeric, rtol=0, atol=0)  # the same function
+    assert _relative_error(constant_weights, numeric) > 0.05
+
+
+def _street_frame(space, h, w, rows, cols, outliers=0.05, seed=0):
+    """A road-like depth field, anchors on the grid ``rows x cols`` with 1 % noise and ``outliers`` of them pushed far
+    back (background bleeding through), a relative map affine to the truth in ``space`` plus noise, a loss weighting
+    and a smooth direction in which to perturb the relative map; all float64."""
+    g = torch.Generator().manual_seed(seed)
+    yy, xx = torch.meshgrid(
+        torch.linspace(0, 1, h, dtype=torch.float64), torch.linspace(0, 1, w, dtype=torch.float64), indexing="ij"
+    )
+    depth = (5 + 40 * (1 - yy) ** 2 + 3 * torch.sin(7 * xx)).view(1, 1, h, w)
+    sparse = torch.zeros_like(depth)
+    grid = depth[..., rows, cols]
+    sparse[..., rows, cols] = grid * (1 + 0.01 * torch.randn(grid.shape, generator=g, dtype=torch.float64))
+    far = (sparse > 0) & (torch.rand(sparse.shape, generator=g) < outliers)
+    sparse = torch.where(far, 2 * sparse + 5, sparse)
+    truth = 2 / depth + 0.1 if space == "disparity" else 0.5 * depth + 1
+    relative = truth + 0.005 * truth.mean() * torch.randn(depth.shape, generator=g, dtype=torch.float64)
+    loss_weights = torch.rand(depth.shape, generator=g, dtype=torch.float64)
+    direction = (torch.sin(3 * xx + 2 * yy) + 0.5 * torch.cos(11 * xx - 5 * yy)).view(1, 1, h, w)
+    return relative, sparse, loss_weights, direction
+
+
+def _street_loss(relative, sparse, loss_weights, space):
+    metric, _, _ = align_scale_shift(relative, sparse.to(relative.dtype), space=space, d_max=80.0)
+    return (metric.double() * loss_weights).sum()
+
+
+def _street_gradient(relative, sparse, loss_weights, space, dtype=torch.float64):
+    rel = relative.to(dtype, copy=True).requires_grad_()
+    _street_loss(rel, sparse, loss_weights, space).backward()
+    return rel.grad.double()
+
+
+def _realistic_gradient_checks(space, monkeypatch):
+    """On 96x320 with 3531 anchors (1 % noise, 5 % outliers): the relative error of central differences at a step of
+    1e-6 against autograd, and the norm ratio and relative difference of the gradient to the converged one."""
+    relative, sparse, loss_weights, direction = _street_frame(space, 96, 320, slice(30, None, 2), slice(None, None, 3))
+    assert int((sparse > 0).sum()) == 3531
+    gradient = _street_gradient(relative, sparse, loss_weights, space)
+    autograd = float((gradient * direction).sum())
+    step = 1e-6 * float(relative.abs().mean())
+    with torch.no_grad():
+        up = _street_loss(relative + step * direction, sparse, loss_weights, space)
+        down = _street_loss(relative - step * direction, sparse, loss_weights, space)
+    finite_difference_error = abs(float(up - down) / (2 * step) - autograd) / abs(autograd)
+    with monkeypatch.context() as patch:
+        patch.setattr(alignment, "_ROBUST_STEPS", alignment._L1_STEPS + 200)  # Cauchy steps to convergence
+        converged = _street_gradient(relative, sparse, loss_weights, space)
+    return finite_difference_error, float(gradient.norm() / converged.norm()), _relative_error(gradient, converged)
+
+
+@pytest.mark.parametrize("space", ["disparity", "depth"])
+def test_robust_gradient_at_realistic_scale_is_smooth_and_close_to_the_converged_one(space, monkeypatch):
+    # the twelve unrolled steps are a smooth function of the relative map and their gradient is that of the robust fit
+    # run to convergence; measured: finite differences off by 6e-7 (disparity) and 3e-9 (depth), norm ratios 1.000,
+    # differences 1.1e-2 and 3e-4 of the norm
+    finite_difference_error, norm_ratio, difference = _realistic_gradient_checks(space, monkeypatch)
+    assert finite_difference_error < 1e-4
+    assert 1 / 3 < norm_ratio < 3
+    assert difference < 0.05
+
+
+@pytest.mark.parametrize("space", ["disparity", "depth"])
+def test_realistic_gradient_checks_catch_the_unfloored_iteration(space, monkeypatch):
+    # without the floor of the L1 weights and with the exact median (the iteration before), finite differences were
+    # off by 1.3 (disparity) and 1.8e-2 (depth), and the gradient differed from the converged one by 3.3 and 0.41 of
+    # its norm
+    monkeypatch.setattr(alignment, "_L1_FLOOR", 0.0)
+    monkeypatch.setattr(alignment, "_MEDIAN_NEWTON_STEPS", 0)
+    finite_difference_error, _, difference = _realistic_gradient_checks(space, monkeypatch)
+    assert finite_difference_error > 1e-3
+    assert difference > 0.2
+
+
+@pytest.mark.parametrize("space", ["disparity", "depth"])
+@pytest.mark.parametrize(("size", "grid"), [((96, 320), (30, 2, 3)), ((352, 1216), (120, 4, 3))], ids=["3531", "23548"])
+def test_robust_gradient_in_float32_matches_float64(space, size, grid):
+    # measured relative differences: 2e-5 (disparity) and 4e-6 (depth) on 3531 anchors, 5e-5 and 1.4e-5 on 23,548 (a
+    # KITTI frame). Before (no floor of the L1 weights, exact median): 7 and 10, 1.0 and 7.8. With the floor but the
+    # exact median: 1.3 on the KITTI frame in disparity space, float32 rounding moving the median to another anchor,
+    # which received most of the gradient
+    first_row, row_step, col_step = grid
+    relative, sparse, loss_weights, _ = _street_frame(
+        space, *size, slice(first_row, None, row_step), slice(None, None, col_step)
+    )
+    in_float64 = _street_gradient(relative, sparse, loss_weights, space)
+    in_float32 = _street_gradient(relative, sparse, loss_weights, space, torch.float32)
+    assert _relative_error(in_float32, in_float64) < 2e-3
+
+
+@pytest.mark.parametrize("robust", [False, True])
+def test_tracking_gradients_does_not_change_the_values(robust):
+    depth, mask = _scene()
+    g = torch.Generator().manual_seed(3)
+    sparse = torch.where(mask, depth * (1 + 0.05 * torch.randn(depth.shape, generator=g, dtype=depth.dtype)), 0)
+    rel = 1 / depth + 0.01 * torch.randn(depth.shape, generator=g, dtype=depth.dtype)
+    with torch.no_grad():
+        expected = align_scale_shift(rel, sparse, robust=robust)
+    tracked = align_scale_shift(rel.clone().requires_grad_(), sparse.clone().requires_grad_(), robust=robust)
+    for want, got in zip(expected, tracked, strict=True):
+        assert torch.equal(got.detach(), want)
+
+
+def test_constant_relative_map_has_a_finite_robust_gradient():
+    depth, mask = _scene(b=1)
+    sparse = torch.where(mask, depth, torch.zeros_like(depth))
+    for value in (1.0, 0.1):  # 0.1: the mean of the anchors' values is not exactly 0.1 in floating point
+        rel = torch.full_like(depth, value).requires_grad_()
+        metric, scale, _ = align_scale_shift(rel, sparse, robust=True)
+        metric.sum().backward()
+        assert scale.item() == 0.0 and torch.equal(rel.grad, torch.zeros_like(rel))
 
 
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32])

@@ -246,3 +246,80 @@ def test_a_custom_architecture_survives_a_checkpoint(tmp_path):
     assert back.model.head.features == (8, 16)
     for a, b in zip(lit.state_dict().values(), back.state_dict().values(), strict=True):
         assert torch.equal(a, b)
+
+
+def test_a_checkpoint_of_the_older_architecture_is_refused_by_name(tmp_path):
+    import lightning.pytorch as pl
+
+    lit = OASISLitModule(d_max=80.0)
+    lit.hparams["model_spec"] = {**lit.hparams["model_spec"], "version": 1}  # as saved before issue 10
+    del lit.hparams["model_spec"]["version"]
+    trainer = pl.Trainer(max_steps=0, logger=False, enable_progress_bar=False, enable_model_summary=False)
+    trainer.strategy.connect(lit)
+    path = tmp_path / "old.ckpt"
+    trainer.save_checkpoint(path)
+    with pytest.raises(ValueError, match="architecture version 1, but this oasis-dc builds version 2"):
+        OASISLitModule.load_from_checkpoint(path, map_location="cpu")
+
+
+def _perturb_gt_off_sparse(root: Path):
+    """Rewrite gt/ with other values wherever sparse/ has no point (what a leak-free surrogate must never see)."""
+    for path in sorted((root / "gt").glob("*.png")):
+        gt = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        sparse = cv2.imread(str(root / "sparse" / path.name), cv2.IMREAD_UNCHANGED)
+        off = (sparse == 0) & (gt > 0)
+        gt[off] = np.clip(gt[off].astype(np.int64) * 3 // 2 + 256, 1, 65535).astype(np.uint16)
+        cv2.imwrite(str(path), gt)
+        assert off.sum() > 100
+
+
+def test_evaluate_surrogate_is_the_library_recipe_and_leak_free(tmp_path):
+    import json
+
+    from lightning_app.evaluate import _surrogate, evaluate_dataset, method_table
+    from oasis_modules.data import DepthFolder
+    from oasis_modules.synthetic import surrogate_relative_map
+
+    _depth_folder(tmp_path / "data")
+    ds = DepthFolder(tmp_path / "data")
+    cli_maps = [_surrogate(ds, 1.0)[i]["relative"] for i in range(len(ds))]
+    for i, rel in enumerate(cli_maps):
+        torch.testing.assert_close(rel, surrogate_relative_map(ds[i]["sparse"][None], 1.0, i)[0], rtol=0, atol=0)
+    oracle = [_surrogate(ds, 1.0, "gt")[i]["relative"] for i in range(len(ds))]
+    torch.testing.assert_close(
+        oracle[0], surrogate_relative_map(ds[0]["sparse"][None], 1.0, 0, source="gt", gt=ds[0]["gt"][None])[0]
+    )
+    # the command's table is the library's table on the library's maps
+    out = tmp_path / "eval"
+    assert main(["evaluate", "--data", str(tmp_path / "data"), "--surrogate", "1.0", "--out", str(out)]) == 0
+    cli = json.loads((out / "results.json").read_text())
+    assert "made from the sparse input (leak-free)" in (out / "table.md").read_text()
+    lib = evaluate_dataset(_surrogate(ds, 1.0), method_table(80.0, "disparity"))
+    for name in ("aligned monocular map", "Poisson prior (training-free)"):
+        assert cli[name]["rmse_m"] == pytest.approx(lib[name]["rmse_m"], rel=1e-6)
+    # changing the ground truth off the sparse points leaves the default map as it was, and changes the oracle's
+    gt0, sparse0 = ds[0]["gt"], ds[0]["sparse"]  # the folder is read lazily: keep the first frame as it was
+    _perturb_gt_off_sparse(tmp_path / "data")
+    moved = DepthFolder(tmp_path / "data")
+    assert not torch.equal(moved[0]["gt"], gt0) and torch.equal(moved[0]["sparse"], sparse0)
+    for i, rel in enumerate(cli_maps):
+        assert torch.equal(_surrogate(moved, 1.0)[i]["relative"], rel)
+    assert not torch.allclose(_surrogate(moved, 1.0, "gt")[0]["relative"], oracle[0])
+
+
+def test_evaluate_oracle_surrogate_is_labelled(tmp_path, capsys):
+    import json
+
+    _depth_folder(tmp_path / "data")
+    out = tmp_path / "eval"
+    args = ["evaluate", "--data", str(tmp_path / "data"), "--surrogate", "1.0", "--out", str(out)]
+    assert main([*args, "--surrogate-source", "gt"]) == 0
+    table = (out / "table.md").read_text()
+    assert "ORACLE" in table and "upper bound" in table and "ORACLE" in capsys.readouterr().out
+    results = json.loads((out / "results.json").read_text())
+    assert "Poisson prior (training-free) [oracle structure]" in results
+    assert "aligned monocular map [oracle structure]" in results and "Poisson prior (training-free)" not in results
+    assert "Laplace interpolation" in results  # the classical fills do not read the map: not relabelled
+    assert "| 1.00 |" in table  # the ratio column still refers to the (oracle) prior
+    with pytest.raises(SystemExit):
+        main(["evaluate", "--data", str(tmp_path / "data"), "--surrogate-source", "gt", "--out", str(out)])

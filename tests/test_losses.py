@@ -25,15 +25,36 @@ def _np_l1l2(pred, gt):
     return np.array(out)
 
 
-def _np_silog(pred, gt, lam, eps):
+def _np_silog(pred, gt, lam, eps, d_max=None, root=False):
+    """The paper's eq. (silog) per sample, with lambda and the square root as the deviation's knobs."""
     out = []
     for p, g in zip(pred, gt, strict=True):
         v = np.isfinite(g) & (g > 0)
         if not v.any():
             out.append(0.0)
             continue
-        d = np.log(np.maximum(p[v], eps)) - np.log(np.maximum(g[v], eps))
-        out.append(math.sqrt(max(np.mean(d**2) - lam * np.mean(d) ** 2, 0.0)))
+        pn, gn = (p[v], g[v]) if d_max is None else (p[v] / d_max, g[v] / d_max)
+        d = np.log(np.maximum(pn, 0.0) + eps) - np.log(gn + eps)
+        var = max(np.mean(d**2) - lam * np.mean(d) ** 2, 0.0)
+        out.append(math.sqrt(var) if root else var)
+    return np.array(out)
+
+
+def _np_paper_objective(pred, gt, d_max, eps):
+    """L = L_l1l2 + L_silog on depths / d_max, transcribed from the paper's equations (mask, l1l2, silog)."""
+    out = []
+    for p, g in zip(pred, gt, strict=True):
+        m = (g > 0).astype(np.float64)
+        n = max(1.0, m.sum())
+        if m.sum() == 0:
+            out.append(0.0)
+            continue
+        pn, gn = p / d_max, np.where(m > 0, g, 0.0) / d_max
+        e = (pn - gn) * m
+        l1l2 = np.sum(np.abs(e) + e**2) / n
+        d = (np.log(np.maximum(pn, 0.0) + eps) - np.log(gn + eps)) * m
+        silog = np.sum(d**2) / n - (np.sum(d) / n) ** 2
+        out.append(l1l2 + silog)
     return np.array(out)
 
 
@@ -47,29 +68,83 @@ def test_l1_l2_matches_numpy_for_every_reduction():
     np.testing.assert_allclose(l1_l2_loss(pred, gt, reduction="pixel").item(), np.mean(np.abs(e) + e**2), rtol=1e-12)
 
 
+@pytest.mark.parametrize("root", [False, True])
 @pytest.mark.parametrize("lam", [0.0, 0.5, 0.85, 1.0])
-def test_silog_matches_numpy(lam):
+def test_silog_matches_numpy(lam, root):
     pred, gt = _pair(seed=1)
-    pred[0, 0, 0, :3] = 0.0  # a refiner output may be 0: clamped at eps
-    per = _np_silog(pred.numpy(), gt.numpy(), lam, 1e-3)
-    np.testing.assert_allclose(silog_loss(pred, gt, variance_focus=lam, reduction="none").numpy(), per, rtol=1e-10)
-    np.testing.assert_allclose(silog_loss(pred, gt, variance_focus=lam).item(), per.mean(), rtol=1e-10)
+    pred[0, 0, 0, :3] = 0.0  # a refiner output may be 0: finite through eps
+    per = _np_silog(pred.numpy(), gt.numpy(), lam, 1e-3, root=root)
+    kw = dict(variance_focus=lam, eps=1e-3, sqrt=root)
+    np.testing.assert_allclose(silog_loss(pred, gt, reduction="none", **kw).numpy(), per, rtol=1e-10)
+    np.testing.assert_allclose(silog_loss(pred, gt, **kw).item(), per.mean(), rtol=1e-10)
     v = gt.numpy() > 0
-    d = np.log(np.maximum(pred.numpy()[v], 1e-3)) - np.log(gt.numpy()[v])
-    pooled = math.sqrt(np.mean(d**2) - lam * np.mean(d) ** 2)
-    np.testing.assert_allclose(silog_loss(pred, gt, variance_focus=lam, reduction="pixel").item(), pooled, rtol=1e-10)
+    d = np.log(pred.numpy()[v] + 1e-3) - np.log(gt.numpy()[v] + 1e-3)
+    var = np.mean(d**2) - lam * np.mean(d) ** 2
+    pooled = math.sqrt(var) if root else var
+    np.testing.assert_allclose(silog_loss(pred, gt, reduction="pixel", **kw).item(), pooled, rtol=1e-10)
+
+
+def test_the_default_objective_is_the_papers():
+    pred, gt = _pair(b=4, seed=11)
+    pred[1, 0, 2, :4] = 0.0  # a prediction of 0: finite
+    gt[3] = 0.0  # a frame without valid ground truth: its term is 0
+    ref = _np_paper_objective(pred.numpy(), gt.numpy(), d_max=12.0, eps=1e-4)
+    loss = DepthCompletionLoss(d_max=12.0)
+    per = DepthCompletionLoss(d_max=12.0, reduction="none")(pred, gt)
+    np.testing.assert_allclose(per.numpy(), ref, rtol=1e-10)
+    assert per[3] == 0
+    # "mean": over the frames that have ground truth (our choice; the paper does not say how a batch is reduced)
+    np.testing.assert_allclose(loss(pred, gt).item(), ref[:3].mean(), rtol=1e-10)
+    # the functions' own defaults are the paper's forms (variance SI-log, lambda = 1, no square root)
+    np.testing.assert_allclose(
+        silog_loss(pred, gt, d_max=12.0, reduction="none").numpy(),
+        _np_silog(pred.numpy(), gt.numpy(), 1.0, 1e-4, d_max=12.0),
+        rtol=1e-10,
+    )
+    np.testing.assert_allclose(
+        l1_l2_loss(pred, gt, d_max=12.0, reduction="none").numpy(),
+        _np_l1l2(pred.numpy() / 12.0, gt.numpy() / 12.0),
+        rtol=1e-12,
+    )
+    p = pred.clone().requires_grad_()
+    loss(p, gt).backward()
+    assert torch.isfinite(p.grad).all() and p.grad[3].abs().max() == 0
+
+
+def test_the_metre_square_root_form_stays_reachable():
+    pred, gt = _pair(seed=12)
+    old = DepthCompletionLoss(d_max=None, w_silog=0.1, variance_focus=0.85, sqrt=True, eps=1e-3)
+    ref = _np_l1l2(pred.numpy(), gt.numpy()) + 0.1 * _np_silog(pred.numpy(), gt.numpy(), 0.85, 1e-3, root=True)
+    np.testing.assert_allclose(old(pred, gt).item(), ref.mean(), rtol=1e-10)
+    assert "d_max=None" in repr(old) and "sqrt=True" in repr(old)
+
+
+def test_term_shares_of_the_papers_form_and_of_the_metre_form():
+    # a KITTI-like prediction error (a few decimetres typical, metres at edges): in metres L2 dominates, in the
+    # paper's normalised form the L1 term does and SI-log carries a real share
+    g = torch.Generator().manual_seed(0)
+    gt = 5.0 + 60.0 * torch.rand(1, 1, 64, 64, generator=g, dtype=torch.float64)
+    pred = gt * (1 + 0.05 * torch.randn(1, 1, 64, 64, generator=g, dtype=torch.float64))
+    _, paper = DepthCompletionLoss(d_max=80.0)(pred, gt, return_terms=True)
+    _, metre = DepthCompletionLoss(d_max=None, w_silog=0.1, variance_focus=0.85, sqrt=True, eps=1e-3)(
+        pred, gt, return_terms=True
+    )
+    assert paper["silog"] / (paper["l1_l2"] + paper["silog"]) > 0.05
+    assert 0.1 * metre["silog"] / (metre["l1_l2"] + 0.1 * metre["silog"]) < 0.01
 
 
 def test_silog_is_scale_invariant_with_lambda_one_and_zero_at_the_truth():
     _, gt = _pair(seed=2)
     pred = torch.where(gt > 0, gt, torch.rand_like(gt))
     assert silog_loss(pred, gt).item() == 0.0
-    assert silog_loss(3.0 * pred, gt, variance_focus=1.0).item() < 1e-6
+    assert silog_loss(pred, gt, sqrt=True).item() == 0.0
+    assert silog_loss(3.0 * pred, gt, variance_focus=1.0, eps=1e-12).item() < 1e-12
     assert l1_l2_loss(pred, gt).item() == 0.0
     # the gradient at a perfect prediction is zero, not NaN
-    p = pred.clone().requires_grad_()
-    silog_loss(p, gt).backward()
-    assert torch.isfinite(p.grad).all() and p.grad.abs().max() == 0
+    for root in (False, True):
+        p = pred.clone().requires_grad_()
+        silog_loss(p, gt, sqrt=root).backward()
+        assert torch.isfinite(p.grad).all() and p.grad.abs().max() == 0
 
 
 @pytest.mark.parametrize("loss", [l1_l2_loss, silog_loss, DepthCompletionLoss(w_l1l2=1.0, w_silog=2.0)])
@@ -128,11 +203,15 @@ def test_gradcheck_float64():
     for reduction in ("mean", "pixel", "none"):
         assert torch.autograd.gradcheck(lambda p, r=reduction: l1_l2_loss(p, gt, reduction=r), (pred,))
         assert torch.autograd.gradcheck(lambda p, r=reduction: silog_loss(p, gt, reduction=r), (pred,))
+        assert torch.autograd.gradcheck(lambda p, r=reduction: silog_loss(p, gt, reduction=r, sqrt=True), (pred,))
+        assert torch.autograd.gradcheck(
+            lambda p, r=reduction: DepthCompletionLoss(d_max=10.0, reduction=r)(p, gt), (pred,)
+        )
 
 
 def test_combined_loss():
     pred, gt = _pair(seed=7)
-    loss = DepthCompletionLoss(w_l1l2=0.5, w_silog=2.0, variance_focus=0.5, eps=0.01)
+    loss = DepthCompletionLoss(w_l1l2=0.5, w_silog=2.0, d_max=None, variance_focus=0.5, eps=0.01)
     total, terms = loss(pred, gt, return_terms=True)
     torch.testing.assert_close(terms["l1_l2"], l1_l2_loss(pred, gt))
     torch.testing.assert_close(terms["silog"], silog_loss(pred, gt, variance_focus=0.5, eps=0.01))
@@ -158,6 +237,10 @@ def test_bad_arguments():
         l1_l2_loss(pred[:, 0], gt)
     with pytest.raises(TypeError, match="gt must be a floating point tensor"):
         l1_l2_loss(pred, gt.long())
+    with pytest.raises(ValueError, match="d_max must be a positive finite number"):
+        l1_l2_loss(pred, gt, d_max=0.0)
+    with pytest.raises(ValueError, match="d_max must be a positive finite number"):
+        DepthCompletionLoss(d_max=-1.0)
     with pytest.raises(ValueError, match="w_silog must be a non-negative finite number"):
         DepthCompletionLoss(w_silog=-1.0)
     with pytest.raises(ValueError, match="at least one of w_l1l2 and w_silog must be positive"):

@@ -25,15 +25,34 @@ def _n_params(module):
     return sum(p.numel() for p in module.parameters() if p.requires_grad)
 
 
-def test_default_configuration_is_tiny():
+def _expected_params(image_channels=3, features=(16, 32, 48, 64), kernels=3, embed=8):
+    """The parameter count of the documented architecture (docs/model.md), written out layer by layer."""
+
+    def conv(cin, cout, k=3):
+        return k * k * cin * cout + cout
+
+    n = 0
+    cin = image_channels + 3  # X = [I, P, E, M_L]
+    for c in features:  # encoder: two 3x3 convolutions per level
+        n += conv(cin, c) + conv(c, c)
+        cin = c
+    for level in range(len(features) - 2, -1, -1):  # decoder: upsampled + skip + E -> c_l
+        n += conv(features[level + 1] + features[level] + 1, features[level])
+    n += conv(features[0], 1)  # the residual layer
+    c0 = features[0]
+    n += conv(c0, embed, 1) + conv(c0, kernels) + conv(c0, 1, 1) + 1 + kernels  # W_f, gates, W_alpha, c, tau_k
+    return n
+
+
+def test_default_configuration_matches_the_documented_architecture_and_the_papers_budget():
     model = OASISDC()
-    assert _n_params(model) <= 220_000
-    assert _n_params(model) == 196_273
-    assert _n_params(model.prior) == 0 and list(model.prior.buffers()) == []
-    assert model.d_max == model.prior.d_max == model.head.d_max == model.refiner.d_max == 80.0
-    assert model.refiner.kernel_sizes == (3, 5, 7) and model.refiner.iterations == 6
-    assert model.use_residual and model.use_scale
-    assert "use_residual=True, use_scale=True, d_max=80.0" in repr(model)
+    assert _n_params(model.prior) == 0  # the prior is training-free
+    assert _n_params(model) == _expected_params()
+    # the paper gives 0.219 M learnable parameters and no widths: ours are chosen to stay within 15 % of it
+    assert abs(_n_params(model) - 219_000) / 219_000 < 0.15
+    assert _n_params(
+        OASISDC(head=ResidualHead(1, (8, 16), d_max=80.0), refiner=HyperbolicAffinityRefiner(8, (3, 5)))
+    ) == (_expected_params(1, (8, 16), kernels=2))
 
 
 def test_outputs():

@@ -1,7 +1,8 @@
 """The real samples of ../shared/data: decoding with their documented units, and the prior against the baselines.
 
 Skipped when ../shared/data is absent. See benchmarks/real_samples.py for what is real and what is simulated (the
-relative map always is).
+relative map always is). The method assertions use the leak-free map (made from the sparse input only); the
+oracle-structure map (made from the ground truth) is asserted on separately, as an upper bound.
 """
 
 import functools
@@ -24,6 +25,7 @@ from oasis_modules.data.formats import (  # noqa: E402
     read_tum_depth,
 )
 from oasis_modules.metrics import valid_depth_mask  # noqa: E402
+from oasis_modules.synthetic import surrogate_relative_map  # noqa: E402
 
 pytestmark = pytest.mark.skipif(not SHARED.is_dir(), reason="../shared/data is absent")
 
@@ -33,47 +35,83 @@ def _tasks(set_name):
     return tuple(real_tasks(sets=(set_name,)))
 
 
-def _errors(task, names):
+def _errors(task, names, relative="relative"):
     methods = method_table(task["d_max"])
+    batch = {**task, "relative": task[relative]}
     out = {}
     for name in names:
         with torch.no_grad():
-            pred = methods[name](task)
+            pred = methods[name](batch)
         err = (pred.double() - task["gt"].double())[valid_depth_mask(task["gt"])]
         out[name] = (float(err.square().mean().sqrt()), float(err.abs().mean()))
     return out
 
 
 NAMES = ("nearest-neighbour fill", "Laplace interpolation", "Poisson prior (training-free)")
+PRIOR = "Poisson prior (training-free)"
+SETS = ["kitti_dc", "nyu_v2", "diode_indoor", "kitti_object"]
 
 
-def _set_means(set_name):
+@functools.cache
+def _set_means(set_name, relative="relative"):
     tasks = _tasks(set_name)
     if not tasks:
         pytest.skip(f"{set_name} is absent")
-    per = [_errors(t, NAMES) for t in tasks]
+    per = [_errors(t, NAMES, relative) for t in tasks]
     return tasks, {n: tuple(np.mean([p[n][k] for p in per]) for k in (0, 1)) for n in NAMES}
 
 
-@pytest.mark.parametrize("set_name", ["kitti_dc", "nyu_v2", "diode_indoor"])
-def test_prior_beats_nearest_and_laplace_fills(set_name):
+@pytest.mark.parametrize("set_name", SETS)
+def test_the_relative_map_is_made_from_the_sparse_input_only(set_name):
+    # leak-free: the map is the library's surrogate of the input, a function of nothing that is scored
+    tasks = _tasks(set_name)
+    if not tasks:
+        pytest.skip(f"{set_name} is absent")
+    for t in tasks:
+        assert torch.equal(t["relative"], surrogate_relative_map(t["sparse"], 1.0, t["seed"]))
+        assert not torch.equal(t["relative"], t["relative_oracle"])
+
+
+@pytest.mark.parametrize("set_name", SETS)
+def test_leak_free_prior_matches_the_laplace_fill_and_beats_nearest(set_name):
+    # A map simulated from the Laplace fill of the input carries no structure that fill lacks: the prior it guides
+    # lands within -10 % / +15 % of the Laplace fill's RMSE (measured, mean over the set's frames: kitti_dc 0.96,
+    # nyu_v2 0.93, diode_indoor 1.11, kitti_object 1.02; with the oracle map the ratios are 0.73, 0.29, 0.86 and
+    # 0.87, so the lower bound catches a map that has seen the ground truth). Nearest-neighbour fill it beats on
+    # every set (ratios 0.77, 0.92, 0.87, 0.80).
     _, means = _set_means(set_name)
-    prior = means["Poisson prior (training-free)"]
-    for baseline in ("nearest-neighbour fill", "Laplace interpolation"):
-        assert prior[0] < means[baseline][0], (set_name, means)  # RMSE
-        assert prior[1] < means[baseline][1], (set_name, means)  # MAE
+    prior, laplace, nearest = means[PRIOR], means["Laplace interpolation"], means["nearest-neighbour fill"]
+    assert np.isfinite(prior).all(), (set_name, means)
+    assert 0.9 * laplace[0] < prior[0] < 1.15 * laplace[0], (set_name, means)
+    assert prior[0] < 0.95 * nearest[0], (set_name, means)
+
+
+@pytest.mark.parametrize("set_name", ["kitti_dc", "nyu_v2"])
+def test_leak_free_prior_edges_out_the_laplace_fill_on_kitti_dc_and_nyu(set_name):
+    # what the leak-free table shows on these two sets, every frame alike (RMSE ratio 0.96-0.97 and 0.91-0.95): the
+    # surrogate's blur and warp make the prior a slightly different, smoother interpolant of the same points;
+    # on diode_indoor (1.06-1.17) and kitti_object (0.97-1.04) it does not edge it out
+    _, means = _set_means(set_name)
+    assert means[PRIOR][0] < 0.98 * means["Laplace interpolation"][0], (set_name, means)
+    assert means[PRIOR][1] < means["Laplace interpolation"][1], (set_name, means)  # MAE
+
+
+@pytest.mark.parametrize("set_name", SETS)
+def test_oracle_structure_upper_bound(set_name):
+    # ORACLE, not a result: the map made from the ground truth carries the scene's true structure, and the prior it
+    # guides is what a monocular map with that structure would give (RMSE / Laplace: 0.73, 0.29, 0.86, 0.87)
+    _, oracle = _set_means(set_name, "relative_oracle")
+    _, leak_free = _set_means(set_name)
+    assert oracle[PRIOR][0] < 0.9 * oracle["Laplace interpolation"][0], (set_name, oracle)
+    assert oracle[PRIOR][0] < 0.95 * leak_free[PRIOR][0], (set_name, oracle, leak_free)
 
 
 def test_kitti_object_hold_out():
-    # the relative map comes from the 80 % input only, so the prior has no more information than the fills:
-    # it must beat nearest-neighbour and stay within 10 % of the harmonic fill
-    tasks, means = _set_means("kitti_object")
+    tasks, _ = _set_means("kitti_object")
     for t in tasks:
         density = float((t["sparse"] > 0).float().mean() + (t["gt"] > 0).float().mean())
         assert 0.035 < density < 0.05  # 4.0-4.5 % of the pixels carry a projected return
-    prior = means["Poisson prior (training-free)"]
-    assert prior[0] < means["nearest-neighbour fill"][0]
-    assert prior[0] < 1.1 * means["Laplace interpolation"][0]
+        assert not bool(((t["sparse"] > 0) & (t["gt"] > 0)).any())  # the scored 20 % are not in the input
 
 
 def test_decoded_units_match_the_documented_ranges():

@@ -49,10 +49,24 @@ def test_trained_head_output_is_prior_plus_residual_clamped():
     init, _, residual = head(image, prior, relative, mask, return_residual=True)
     assert residual.abs().max() > 0
     torch.testing.assert_close(init, (prior + residual).clamp(0, 80.0))
-    # R = residual_gain * d_max * r(F)
-    double = ResidualHead(d_max=80.0, residual_gain=0.04)
+    # R = residual_gain * d_max * tanh(r(F))
+    double = ResidualHead(d_max=80.0, residual_gain=0.2)
     double.load_state_dict(head.state_dict())
     torch.testing.assert_close(double(image, prior, relative, mask, return_residual=True)[2], 2 * residual)
+    feats = head.encode(image, prior, relative, mask)
+    torch.testing.assert_close(residual, 0.1 * 80.0 * torch.tanh(head.residual(feats)))
+
+
+def test_the_residual_is_bounded_whatever_the_weights():
+    # an optimiser step that blows the last layer up cannot push D0 out of P +- g d_max (where the clamp would
+    # cut the gradient for good)
+    head = ResidualHead(d_max=80.0)
+    with torch.no_grad():
+        head.residual.weight.normal_(0.0, 1e6)
+    image, prior, relative, mask = _inputs()
+    _, _, residual = head(image, prior, relative, mask, return_residual=True)
+    assert residual.abs().max() <= 0.1 * 80.0 and torch.isfinite(residual).all()
+    head.residual.weight.grad = None
 
 
 def test_the_monocular_map_and_the_mask_reach_the_features():
@@ -85,7 +99,7 @@ def test_gradients_reach_every_parameter():
 def test_default_size_and_stride():
     head = ResidualHead()
     assert head.features == (16, 32, 48, 64) and head.stride == 8 and head.out_channels == 16
-    assert sum(p.numel() for p in head.parameters()) == 195_681
+    assert sum(p.numel() for p in head.parameters()) == 195_825  # derived layer by layer in tests/test_oasisdc.py
     assert "features=(16, 32, 48, 64)" in repr(head)
 
 

@@ -138,3 +138,86 @@ def test_surrogate_is_seeded_and_validates():
     with pytest.raises(ValueError, match=r"depth must have shape \(B, 1, H, W\)"):
         simulate_relative_depth(d[0])
     assert math.isfinite(fitted_absrel(simulate_relative_depth(d), d, 80.0))
+
+
+def test_surrogate_relative_map_is_the_recipe_and_leak_free_by_default():
+    from oasis_modules.baselines import laplace_fill
+    from oasis_modules.synthetic import surrogate_relative_map
+
+    scene = street_scene(2, 64, 224)
+    depth = scene.depth
+    sparse = uniform_samples(depth, n=400, seed=1)
+    rel = surrogate_relative_map(sparse, 1.0, 3)
+    assert torch.equal(rel, simulate_relative_depth(laplace_fill(sparse), 1.0, seed=3))  # the documented recipe
+    assert rel.shape == depth.shape and rel.dtype == torch.float32 and bool((rel >= 0).all())
+    assert torch.equal(surrogate_relative_map(sparse.double(), 1.0, 3), rel)
+    # the oracle is the same recipe on the ground truth (dense here, so the sparse input adds nothing)
+    oracle = surrogate_relative_map(sparse, 1.0, 3, source="gt", gt=depth)
+    assert torch.equal(oracle, simulate_relative_depth(laplace_fill(depth), 1.0, seed=3))
+    # ... and it changes with the ground truth off the sparse points, where the default cannot (it never sees gt)
+    other = torch.where(sparse > 0, depth, depth * 1.5)
+    assert not torch.allclose(surrogate_relative_map(sparse, 1.0, 3, source="gt", gt=other), oracle)
+    # the oracle carries the scene's structure, the leak-free map only that of the harmonic fill of 400 points
+    absrel_oracle = fitted_absrel(oracle, depth, 80.0)
+    absrel_sparse = fitted_absrel(rel, depth, 80.0)
+    assert absrel_oracle < 0.8 * absrel_sparse, (absrel_oracle, absrel_sparse)
+
+
+def test_surrogate_relative_map_oracle_falls_back_to_sparse_where_gt_is_missing():
+    from oasis_modules.baselines import laplace_fill
+    from oasis_modules.synthetic import surrogate_relative_map
+
+    depth = torch.linspace(2, 20, 32 * 48).view(1, 1, 32, 48)
+    sparse = torch.zeros_like(depth)
+    sparse[..., ::3, ::3] = depth[..., ::3, ::3]
+    gt = torch.where(torch.arange(48).view(1, 1, 1, 48) % 5 == 0, depth + 0.5, torch.zeros_like(depth))
+    union = torch.where(gt > 0, gt, sparse)
+    got = surrogate_relative_map(sparse, 0.5, 7, source="gt", gt=gt)
+    assert torch.equal(got, simulate_relative_depth(laplace_fill(union), 0.5, seed=7))
+
+
+def test_surrogate_relative_map_validates():
+    from oasis_modules.synthetic import SURROGATE_SOURCES, surrogate_relative_map
+
+    assert SURROGATE_SOURCES == ("sparse", "gt")
+    d = torch.rand(2, 1, 16, 20) + 1
+    s = uniform_samples(d, 30, seed=0)
+    with pytest.raises(ValueError, match="gt is only read with source='gt'"):
+        surrogate_relative_map(s, gt=d)
+    with pytest.raises(ValueError, match="needs the ground truth"):
+        surrogate_relative_map(s, source="gt")
+    with pytest.raises(ValueError, match="source must be 'sparse'"):
+        surrogate_relative_map(s, source="lidar")
+    with pytest.raises(ValueError, match="strength must be a non-negative finite number"):
+        surrogate_relative_map(s, -0.5)
+    with pytest.raises(ValueError, match="strength must be a non-negative finite number"):
+        surrogate_relative_map(s, float("nan"))
+    with pytest.raises(ValueError, match="seed must be an integer >= 0"):
+        surrogate_relative_map(s, 1.0, 1.5)
+    with pytest.raises(ValueError, match=r"sparse must have shape \(B, 1, H, W\)"):
+        surrogate_relative_map(s[0])
+    with pytest.raises(TypeError, match="sparse must be a floating point tensor"):
+        surrogate_relative_map((s * 10).long())
+    with pytest.raises(ValueError, match="gt must have the same shape as sparse"):
+        surrogate_relative_map(s, source="gt", gt=d[:1])
+    empty = s.clone()
+    empty[1] = 0
+    with pytest.raises(ValueError, match=r"sample\(s\) \[1\] have none"):
+        surrogate_relative_map(empty)
+    with pytest.raises(ValueError, match=r"sample\(s\) \[1\] have none"):
+        surrogate_relative_map(empty, source="gt", gt=torch.zeros_like(d))
+
+
+def test_leak_free_surrogate_at_strength_zero_makes_the_prior_the_laplace_fill():
+    # the leak-free map holds no information the sparse input lacks: undistorted, the prior it guides is the harmonic
+    # fill exactly; any difference at strength > 0 comes from the surrogate's distortions, not from structure
+    from oasis_modules import PoissonPrior
+    from oasis_modules.baselines import laplace_fill
+    from oasis_modules.synthetic import surrogate_relative_map
+
+    depth = indoor_scene(3, 48, 64).depth
+    sparse = uniform_samples(depth, n=150, seed=2)
+    prior = PoissonPrior(d_max=10.0)
+    fill = laplace_fill(sparse)
+    torch.testing.assert_close(prior(surrogate_relative_map(sparse, 0.0, 4), sparse), fill, rtol=1e-4, atol=1e-4)
+    assert not torch.allclose(prior(surrogate_relative_map(sparse, 1.0, 4), sparse), fill, rtol=1e-2, atol=1e-2)

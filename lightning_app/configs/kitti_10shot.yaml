@@ -6,7 +6,7 @@ model:
   lr: 0.002
   weight_decay: 0.0001
   w_l1l2: 1.0
-  w_silog: 0.1
+  w_silog: 1.0                     # the paper: L1+L2 and SI-log summed 1:1, on depths / d_max
   schedule: onecycle
   hflip: true
 data:
@@ -28,6 +28,7 @@ trainer:
   max_epochs: -1
   accelerator: auto
   devices: 1
+  gradient_clip_val: 1.0            # clip the gradient norm: one bad batch cannot wreck the tiny model
   log_every_n_steps: 10
   default_root_dir: outputs/kitti_10shot
   check_val_every_n_epoch: 2

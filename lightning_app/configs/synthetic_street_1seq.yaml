@@ -3,12 +3,13 @@
 seed_everything: 0
 model:
   d_max: 80.0
-  lr: 0.002
+  lr: 0.005                        # the benchmark recipe (lightning_app/recipe.py, docs/training.md)
   weight_decay: 0.0001
   w_l1l2: 1.0
-  w_silog: 0.1
+  w_silog: 1.0                     # the paper: L1+L2 and SI-log summed 1:1, on depths / d_max
   schedule: onecycle
   hflip: true
+  train_crop: [96, 192]             # random crops, as the benchmarks train
 data:
   dataset: synthetic
   dataset_args: {kind: street, height: 176, width: 608, size: 200}
@@ -20,10 +21,11 @@ data:
   steps_per_epoch: 50
   val_limit: 50
 trainer:
-  max_steps: 3000
+  max_steps: 600
   max_epochs: -1
   accelerator: auto
   devices: 1
+  gradient_clip_val: 1.0            # clip the gradient norm: one bad batch cannot wreck the tiny model
   log_every_n_steps: 10
   default_root_dir: outputs/synthetic_street_1seq
   check_val_every_n_epoch: 2
