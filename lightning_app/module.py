@@ -18,7 +18,7 @@ __all__ = ["OASISLitModule", "build_model", "model_spec_of"]
 
 _SCHEDULES = ("onecycle", "cosine", "constant")
 MODEL_SPEC_VERSION = 2
-"""Architecture version saved with every checkpoint; 2: E at the encoder input and the bounded residual."""
+"""Architecture version saved with checkpoints; 2: E at the encoder input, group normalisation, bounded residual."""
 
 
 def model_spec_of(model: OASISDC) -> dict:
@@ -57,8 +57,9 @@ def build_model(spec: dict) -> OASISDC:
     if version != MODEL_SPEC_VERSION:
         raise ValueError(
             f"this checkpoint holds an OASIS-DC of architecture version {version}, but this oasis-dc builds version "
-            f"{MODEL_SPEC_VERSION} (since issue 10 the head's encoder also reads the monocular map and its residual "
-            "is tanh-bounded): its weights do not fit; fine-tune again with this version."
+            f"{MODEL_SPEC_VERSION} (since issue 10 the head's encoder also reads the monocular map, its convolutions "
+            "are group-normalised and its residual is tanh-bounded): its weights do not fit; fine-tune again with "
+            "this version."
         )
 
     d_max = float(spec["d_max"])

@@ -109,7 +109,7 @@ class OASISDC(nn.Module):
         >>> out.depth.shape, out.gates.shape, torch.equal(out.init, out.prior)  # untrained head: D0 = P
         (torch.Size([1, 1, 24, 32]), torch.Size([1, 3, 24, 32]), True)
         >>> sum(p.numel() for p in model.parameters())
-        196417
+        197249
 
     """
 

@@ -2,6 +2,8 @@ r"""``ResidualHead``: a tiny encoder-decoder that corrects the Poisson prior and
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 from torch.nn import functional as nnf
@@ -11,6 +13,7 @@ from oasis_modules import _checks as chk
 __all__ = ["ResidualHead"]
 
 _SLOPE = 0.1  # LeakyReLU slope
+_GROUPS = 4  # groups of the group normalisation
 
 
 def _conv(cin: int, cout: int, stride: int = 1) -> nn.Conv2d:
@@ -20,14 +23,21 @@ def _conv(cin: int, cout: int, stride: int = 1) -> nn.Conv2d:
     return conv
 
 
+def _norm(channels: int) -> nn.GroupNorm:
+    """Group normalisation in groups of (up to) 4 channels' worth: per sample, so any batch size works."""
+    return nn.GroupNorm(math.gcd(_GROUPS, channels), channels)
+
+
 class _Block(nn.Sequential):
-    """Two 3x3 convolutions with LeakyReLU; the first one may stride."""
+    """Two 3x3 convolutions, each with group normalisation and LeakyReLU; the first one may stride."""
 
     def __init__(self, cin: int, cout: int, stride: int = 1) -> None:
         super().__init__(
             _conv(cin, cout, stride),
+            _norm(cout),
             nn.LeakyReLU(_SLOPE),
             _conv(cout, cout),
+            _norm(cout),
             nn.LeakyReLU(_SLOPE),
         )
 
@@ -40,15 +50,15 @@ class ResidualHead(nn.Module):
     :math:`\bar E = \mathrm{clamp}(E, 0, d_{max}) / d_{max}`; the image is expected in ``[0, 1]`` and enters as
     ``image - 0.5``.
 
-    Architecture, with ``features = (c_0, ..., c_L)``: an encoder of ``L + 1`` levels (level 0 at full resolution,
-    each further level at half the previous one, by a stride-2 convolution), each a block of two 3x3 convolutions
-    with LeakyReLU(0.1), taking the paper's :math:`X = [I, P, E, M_L]`, here ``[image - 0.5, P/d_max, E/d_max, M]``,
-    at level 0; a decoder that, from the deepest level up, upsamples bilinearly by 2, concatenates the encoder's skip
-    features of that level **and** :math:`\bar E` average-pooled to that level, and applies one 3x3 convolution
-    with LeakyReLU to ``c_l`` channels. So :math:`E` is injected "via the vision encoder and skip connections", as
-    the paper writes. The paper gives no widths, depths or activations: those are our choices (``docs/model.md``).
-    The decoder's full-resolution output (``c_0`` channels) is ``F``; a last 3x3 convolution ``r`` maps it to the
-    residual, **bounded**: :math:`R = g\, d_{max} \tanh(r(F))`, with the fixed gain
+    Architecture, with ``features = (c_0, ..., c_L)``: an encoder of ``L + 1`` levels (level 0 at full resolution, each
+    further level at half the previous one, by a stride-2 convolution), each a block of two 3x3 convolutions with group
+    normalisation and LeakyReLU(0.1), taking the paper's :math:`X = [I, P, E, M_L]`, here ``[image - 0.5, P/d_max,
+    E/d_max, M]``, at level 0; a decoder that, from the deepest level up, upsamples bilinearly by 2, concatenates the
+    encoder's skip features of that level **and** :math:`\bar E` average-pooled to that level, and applies one 3x3
+    convolution with group normalisation and LeakyReLU to ``c_l`` channels. So :math:`E` is injected "via the vision
+    encoder and skip connections", as the paper writes. The paper gives no widths, depths or activations: those are our
+    choices (``docs/model.md``). The decoder's full-resolution output (``c_0`` channels) is ``F``; a last 3x3
+    convolution ``r`` maps it to the residual, **bounded**: :math:`R = g\, d_{max} \tanh(r(F))`, with the fixed gain
     :math:`g` = ``residual_gain`` (so :math:`|R| < g\, d_{max}`: 8 m at KITTI's 80 m with the default 0.1). That last
     layer is **zero-initialised**, so an untrained head returns ``D0 = clamp(P, 0, d_max)``, which is ``P`` exactly
     wherever ``0 <= P <= d_max``.
@@ -58,7 +68,9 @@ class ResidualHead(nn.Module):
     for two measured reasons (``docs/model.md``): an unbounded residual can leave ``[0, d_max]``, where the clamp has a
     zero gradient, so a pixel pushed out never comes back; at a learning rate of 5e-3, 10-shot streets diverged that
     way (the residual reached 1.3e6 m, RMSE 12.4 m against the prior's 1.5 m), and with the bound they trained to
-    0.77x the prior's RMSE. The gain sets the step size in metres: an adaptive optimiser (Adam) moves each weight of
+    0.77x the prior's RMSE. The group normalisation (per sample, in groups of ``gcd(4, c)`` channels) is ours as
+    well: without it, 600 steps on 100 generated streets grew the features to 6e5, saturating the bound everywhere
+    (RMSE 6.5 m). The gain sets the step size in metres: an adaptive optimiser (Adam) moves each weight of
     ``r`` by about the learning rate per step, so :math:`g\, d_{max}` scales how far ``D0`` moves per step.
 
     Inputs of any ``H, W`` are padded (edge replication) to a multiple of the encoder's stride ``2^L`` and the
@@ -109,7 +121,8 @@ class ResidualHead(nn.Module):
         self.decoder = nn.ModuleList()
         for level in range(levels - 2, -1, -1):  # from the deepest level up
             cin = self.features[level + 1] + self.features[level] + 1  # upsampled, skip, E
-            self.decoder.append(nn.Sequential(_conv(cin, self.features[level]), nn.LeakyReLU(_SLOPE)))
+            c = self.features[level]
+            self.decoder.append(nn.Sequential(_conv(cin, c), _norm(c), nn.LeakyReLU(_SLOPE)))
         self.residual = nn.Conv2d(self.features[0], 1, 3, padding=1)
         nn.init.zeros_(self.residual.weight)
         nn.init.zeros_(self.residual.bias)

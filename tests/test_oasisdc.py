@@ -31,13 +31,16 @@ def _expected_params(image_channels=3, features=(16, 32, 48, 64), kernels=3, emb
     def conv(cin, cout, k=3):
         return k * k * cin * cout + cout
 
+    def norm(c):  # group normalisation: a scale and a shift per channel
+        return 2 * c
+
     n = 0
     cin = image_channels + 3  # X = [I, P, E, M_L]
-    for c in features:  # encoder: two 3x3 convolutions per level
-        n += conv(cin, c) + conv(c, c)
+    for c in features:  # encoder: two 3x3 convolutions per level, each normalised
+        n += conv(cin, c) + norm(c) + conv(c, c) + norm(c)
         cin = c
-    for level in range(len(features) - 2, -1, -1):  # decoder: upsampled + skip + E -> c_l
-        n += conv(features[level + 1] + features[level] + 1, features[level])
+    for level in range(len(features) - 2, -1, -1):  # decoder: upsampled + skip + E -> c_l, normalised
+        n += conv(features[level + 1] + features[level] + 1, features[level]) + norm(features[level])
     n += conv(features[0], 1)  # the residual layer
     c0 = features[0]
     n += conv(c0, embed, 1) + conv(c0, kernels) + conv(c0, 1, 1) + 1 + kernels  # W_f, gates, W_alpha, c, tau_k

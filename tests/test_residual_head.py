@@ -99,7 +99,7 @@ def test_gradients_reach_every_parameter():
 def test_default_size_and_stride():
     head = ResidualHead()
     assert head.features == (16, 32, 48, 64) and head.stride == 8 and head.out_channels == 16
-    assert sum(p.numel() for p in head.parameters()) == 195_825  # derived layer by layer in tests/test_oasisdc.py
+    assert sum(p.numel() for p in head.parameters()) == 196_657  # derived layer by layer in tests/test_oasisdc.py
     assert "features=(16, 32, 48, 64)" in repr(head)
 
 
@@ -178,3 +178,17 @@ def test_onnx_export_matches(tmp_path):
     outs = session.run(None, dict(zip(names, [a.numpy() for a in args], strict=True)))
     for got, want in zip(outs, head(*args), strict=True):
         np.testing.assert_allclose(got, want.detach().numpy(), rtol=1e-4, atol=1e-5)
+
+
+def test_features_keep_their_scale_whatever_the_convolution_weights():
+    # group normalisation after every convolution: scaling a convolution's weights and bias changes nothing
+    # downstream, so an optimiser's drift cannot turn the stack into an amplifier (docs/model.md)
+    head = ResidualHead(features=(8, 16, 24), d_max=80.0)
+    image, prior, relative, mask = _inputs()
+    ref = head.encode(image, prior, relative, mask)
+    with torch.no_grad():
+        for module in head.modules():
+            if isinstance(module, torch.nn.Conv2d) and module is not head.residual:
+                module.weight.mul_(10.0)
+                module.bias.mul_(10.0)
+    torch.testing.assert_close(head.encode(image, prior, relative, mask), ref, rtol=1e-4, atol=1e-4)
