@@ -34,6 +34,13 @@ nothing but launches: every level owns zero-initialised work vectors whose neigh
 smoother's weights are stored already divided by the diagonal of their colour (a Gauss-Seidel half-sweep is then four
 fused multiply-adds), and every operation writes into a work vector (``out=``). One V-cycle costs 23 operations per
 level and none to make views; the coarsest level is one batched pair of triangular solves.
+
+Under ``torch.compile`` the hierarchy is built *functional* instead (``functional=None`` picks it while tracing): no
+work vectors, no ``out=`` writes into views (which Dynamo cannot trace, and whose aliasing broke Inductor), every
+vector a new tensor. It performs the same floating-point operations in the same order, so its results are
+bit-identical to the eager cycle's. With ``sync_free=True`` the coarsest level is factorised by
+``torch.linalg.cholesky_ex``, without the host-side error check; :attr:`MultigridHierarchy.factor_ok` reports per sample
+whether the factorisation succeeded.
 """
 
 from __future__ import annotations
@@ -153,7 +160,10 @@ def _finish_level(lv: _Level, act, diag, w_e, w_s) -> None:
     lv.w_red = tuple(raw * lv.core(lv.inv_r))
 
 
-def _build_dense_factor(lv: _Level, act: torch.Tensor, diag: torch.Tensor, w_e: torch.Tensor, w_s: torch.Tensor):
+def _build_dense_factor(
+    lv: _Level, act: torch.Tensor, diag: torch.Tensor, w_e: torch.Tensor, w_s: torch.Tensor, sync_free: bool
+) -> torch.Tensor | None:
+    """Set the Cholesky factor of the coarsest level; with ``sync_free``, return ``(B,)`` bool: factorised."""
     b, hs, ws = diag.shape
     n = hs * ws
     a = act.reshape(b, n)
@@ -167,7 +177,12 @@ def _build_dense_factor(lv: _Level, act: torch.Tensor, diag: torch.Tensor, w_e: 
     # Cholesky, not LU: the matrix is SPD, and batched LU in some MKL builds fails after torch.set_num_threads.
     # Inactive cells have identity rows and no edges, so their solution is 0 for the 0 right-hand side they get. The
     # factor is kept, not an inverse: two triangular solves per cycle cost less than inverting once (O(n^3)).
-    lv.dense_chol = torch.linalg.cholesky(mat)
+    if not sync_free:
+        lv.dense_chol = torch.linalg.cholesky(mat)  # raises on failure: a host read of the error code
+        return None
+    # no host read: a failure (never seen: the matrix is SPD by construction) is reported per sample
+    lv.dense_chol, info = torch.linalg.cholesky_ex(mat)
+    return info == 0
 
 
 class _Work:
@@ -219,12 +234,27 @@ class MultigridHierarchy:
         free_border: with ``False`` (the Poisson prior) the 4-neighbourhood of a pixel always has 4 members and those
             outside the image count as fixed at zero (Dirichlet); with ``True`` neighbours outside the image do not
             exist (a natural, Neumann boundary), so unknown pixels may lie on the border.
+        sync_free: factorise the coarsest level without the host-side error check (``torch.linalg.cholesky_ex``);
+            :attr:`factor_ok` then says per sample whether it succeeded. With ``False`` a failure raises and
+            :attr:`factor_ok` is ``None``.
+        functional: use the functional V-cycle (no work vectors, no ``out=``; the same results bit for bit), which
+            ``torch.compile`` can trace. ``None``: functional while ``torch.compile`` traces, else the eager cycle.
 
     """
 
-    def __init__(self, unknown: torch.Tensor, dtype: torch.dtype, free_border: bool = False) -> None:
+    def __init__(
+        self,
+        unknown: torch.Tensor,
+        dtype: torch.dtype,
+        free_border: bool = False,
+        *,
+        sync_free: bool = False,
+        functional: bool | None = None,
+    ) -> None:
         b, h, w = unknown.shape
         self.batch, self.height, self.width = b, h, w
+        self.functional = torch.compiler.is_compiling() if functional is None else bool(functional)
+        self.factor_ok: torch.Tensor | None = None
         u = unknown.to(dtype)
         self.levels: list[_Level] = []
         # cell arrays of the current level: activity, Dirichlet mass, east and south edge weights
@@ -245,7 +275,9 @@ class MultigridHierarchy:
             dense = hs * ws <= _MAX_DENSE or (hs <= 2 and ws <= 2)
             fy = 1 if dense or hs <= 2 else 2
             fx = 1 if dense or ws <= 2 else 2
-            ph, pw = (-hs) % fy, (-ws) % fx
+            # the padding to a multiple of the factor, written with floor division: under dynamic shapes a Python
+            # modulo of a negative size becomes a PythonMod that Inductor's range analysis cannot bound
+            ph, pw = (hs + fy - 1) // fy * fy - hs, (ws + fx - 1) // fx * fx - ws
             if ph or pw:
                 pad = (0, pw, 0, ph)
                 act, dirichlet, w_e, w_s = (torch.nn.functional.pad(t, pad) for t in (act, dirichlet, w_e, w_s))
@@ -256,16 +288,18 @@ class MultigridHierarchy:
             _finish_level(lv, act, diag, None if unit else w_e, None if unit else w_s)
             self.levels.append(lv)
             if dense:
-                _build_dense_factor(lv, act, diag, w_e, w_s)
+                self.factor_ok = _build_dense_factor(lv, act, diag, w_e, w_s, sync_free)
                 break
             act, dirichlet, w_e, w_s = self._coarsen(act, dirichlet, w_e, w_s, fy, fx)
             hs, ws = hs // fy, ws // fx
+        lv0 = self.levels[0]
+        self._act_core = lv0.core(lv0.act)
+        if self.functional:  # no work vectors: the cycle makes new tensors
+            return
         self._work = [_Work(self.levels[k], self.levels[k + 1], b) for k in range(len(self.levels) - 1)]
         for fine, coarse in zip(self._work[:-1], self._work[1:], strict=True):
             fine.link(coarse)
         self._ec = [wk.ec for wk in self._work]
-        lv0 = self.levels[0]
-        self._act_core = lv0.core(lv0.act)
 
     @staticmethod
     def _coarsen(act, dirichlet, w_e, w_s, fy, fx):
@@ -333,6 +367,60 @@ class MultigridHierarchy:
         self._half_sweep(k, lv.core(out), wk.y.core, False, wk.y)
         return out
 
+    # ---------------------------------------------------------------------------------------------- functional cycle
+    def _sweep_f(self, k: int, base: torch.Tensor | None, black: bool, src: torch.Tensor) -> torch.Tensor:
+        """:meth:`_half_sweep` as a new core-length tensor, from the flat padded vector ``src``."""
+        lv = self.levels[k]
+        wp, n = lv.wp, lv.n
+        x_e, x_w, x_s, x_n = (
+            src[:, wp + 1 : wp + 1 + n],
+            src[:, wp - 1 : wp - 1 + n],
+            src[:, 2 * wp : 2 * wp + n],
+            src[:, :n],
+        )
+        if lv.w_black is None:
+            scale = lv.core(lv.inv_b if black else lv.inv_r)
+            total = torch.add(x_e, x_w).add_(x_s).add_(x_n)
+            return torch.mul(scale, total) if base is None else torch.addcmul(base, scale, total)
+        w_e, w_w, w_s, w_n = lv.w_black if black else lv.w_red
+        out = torch.mul(w_e, x_e) if base is None else torch.addcmul(base, w_e, x_e)
+        return out.addcmul_(w_w, x_w).addcmul_(w_s, x_s).addcmul_(w_n, x_n)
+
+    def _cycle_f(self, k: int, r: torch.Tensor) -> torch.Tensor:
+        """:meth:`_cycle` without work vectors: every vector a new tensor, the same operations in the same order."""
+        lv = self.levels[k]
+        if lv.dense_chol is not None:
+            return torch.cholesky_solve(r.unsqueeze(2), lv.dense_chol)
+        b, wp = r.shape[0], lv.wp
+        hc, wc = lv.hs // lv.fy, lv.ws // lv.fx
+
+        def pad(core: torch.Tensor) -> torch.Tensor:  # a core-length tensor to a flat padded vector
+            return torch.nn.functional.pad(core, (wp, wp))
+
+        def blocks(cells: torch.Tensor) -> torch.Tensor:
+            return cells.unflatten(2, (wc, lv.fx)).unflatten(1, (hc, lv.fy))
+
+        zr = torch.mul(lv.inv_r, r)
+        q_core = lv.core(torch.mul(lv.inv, r))
+        z = pad(self._sweep_f(k, q_core, True, zr))
+        t = pad(self._sweep_f(k, None, False, z))
+        t_blocks, d_blocks = blocks(lv.cells(t)), blocks(lv.cells(lv.diag))
+        children = [(d_blocks[:, :, a, :, c], t_blocks[:, :, a, :, c]) for a in range(lv.fy) for c in range(lv.fx)]
+        (d0, t0), *rest = children
+        restricted = torch.mul(d0, t0)
+        for d, tc in rest:
+            restricted = restricted.addcmul_(d, tc)
+        nxt = self.levels[k + 1]
+        if nxt.dense_chol is not None:
+            rin = torch.nn.functional.pad(restricted, (0, nxt.ws - wc, 0, nxt.hs - hc)).reshape(b, -1)
+            ec = self._cycle_f(k + 1, rin).view(b, nxt.hs, nxt.ws)[:, :hc, :wc]
+        else:
+            ec = nxt.cells(self._cycle_f(k + 1, nxt.flat(restricted)))[:, :hc, :wc]
+        z_cells = torch.addcmul(blocks(lv.cells(z)), blocks(lv.cells(lv.act)), ec.unsqueeze(2).unsqueeze(4))
+        z = lv.flat(z_cells.reshape(b, lv.hs, lv.ws))
+        y_core = self._sweep_f(k, q_core, True, z)
+        return pad(self._sweep_f(k, y_core, False, pad(y_core)))
+
     def vcycle(self, r: torch.Tensor) -> torch.Tensor:
         """One symmetric V(1,1)-cycle applied to ``r`` (zero off the active cells), from a zero initial guess.
 
@@ -342,7 +430,7 @@ class MultigridHierarchy:
             lv = self.levels[0]
             cells = lv.cells(r).reshape(r.shape[0], -1, 1)
             return lv.flat(torch.cholesky_solve(cells, lv.dense_chol).view(r.shape[0], lv.hs, lv.ws))
-        return self._cycle(0, r)
+        return self._cycle_f(0, r) if self.functional else self._cycle(0, r)
 
     def apply(self, x: torch.Tensor) -> torch.Tensor:
         """``A x`` on the finest level for ``x`` zero off the active cells; zero off the active cells."""

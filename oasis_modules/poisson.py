@@ -17,10 +17,13 @@ from oasis_modules._checks import (
 from oasis_modules._multigrid import MultigridHierarchy
 from oasis_modules._pcg import pcg_solve
 
-__all__ = ["DEFAULT_MAX_ITER", "PoissonInfo", "poisson_prior"]
+__all__ = ["DEFAULT_MAX_ITER", "DEFAULT_SYNC_FREE_ITER", "PoissonInfo", "poisson_prior"]
 
 DEFAULT_MAX_ITER = 500
 """Default iteration cap of :func:`poisson_prior`; the multigrid-preconditioned solver needs 10-30 iterations."""
+
+DEFAULT_SYNC_FREE_ITER = 20
+"""Default iteration count of :func:`poisson_prior` with ``sync_free=True``, which always runs all of them."""
 
 
 class PoissonInfo(NamedTuple):
@@ -30,7 +33,8 @@ class PoissonInfo(NamedTuple):
         iterations: ``(B,)`` int64, conjugate-gradient iterations each sample took.
         residual: ``(B,)`` the true relative residual ``||b - A x|| / ||b||`` of the returned solution, recomputed
             after the iterations (0 for a sample with nothing to solve).
-        converged: ``(B,)`` bool, whether the sample reached ``tol`` within ``max_iter`` iterations.
+        converged: ``(B,)`` bool, whether the sample reached ``tol`` within ``max_iter`` iterations; never ``True``
+            for a NaN residual, nor (``sync_free=True``) for a failed coarse factorisation or a non-finite output.
 
     """
 
@@ -56,41 +60,78 @@ def _check_every(device: torch.device) -> int:
     return 1 if device.type == "cpu" else 8
 
 
+def _host_reads_allowed(device: torch.device) -> bool:
+    """False while ``torch.compile`` traces or a CUDA graph is being captured: no value may be read on the host."""
+    if torch.compiler.is_compiling():
+        return False
+    return not (device.type == "cuda" and torch.cuda.is_current_stream_capturing())
+
+
+def _host_checks(guide: torch.Tensor, sparse: torch.Tensor, mask: torch.Tensor | None) -> None:
+    """The value checks of the sync-free path, all in one host read: a finite guide, finite ``sparse`` under ``mask``.
+
+    Raises the errors of :func:`~oasis_modules._checks.check_finite` and :func:`anchor_mask`, in that order.
+    """
+    counts = [(~torch.isfinite(guide)).sum()]
+    if mask is not None:
+        counts.append((mask & ~torch.isfinite(sparse)).sum())
+    counts = torch.stack(counts)
+    if not bool(counts.any()):  # the one host read; the counts are read only to word an error
+        return
+    bad_guide, *bad_mask = counts.tolist()
+    if bad_guide:
+        raise ValueError(f"guide must be finite everywhere, but it holds {bad_guide} NaN or infinite value(s).")
+    raise ValueError(f"sparse must be finite where mask is True, but {bad_mask[0]} masked value(s) are not.")
+
+
 class _MaskedPoissonSolve(torch.autograd.Function):
     """``x = A_UU^{-1} rhs_U`` (zero off ``U``) by multigrid PCG; self-adjoint, so backward is the same solve."""
 
     @staticmethod
-    def forward(rhs, hierarchy, tol, max_iter, check_every):  # type: ignore[override]
-        res = pcg_solve(hierarchy, rhs[:, 0], tol, max_iter, check_every)
+    def forward(rhs, hierarchy, tol, max_iter, check_every, sync_free):  # type: ignore[override]
+        res = pcg_solve(hierarchy, rhs[:, 0], tol, max_iter, check_every, sync_free)
         return res.x.unsqueeze(1).contiguous(), res.iterations, res.residual, res.converged
 
     @staticmethod
     def setup_context(ctx, inputs, output):  # type: ignore[override]
-        _, hierarchy, tol, max_iter, check_every = inputs
+        _, hierarchy, tol, max_iter, check_every, sync_free = inputs
         ctx.hierarchy, ctx.tol, ctx.max_iter, ctx.check_every = hierarchy, tol, max_iter, check_every
+        ctx.sync_free = sync_free
         ctx.mark_non_differentiable(output[1], output[2], output[3])
 
     @staticmethod
     def backward(ctx, grad_x, *_):  # type: ignore[override]
         if grad_x is None:
-            return None, None, None, None, None
+            return None, None, None, None, None, None
         # The adjoint of x = U A^{-1} U rhs is the same map: A is symmetric.
-        grad, _, _, converged = _MaskedPoissonSolve.apply(grad_x, ctx.hierarchy, ctx.tol, ctx.max_iter, ctx.check_every)
-        if not bool(converged.all()):
+        grad, _, _, converged = _MaskedPoissonSolve.apply(
+            grad_x, ctx.hierarchy, ctx.tol, ctx.max_iter, ctx.check_every, ctx.sync_free
+        )
+        if not ctx.sync_free and not bool(converged.all()):  # sync-free: no host read, so no warning
             warnings.warn(
                 f"poisson_prior backward: the adjoint solve did not reach tol={ctx.tol} in max_iter={ctx.max_iter} "
                 "iterations for some samples; the gradient is approximate.",
                 RuntimeWarning,
                 stacklevel=2,
             )
-        return grad, None, None, None, None
+        return grad, None, None, None, None, None
 
 
-def _check_solver_options(tol: float, max_iter: int | None) -> int:
+def _solve(rhs, unknown, work, tol, max_iter, check_every):
+    """The default path's hierarchy and solve, with host reads (the stopping test, Cholesky's error check)."""
+    hierarchy = MultigridHierarchy(unknown[:, 0], work)
+    return _MaskedPoissonSolve.apply(rhs, hierarchy, tol, max_iter, check_every, False)
+
+
+# What torch.compile calls instead: its host reads cannot be traced, so it runs eagerly behind a clean boundary.
+_solve_untraced = torch.compiler.disable(_solve)
+
+
+def _check_solver_options(tol: float, max_iter: int | None, sync_free: bool = False) -> int:
     if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not 0 < tol < 1:
         raise ValueError(f"tol must be a number in (0, 1), got {tol!r}.")
     if max_iter is None:
-        return DEFAULT_MAX_ITER
+        return DEFAULT_SYNC_FREE_ITER if sync_free else DEFAULT_MAX_ITER
     if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
         raise ValueError(f"max_iter must be a positive integer or None, got {max_iter!r}.")
     return max_iter
@@ -126,6 +167,7 @@ def poisson_prior(
     tol: float = 1e-6,
     max_iter: int | None = None,
     return_info: bool = False,
+    sync_free: bool = False,
 ) -> torch.Tensor | tuple[torch.Tensor, PoissonInfo]:
     r"""Solve the OASIS-DC Poisson equation: the guide's gradients everywhere, the sparse depth where measured.
 
@@ -150,8 +192,18 @@ def poisson_prior(
             where it is True.
         tol: relative residual :math:`\|b - A x\| / \|b\|` at which a sample stops, with ``b`` the right-hand side
             of the correction :math:`x = P - g` on the unknown pixels (the residual of the guide itself).
-        max_iter: iteration cap; ``None`` means :data:`DEFAULT_MAX_ITER`, ample for images up to 2048x2048.
+        max_iter: iteration cap; ``None`` means :data:`DEFAULT_MAX_ITER`, ample for images up to 2048x2048. With
+            ``sync_free=True`` the fixed iteration count; ``None`` means :data:`DEFAULT_SYNC_FREE_ITER`.
         return_info: also return a :class:`PoissonInfo`.
+        sync_free: read nothing on the host during the solve, for ``torch.compile(fullgraph=True)`` and CUDA graphs:
+            exactly ``max_iter`` iterations, each sample masked on the device once it has converged (it stops
+            changing), no no-anchor shortcut (a sample without anchors returns the guide through a ``torch.where``),
+            the coarsest multigrid level factorised without the error check (a failure is reported as
+            ``converged=False``). The result equals the default path's to the solver tolerance. The value checks
+            (a finite ``guide``; ``sparse`` finite where ``mask`` is True) still run before the solve, in one host
+            read, except while ``torch.compile`` traces or a CUDA graph is captured, where they cannot: there
+            non-finite values propagate and the sample reports ``converged=False``. The backward (the adjoint
+            solve) is sync-free too; it does not warn when the adjoint solve misses ``tol``.
 
     Returns:
         ``P`` ``(B, 1, H, W)`` in the promoted dtype of ``guide`` and ``sparse`` (computed in float32 at least), and
@@ -184,15 +236,23 @@ def poisson_prior(
     check_same_shape_device(guide, sparse, "guide", "sparse")
     if mask is not None:
         check_mask(mask, sparse, "sparse")
-    iters = _check_solver_options(tol, max_iter)
-    check_finite(guide, "guide")
+    iters = _check_solver_options(tol, max_iter, sync_free)
+    if not sync_free:
+        check_finite(guide, "guide")
+    elif _host_reads_allowed(guide.device):
+        _host_checks(guide, sparse, mask)
     out_dtype, work = compute_dtype(guide, sparse)
     g = guide.to(work)
     s = sparse.to(work)
-    anchors = anchor_mask(s, mask)
-    b, _, h, w = g.shape
+    if sync_free:
+        anchors = (s > 0) & torch.isfinite(s) if mask is None else mask
+    else:
+        anchors = anchor_mask(s, mask)
+    b = g.shape[0]
     zero = torch.zeros((), dtype=work, device=g.device)
     s_clean = torch.where(anchors, s, zero)
+    if sync_free:
+        return _sync_free_solve(g, s_clean, anchors, zero, tol, iters, out_dtype, return_info)
     if not bool(anchors.any()):
         out = g.clone()
         info = PoissonInfo(
@@ -201,12 +261,42 @@ def poisson_prior(
             torch.ones(b, dtype=torch.bool, device=g.device),
         )
         return (out.to(out_dtype), info) if return_info else out.to(out_dtype)
-    unknown = ~(anchors | _border_mask(h, w, g.device))
-    delta = torch.where(anchors, s_clean - g, zero)
-    rhs = torch.where(unknown, _neighbour_sum(delta), zero)
-    hierarchy = MultigridHierarchy(unknown[:, 0], work)
-    x, iterations, residual, converged = _MaskedPoissonSolve.apply(rhs, hierarchy, tol, iters, _check_every(g.device))
+    unknown, rhs = _system(g, s_clean, anchors, zero)
+    solve = _solve_untraced if torch.compiler.is_compiling() else _solve
+    x, iterations, residual, converged = solve(rhs, unknown, work, tol, iters, _check_every(g.device))
     out = torch.where(anchors, s_clean, g + x).to(out_dtype)
     if return_info:
+        return out, PoissonInfo(iterations, residual, converged)
+    return out
+
+
+def _system(g: torch.Tensor, s_clean: torch.Tensor, anchors: torch.Tensor, zero: torch.Tensor):
+    """The unknown pixels ``U`` and the right-hand side ``b`` of the correction ``x = P - g`` (zero off ``U``)."""
+    unknown = ~(anchors | _border_mask(g.shape[-2], g.shape[-1], g.device))
+    delta = torch.where(anchors, s_clean - g, zero)
+    return unknown, torch.where(unknown, _neighbour_sum(delta), zero)
+
+
+def _sync_free_solve(
+    g: torch.Tensor,
+    s_clean: torch.Tensor,
+    anchors: torch.Tensor,
+    zero: torch.Tensor,
+    tol: float,
+    iters: int,
+    out_dtype: torch.dtype,
+    return_info: bool,
+) -> torch.Tensor | tuple[torch.Tensor, PoissonInfo]:
+    """The solve of ``poisson_prior(..., sync_free=True)``: no host read, every branch decided by shapes alone."""
+    unknown, rhs = _system(g, s_clean, anchors, zero)
+    hierarchy = MultigridHierarchy(unknown[:, 0], g.dtype, sync_free=True)
+    x, iterations, residual, converged = _MaskedPoissonSolve.apply(rhs, hierarchy, tol, iters, 1, True)
+    out = torch.where(anchors, s_clean, g + x)
+    # the no-anchor shortcut on the device: such a sample has b = 0, x = 0, and returns the guide exactly
+    has_anchors = anchors.flatten(1).any(1)
+    out = torch.where(has_anchors.view(-1, 1, 1, 1), out, g)
+    out = out.to(out_dtype)
+    if return_info:
+        converged = converged & torch.isfinite(out).flatten(1).all(1)
         return out, PoissonInfo(iterations, residual, converged)
     return out

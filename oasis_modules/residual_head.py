@@ -155,7 +155,9 @@ class ResidualHead(nn.Module):
         p = prior.clamp(0.0, self.d_max).to(dtype) / self.d_max
         e = relative.clamp(0.0, self.d_max).to(dtype) / self.d_max
         x = torch.cat([image.to(dtype) - 0.5, p, e, mask.to(dtype)], 1)
-        pad_h, pad_w = (-h) % self.stride, (-w) % self.stride
+        # floor division, not (-h) % stride: under dynamic shapes that modulo defeats Inductor's range analysis
+        pad_h = (h + self.stride - 1) // self.stride * self.stride - h
+        pad_w = (w + self.stride - 1) // self.stride * self.stride - w
         if pad_h or pad_w:
             x = nnf.pad(x, (0, pad_w, 0, pad_h), mode="replicate")
             e = nnf.pad(e, (0, pad_w, 0, pad_h), mode="replicate")

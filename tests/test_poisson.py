@@ -1,9 +1,15 @@
+from collections import Counter
+
 import numpy as np
 import pytest
 import torch
 from _scenes import MASKS, lidar_rows, smooth_depth, uniform_points
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from oasis_modules import DEFAULT_MAX_ITER, PoissonInfo, poisson_prior
+from oasis_modules import poisson as poisson_module
+from oasis_modules._multigrid import MultigridHierarchy
+from oasis_modules.poisson import DEFAULT_SYNC_FREE_ITER
 from oasis_modules.reference import laplacian_system, poisson_prior_scipy
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
@@ -365,3 +371,194 @@ def test_small_odd_and_elongated_images(shape):
     sparse = torch.where(mask, 2 + torch.rand(2, 1, h, w, generator=g, dtype=torch.float64), 0)
     out = poisson_prior(guide, sparse, tol=1e-13)
     np.testing.assert_allclose(out.numpy(), poisson_prior_scipy(guide, sparse), atol=1e-9)
+
+
+# ------------------------------------------------------------------------------------------- sync-free path
+FORBIDDEN = {"_local_scalar_dense", "item", "is_nonzero", "nonzero", "masked_select"}  # ops that read on the host
+
+
+class _OpRecorder(TorchDispatchMode):
+    """Records the ATen ops called under it; ``in_check`` tags those made inside the one pre-solve host check."""
+
+    def __init__(self):
+        super().__init__()
+        self.ops = Counter()
+        self.in_check = False
+        self.check_ops = Counter()
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        (self.check_ops if self.in_check else self.ops)[func.overloadpacket.__name__] += 1
+        return func(*args, **(kwargs or {}))
+
+
+def _batch_of_patterns(h, w, dtype=torch.float32, no_anchor=True):
+    """A batch with different anchor counts per sample: LiDAR rows, 500 points (or fewer), none at all."""
+    cases = [_case("lidar64", h, w, seed=0, dtype=dtype), _case("uniform500", h, w, seed=1, dtype=dtype)]
+    guide = torch.cat([c[0] for c in cases])
+    sparse = torch.cat([c[1] for c in cases])
+    if no_anchor:
+        guide = torch.cat([guide, smooth_depth(h, w, seed=7, dtype=dtype)])
+        sparse = torch.cat([sparse, torch.zeros(1, 1, h, w, dtype=dtype)])
+    return guide, sparse
+
+
+@pytest.mark.parametrize(("h", "w"), [(24, 40), (48, 80), (61, 97)])
+@pytest.mark.parametrize(("dtype", "tol"), [(torch.float32, 1e-6), (torch.float64, 1e-11)])
+def test_sync_free_equals_default_path(h, w, dtype, tol):
+    guide, sparse = _batch_of_patterns(h, w, dtype)
+    counts = (sparse > 0).flatten(1).sum(1).tolist()
+    assert counts[0] != counts[1] and counts[2] == 0
+    ref, ref_info = poisson_prior(guide, sparse, tol=tol, return_info=True)
+    out, info = poisson_prior(guide, sparse, tol=tol, max_iter=40, sync_free=True, return_info=True)
+    scale = float((ref - guide).abs().max())
+    torch.testing.assert_close(out, ref, rtol=tol, atol=tol * scale)
+    assert info.converged.tolist() == ref_info.converged.tolist() == [True, True, True]
+    # a converged sample stops changing: the same iterations, as if the loop had stopped there
+    assert info.iterations.tolist() == ref_info.iterations.tolist() and info.iterations[2] == 0
+    torch.testing.assert_close(info.residual, ref_info.residual, rtol=1e-3, atol=tol * 1e-3)
+    assert torch.equal(out[2], guide[2])  # no anchors: the guide itself, through the device-side where
+    # a sample does not depend on what else is in the batch
+    single = poisson_prior(guide[:1], sparse[:1], tol=tol, max_iter=40, sync_free=True)
+    torch.testing.assert_close(out[:1], single, rtol=tol, atol=tol * scale)
+
+
+def test_sync_free_default_iteration_count_and_cap():
+    guide, sparse = _batch_of_patterns(48, 80, no_anchor=False)
+    _, info = poisson_prior(guide, sparse, sync_free=True, return_info=True)
+    assert bool(info.converged.all()) and int(info.iterations.max()) < DEFAULT_SYNC_FREE_ITER
+    out, info = poisson_prior(guide, sparse, max_iter=1, sync_free=True, return_info=True)
+    assert info.iterations.tolist() == [1, 1] and info.converged.tolist() == [False, False]
+    ref = poisson_prior(guide, sparse, max_iter=1)
+    torch.testing.assert_close(out, ref, rtol=0, atol=0)
+
+
+def test_sync_free_gradients_equal_default_path():
+    guide, sparse = _batch_of_patterns(24, 30, torch.float64)
+    weight = torch.randn(guide.shape, generator=torch.Generator().manual_seed(0), dtype=guide.dtype)
+    grads = []
+    for sync_free in (False, True):
+        g, s = guide.clone().requires_grad_(), sparse.clone().requires_grad_()
+        (poisson_prior(g, s, tol=1e-12, max_iter=40, sync_free=sync_free) * weight).sum().backward()
+        grads.append((g.grad, s.grad))
+    for a, b in zip(grads[0], grads[1], strict=True):
+        torch.testing.assert_close(b, a, rtol=1e-9, atol=1e-10)
+
+
+def test_sync_free_gradcheck_and_double_backward():
+    g = torch.Generator().manual_seed(0)
+    guide = torch.rand(2, 1, 5, 6, generator=g, dtype=torch.float64, requires_grad=True)
+    sparse = torch.zeros(2, 1, 5, 6, dtype=torch.float64)
+    sparse[0, 0, 2, 3], sparse[0, 0, 0, 2], sparse[1, 0, 3, 1] = 1.5, 2.0, 0.7
+    mask = sparse > 0
+    sparse.requires_grad_()
+
+    def fn(gd, sp):
+        return poisson_prior(gd, sp, mask, tol=1e-13, max_iter=30, sync_free=True)
+
+    assert torch.autograd.gradcheck(fn, (guide, sparse))
+    assert torch.autograd.gradgradcheck(fn, (guide, sparse))
+
+
+@pytest.mark.parametrize("sync_free", [False, True])
+def test_info_never_converged_on_nan(sync_free):
+    # a finite guide whose correction overflows float32: the residual is NaN, which must not read as converged
+    guide, sparse = _batch_of_patterns(24, 30, no_anchor=False)
+    guide[1] = 3e38
+    out, info = poisson_prior(guide, sparse, return_info=True, sync_free=sync_free)
+    assert not torch.isfinite(info.residual[1]) and info.converged.tolist() == [True, False]
+    torch.testing.assert_close(out[:1], poisson_prior(guide[:1], sparse[:1]), rtol=1e-6, atol=1e-5)
+
+
+def test_sync_free_keeps_the_error_contract():
+    x = torch.rand(1, 1, 8, 8) + 1
+    bad = x.clone()
+    bad[0, 0, 3, 3] = float("nan")
+    with pytest.raises(ValueError, match="guide must be finite everywhere, but it holds 1 NaN or infinite"):
+        poisson_prior(bad, x, sync_free=True)
+    with pytest.raises(ValueError, match="sparse must be finite where mask is True, but 1 masked value"):
+        poisson_prior(x, bad, torch.ones(1, 1, 8, 8, dtype=torch.bool), sync_free=True)
+    with pytest.raises(ValueError, match="max_iter must be a positive integer"):
+        poisson_prior(x, x, max_iter=0, sync_free=True)
+    with pytest.raises(ValueError, match=r"guide must have shape \(B, 1, H, W\)"):
+        poisson_prior(x[0], x, sync_free=True)
+
+
+def test_sync_free_without_host_checks_reports_bad_input(monkeypatch):
+    # while torch.compile traces or a CUDA graph is captured the value checks cannot run: bad input is reported
+    # through the info instead, per sample
+    monkeypatch.setattr(poisson_module, "_host_reads_allowed", lambda device: False)
+    guide, sparse = _batch_of_patterns(24, 30, no_anchor=False)
+    guide[1, 0, 10, 10] = float("nan")
+    out, info = poisson_prior(guide, sparse, sync_free=True, return_info=True)
+    assert info.converged.tolist() == [True, False]
+    assert torch.isfinite(out[0]).all() and not torch.isfinite(out[1]).all()
+
+
+def test_sync_free_reports_a_failed_coarse_factorisation(monkeypatch):
+    real = torch.linalg.cholesky_ex
+
+    def failing(mat, **kwargs):  # the second sample's factorisation fails
+        factor, info = real(mat, **kwargs)
+        factor[1] = float("nan")
+        return factor, torch.tensor([0, 3], dtype=info.dtype)
+
+    monkeypatch.setattr(torch.linalg, "cholesky_ex", failing)
+    guide, sparse = _batch_of_patterns(24, 30, no_anchor=False)
+    out, info = poisson_prior(guide, sparse, sync_free=True, return_info=True)
+    assert info.converged.tolist() == [True, False]
+    monkeypatch.undo()
+    torch.testing.assert_close(out[0], poisson_prior(guide[:1], sparse[:1])[0], rtol=1e-6, atol=1e-5)
+
+
+@pytest.mark.parametrize("shape", [(24, 40), (37, 53), (129, 17), (4, 300), (200, 301)])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_functional_vcycle_is_bit_identical(shape, dtype):
+    # the V-cycle torch.compile traces (no work vectors, no out=) computes what the eager one does, bit for bit
+    h, w = shape
+    unknown = torch.rand(2, h, w, generator=torch.Generator().manual_seed(h)) < 0.9
+    unknown[:, [0, -1]] = False
+    unknown[:, :, [0, -1]] = False
+    eager = MultigridHierarchy(unknown, dtype, functional=False)
+    functional = MultigridHierarchy(unknown, dtype, functional=True)
+    r = eager.to_flat(torch.randn(2, h, w, dtype=dtype)) * eager.levels[0].act
+    assert torch.equal(functional.vcycle(r), eager.vcycle(r))
+    assert torch.equal(functional.apply(r), eager.apply(r))
+
+
+@pytest.mark.parametrize(("h", "w"), [(24, 40), (52, 88)])
+def test_sync_free_forward_and_backward_read_nothing_on_the_host(monkeypatch, h, w):
+    guide, sparse = _batch_of_patterns(h, w, no_anchor=False)
+    assert len(set((sparse > 0).flatten(1).sum(1).tolist())) == 2  # different anchor counts per sample
+    guide.requires_grad_()
+    sparse.requires_grad_()
+    rec = _OpRecorder()
+    real_checks = poisson_module._host_checks
+
+    def tagged_checks(*args):
+        rec.in_check = True
+        try:
+            real_checks(*args)
+        finally:
+            rec.in_check = False
+
+    monkeypatch.setattr(poisson_module, "_host_checks", tagged_checks)
+    with rec:
+        out = poisson_prior(guide, sparse, sync_free=True)
+    assert not FORBIDDEN & set(rec.ops), rec.ops
+    # the value checks: one host read, before the solve (the only one)
+    assert sum(rec.check_ops[k] for k in FORBIDDEN) == 1, rec.check_ops
+    weight = torch.randn(out.shape, generator=torch.Generator().manual_seed(0))
+    with (rec := _OpRecorder()):
+        (out * weight).sum().backward()
+    assert not FORBIDDEN & set(rec.ops), rec.ops
+    assert rec.ops["cholesky_solve"] > 0  # the adjoint solve ran under the recorder
+    # as while tracing or capturing: no host read at all
+    monkeypatch.setattr(poisson_module, "_host_reads_allowed", lambda device: False)
+    with (rec := _OpRecorder()):
+        out = poisson_prior(guide, sparse, sync_free=True)
+        (out * weight).sum().backward()
+    assert not FORBIDDEN & (set(rec.ops) | set(rec.check_ops)), rec.ops
+    # the default path does read on the host: the recorder sees it
+    with (rec := _OpRecorder()):
+        poisson_prior(guide, sparse)
+    assert FORBIDDEN & set(rec.ops)
