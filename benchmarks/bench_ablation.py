@@ -100,9 +100,10 @@ def report(results: dict, kind: str, seeds: list[int], shots: list[int]) -> str:
         cells, rcells = [], []
         for s in shots:
             runs = _runs(results, kind, seeds, variant, s)
-            cells.append(f"{_mean_sd([r['rmse_m'] for r, _ in runs])} | {_mean_sd([r['mae_m'] for r, _ in runs])}")
+            few = f" ({len(runs)} seed{'s' if len(runs) > 1 else ''})" if 0 < len(runs) < len(seeds) else ""
+            cells.append(f"{_mean_sd([r['rmse_m'] for r, _ in runs])}{few} | {_mean_sd([r['mae_m'] for r, _ in runs])}")
             rmse = _ratio([r["rmse_m"] / p["rmse_m"] for r, p in runs])
-            rcells.append(f"{rmse} | {_ratio([r['mae_m'] / p['mae_m'] for r, p in runs])}")
+            rcells.append(f"{rmse}{few} | {_ratio([r['mae_m'] / p['mae_m'] for r, p in runs])}")
         flags = f"| {'✓' if res else ''} | {'✓' if scale else ''} |"
         lines.append(f"{flags} " + " | ".join(cells) + " |")
         ratios.append(f"{flags} " + " | ".join(rcells) + " |")
