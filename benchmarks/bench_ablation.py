@@ -42,7 +42,7 @@ from lightning_app.evaluate import CLASSICAL_METHODS, evaluate_dataset, method_t
 from lightning_app.recipe import finetune, recipe_steps  # noqa: E402
 from lightning_app.writer import atomic_write  # noqa: E402
 from oasis_modules import OASISDC  # noqa: E402
-from oasis_modules.synthetic import SyntheticDepthCompletion  # noqa: E402
+from oasis_modules.synthetic import SYNTHETIC_D_MAX, SyntheticDepthCompletion  # noqa: E402
 
 VARIANTS = {"neither": (False, False), "residual": (True, False), "scale": (False, True), "full": (True, True)}
 PRIOR = "Poisson prior (training-free)"
@@ -150,7 +150,7 @@ def main() -> None:
 def run(args: argparse.Namespace, results: dict) -> None:
     h, w = (48, 96) if args.quick else SIZES[args.kind]
     crop = (32, 48) if args.quick else CROPS[args.kind]
-    d_max = 80.0 if args.kind == "street" else 10.0
+    d_max = SYNTHETIC_D_MAX[args.kind]
     print(f"# bench_ablation: {args.kind} {h}x{w}, torch {torch.__version__}, {torch.get_num_threads()} threads, CPU")
     work = pathlib.Path(tempfile.mkdtemp(prefix="bench_ablation_"))
     for seed in args.seeds:

@@ -135,8 +135,9 @@ class OASISLitModule(pl.LightningModule):
         weight_decay: AdamW weight decay.
         w_l1l2: weight of the L1 + L2 loss (the paper: 1).
         w_silog: weight of the scale-invariant log loss (the paper: 1).
-        loss_normalised: compute the losses on depths divided by the model's ``d_max`` (the paper); ``False``
-            computes them in metres (a deviation).
+        loss_normalised: compute the losses on depths divided by the model's ``d_max`` (the paper; the SI-log
+            ``eps`` is then 1e-4 of ``d_max``); ``False`` computes them in metres (a deviation; ``eps`` 1e-3 m, the
+            former default).
         silog_variance_focus: lambda of the SI-log loss (the paper: 1, fully scale-invariant).
         silog_sqrt: take the square root of the SI-log variance (a deviation; the paper has none).
         schedule: ``"onecycle"`` (warm-up then cosine decay), ``"cosine"`` or ``"constant"``.

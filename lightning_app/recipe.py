@@ -72,9 +72,10 @@ def finetune(
     from lightning_app.datamodule import DepthCompletionDataModule
     from lightning_app.module import OASISLitModule
     from oasis_modules import OASISDC
+    from oasis_modules.synthetic import SYNTHETIC_D_MAX
 
     steps = recipe_steps(shots) if steps is None else int(steps)
-    d_max = 80.0 if dataset_args.get("kind", "street") == "street" else 10.0
+    d_max = SYNTHETIC_D_MAX[dataset_args.get("kind", "street")]
     workdir = Path(workdir)
     pl.seed_everything(seed, verbose=False)
     select = select and shots > 1

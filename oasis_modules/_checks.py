@@ -71,8 +71,12 @@ def check_finite(x: torch.Tensor, name: str) -> None:
     """Raise a ``ValueError`` if ``x`` holds NaN or infinite values (one host synchronisation)."""
     bad = ~torch.isfinite(x)
     if bool(bad.any()):
-        count = int(bad.sum())
-        raise ValueError(f"{name} must be finite everywhere, but it holds {count} NaN or infinite value(s).")
+        raise not_finite_error(name, int(bad.sum()))
+
+
+def not_finite_error(name: str, count: int) -> ValueError:
+    """The error of :func:`check_finite`, for callers that counted the bad values themselves."""
+    return ValueError(f"{name} must be finite everywhere, but it holds {count} NaN or infinite value(s).")
 
 
 def check_positive(value: float | None, name: str, allow_none: bool = True) -> None:

@@ -22,7 +22,9 @@ def _samples_with_anchors(anchors: torch.Tensor, name: str) -> None:
     counts = anchors.flatten(1).sum(1)
     empty = (counts == 0).nonzero().flatten().tolist()
     if empty:
-        raise ValueError(f"{name} needs at least one valid sparse pixel per sample; sample(s) {empty} have none.")
+        raise ValueError(
+            f"{name} needs at least one valid (positive, finite) pixel per sample; sample(s) {empty} have none."
+        )
 
 
 def nearest_fill(sparse: torch.Tensor) -> torch.Tensor:

@@ -117,7 +117,11 @@ def l1_l2_loss(
         tensor(0.)
 
     """
-    p, g, valid = _prepare(pred, gt, mask, reduction, d_max)
+    return _l1_l2(*_prepare(pred, gt, mask, reduction, d_max), reduction)
+
+
+def _l1_l2(p: torch.Tensor, g: torch.Tensor, valid: torch.Tensor, reduction: str) -> torch.Tensor:
+    """:func:`l1_l2_loss` of checked, prepared maps (what :func:`_prepare` returns)."""
     e = p - g
     err = e.abs() + e.square()
     if reduction == "pixel":
@@ -188,9 +192,15 @@ def silog_loss(
         0.6931
 
     """
-    p, g, valid = _prepare(pred, gt, mask, reduction, d_max)
+    prepared = _prepare(pred, gt, mask, reduction, d_max)
     _check_variance_focus(variance_focus)
-    eps = chk.positive_float(eps, "eps")
+    return _silog(*prepared, reduction, float(variance_focus), chk.positive_float(eps, "eps"), sqrt)
+
+
+def _silog(
+    p: torch.Tensor, g: torch.Tensor, valid: torch.Tensor, reduction: str, variance_focus: float, eps: float, sqrt: bool
+) -> torch.Tensor:
+    """:func:`silog_loss` of checked, prepared maps (what :func:`_prepare` returns) and checked options."""
     one = torch.ones((), dtype=p.dtype, device=p.device)
     # invalid pixels: log(1) - log(1) = 0, and no gradient through the where
     lp = torch.where(valid, p.clamp_min(0.0) + eps, one).log()
@@ -279,20 +289,13 @@ class DepthCompletionLoss(nn.Module):
         return_terms: bool = False,
     ) -> torch.Tensor | tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """The weighted loss, and with ``return_terms=True`` also the unweighted terms by name."""
+        # one check and one normalisation of the maps for both terms
+        prepared = _prepare(pred, gt, mask, self.reduction, self.d_max)
         terms: dict[str, torch.Tensor] = {}
         if self.w_l1l2 > 0:
-            terms["l1_l2"] = l1_l2_loss(pred, gt, mask, reduction=self.reduction, d_max=self.d_max)
+            terms["l1_l2"] = _l1_l2(*prepared, self.reduction)
         if self.w_silog > 0:
-            terms["silog"] = silog_loss(
-                pred,
-                gt,
-                mask,
-                variance_focus=self.variance_focus,
-                eps=self.eps,
-                reduction=self.reduction,
-                d_max=self.d_max,
-                sqrt=self.sqrt,
-            )
+            terms["silog"] = _silog(*prepared, self.reduction, self.variance_focus, self.eps, self.sqrt)
         weights = {"l1_l2": self.w_l1l2, "silog": self.w_silog}
         total = sum(weights[name] * value for name, value in terms.items())
         return (total, terms) if return_terms else total

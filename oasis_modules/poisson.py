@@ -13,6 +13,7 @@ from oasis_modules._checks import (
     check_mask,
     check_same_shape_device,
     compute_dtype,
+    not_finite_error,
 )
 from oasis_modules._multigrid import MultigridHierarchy
 from oasis_modules._pcg import pcg_solve
@@ -79,9 +80,7 @@ def _host_checks(guide: torch.Tensor, sparse: torch.Tensor, mask: torch.Tensor |
     if not bool(counts.any()):  # the one host read; the counts are read only to word an error
         return
     bad_guide, *bad_mask = counts.tolist()
-    if bad_guide:
-        raise ValueError(f"guide must be finite everywhere, but it holds {bad_guide} NaN or infinite value(s).")
-    raise ValueError(f"sparse must be finite where mask is True, but {bad_mask[0]} masked value(s) are not.")
+    raise not_finite_error("guide", bad_guide) if bad_guide else _masked_not_finite(bad_mask[0])
 
 
 class _MaskedPoissonSolve(torch.autograd.Function):
@@ -151,12 +150,20 @@ def anchor_mask(sparse: torch.Tensor, mask: torch.Tensor | None = None) -> torch
         ValueError: if ``mask`` marks a pixel whose value is not finite.
 
     """
-    if mask is None:
-        return (sparse > 0) & torch.isfinite(sparse)
-    bad = mask & ~torch.isfinite(sparse)
-    if bool(bad.any()):
-        raise ValueError(f"sparse must be finite where mask is True, but {int(bad.sum())} masked value(s) are not.")
-    return mask
+    if mask is not None:
+        bad = mask & ~torch.isfinite(sparse)
+        if bool(bad.any()):
+            raise _masked_not_finite(int(bad.sum()))
+    return _anchors(sparse, mask)
+
+
+def _anchors(sparse: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """:func:`anchor_mask` without the value check (no host read)."""
+    return (sparse > 0) & torch.isfinite(sparse) if mask is None else mask
+
+
+def _masked_not_finite(count: int) -> ValueError:
+    return ValueError(f"sparse must be finite where mask is True, but {count} masked value(s) are not.")
 
 
 def poisson_prior(
@@ -245,7 +252,7 @@ def poisson_prior(
     g = guide.to(work)
     s = sparse.to(work)
     if sync_free:
-        anchors = (s > 0) & torch.isfinite(s) if mask is None else mask
+        anchors = _anchors(s, mask)  # checked by _host_checks, where a host read is allowed
     else:
         anchors = anchor_mask(s, mask)
     b = g.shape[0]

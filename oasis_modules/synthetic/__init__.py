@@ -9,13 +9,14 @@
 - :class:`SyntheticDepthCompletion`: all of it as a dataset in the format of :mod:`oasis_modules.data`.
 """
 
-from oasis_modules.synthetic.dataset import SyntheticDepthCompletion
+from oasis_modules.synthetic.dataset import SYNTHETIC_D_MAX, SyntheticDepthCompletion
 from oasis_modules.synthetic.lidar import KITTI_LIDAR_OFFSET, hdl64_elevations, simulate_lidar, uniform_samples
 from oasis_modules.synthetic.mde import SURROGATE_ABSREL, fitted_absrel, simulate_relative_depth
 from oasis_modules.synthetic.scenes import SyntheticScene, indoor_scene, street_scene
 from oasis_modules.synthetic.surrogate import SURROGATE_SOURCES, surrogate_relative_map
 
 __all__ = [
+    "SYNTHETIC_D_MAX",
     "KITTI_LIDAR_OFFSET",
     "SURROGATE_ABSREL",
     "SURROGATE_SOURCES",

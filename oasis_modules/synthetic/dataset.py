@@ -18,10 +18,12 @@ from oasis_modules.synthetic.lidar import simulate_lidar, uniform_samples
 from oasis_modules.synthetic.mde import simulate_relative_depth
 from oasis_modules.synthetic.scenes import indoor_scene, street_scene
 
-__all__ = ["SyntheticDepthCompletion"]
+__all__ = ["SYNTHETIC_D_MAX", "SyntheticDepthCompletion"]
 
 _SPLIT_OFFSET = {"train": 0, "val": 100_000, "test": 200_000}
 _KINDS = ("street", "indoor")
+SYNTHETIC_D_MAX = {"street": 80.0, "indoor": 10.0}
+"""The depth range in metres of each kind of generated scene (KITTI's and NYUv2's ``d_max``)."""
 
 
 def _below_top_beam(sparse: torch.Tensor, window: int = 31) -> torch.Tensor:
@@ -139,7 +141,7 @@ class SyntheticDepthCompletion(Dataset):
             beams = min((64, 32, 16), key=lambda n: abs(n - 64 * self.height / 352))
         self.beams, self.num_samples, self.strength, self.seed = beams, num_samples, float(strength), int(seed)
         self.azimuth_step = 0.18 * 1216 / self.width if azimuth_step is None else float(azimuth_step)
-        self.d_max = 80.0 if kind == "street" else 10.0
+        self.d_max = SYNTHETIC_D_MAX[kind]
         self.keys = [f"{kind}/{split}/{i:05d}" for i in range(size)]
         self.sequences = [f"{kind}/{split}/seq{i // 10:04d}" for i in range(size)]
         self._cache: OrderedDict[int, dict] = OrderedDict()

@@ -21,7 +21,7 @@ from __future__ import annotations
 import torch
 
 from oasis_modules import _checks as chk
-from oasis_modules.baselines import laplace_fill
+from oasis_modules.baselines import _samples_with_anchors, laplace_fill
 from oasis_modules.poisson import anchor_mask
 from oasis_modules.synthetic.mde import simulate_relative_depth
 
@@ -30,15 +30,6 @@ __all__ = ["SURROGATE_SOURCES", "surrogate_relative_map"]
 SURROGATE_SOURCES = ("sparse", "gt")
 """The dense depths :func:`surrogate_relative_map` can simulate from: the sparse input (leak-free) or the ground
 truth (oracle structure, an upper bound)."""
-
-
-def _one_anchor_per_sample(x: torch.Tensor, name: str) -> None:
-    counts = anchor_mask(x).flatten(1).sum(1)
-    empty = (counts == 0).nonzero().flatten().tolist()
-    if empty:
-        raise ValueError(
-            f"{name} needs at least one valid (positive, finite) pixel per sample; sample(s) {empty} have none."
-        )
 
 
 def surrogate_relative_map(
@@ -108,7 +99,7 @@ def surrogate_relative_map(
                 "gt is only read with source='gt' (the oracle); the leak-free surrogate (source='sparse') is made "
                 "from the sparse input alone: pass gt=None."
             )
-        _one_anchor_per_sample(sparse, "sparse")
+        _samples_with_anchors(anchor_mask(sparse), "sparse")
         dense_from = sparse
     else:
         if gt is None:
@@ -117,6 +108,6 @@ def surrogate_relative_map(
         chk.check_same_shape_device(sparse, gt, "sparse", "gt")
         known = anchor_mask(gt)
         dense_from = torch.where(known, gt.to(sparse.dtype), torch.where(anchor_mask(sparse), sparse, 0.0))
-        _one_anchor_per_sample(dense_from, "gt (with sparse)")
+        _samples_with_anchors(anchor_mask(dense_from), "gt (with sparse)")
     with torch.no_grad():
         return simulate_relative_depth(laplace_fill(dense_from.detach().float()), strength, seed=seed)
