@@ -20,7 +20,10 @@ stopped and the tables can be printed again from it (``--report``). All of it is
 the surrogate of :mod:`oasis_modules.synthetic`.
 
 Run: ``python benchmarks/bench_ablation.py --kind street`` (3 seeds, every variant and shot), ``--kind indoor``;
-``--variants full --shots 1 10`` for a part; ``--quick`` for a smoke run on tiny scenes.
+``--variants full --shots 1 10`` for a part; ``--quick`` for a smoke run on tiny scenes. The recipe experiments of
+``docs/training.md`` override it: ``--steps``, ``--residual-gain``, ``--train-residual yes|no`` (write those runs to
+their own ``--results`` file: the store is keyed by kind, seed, variant and shots only; each run records its steps,
+residual gain, pool size and whether the residual was trained).
 """
 
 from __future__ import annotations
@@ -41,7 +44,7 @@ sys.path.insert(0, str(ROOT))
 from lightning_app.evaluate import CLASSICAL_METHODS, evaluate_dataset, method_table  # noqa: E402
 from lightning_app.recipe import finetune, recipe_steps  # noqa: E402
 from lightning_app.writer import atomic_write  # noqa: E402
-from oasis_modules import OASISDC  # noqa: E402
+from oasis_modules import OASISDC, ResidualHead  # noqa: E402
 from oasis_modules.synthetic import SYNTHETIC_D_MAX, SyntheticDepthCompletion  # noqa: E402
 
 VARIANTS = {"neither": (False, False), "residual": (True, False), "scale": (False, True), "full": (True, True)}
@@ -127,6 +130,17 @@ def main() -> None:
     parser.add_argument("--variants", nargs="+", choices=tuple(VARIANTS), default=list(VARIANTS))
     parser.add_argument("--test", type=int, default=6, help="held-out frames per seed")
     parser.add_argument(
+        "--pool", type=int, default=150, help="generated training frames per seed the subsets are drawn from"
+    )
+    parser.add_argument("--steps", type=int, default=None, help="override the recipe's step budget (an experiment)")
+    parser.add_argument("--residual-gain", type=float, default=None, help="override ResidualHead's residual_gain")
+    parser.add_argument(
+        "--train-residual",
+        choices=("recipe", "yes", "no"),
+        default="recipe",
+        help="train the residual layer as the recipe says (not with one frame), always, or never",
+    )
+    parser.add_argument(
         "--results",
         type=pathlib.Path,
         nargs="+",
@@ -155,7 +169,7 @@ def run(args: argparse.Namespace, results: dict) -> None:
     work = pathlib.Path(tempfile.mkdtemp(prefix="bench_ablation_"))
     for seed in args.seeds:
         test = SyntheticDepthCompletion(args.kind, "test", 2 if args.quick else args.test, height=h, width=w, seed=seed)
-        pool = {"kind": args.kind, "height": h, "width": w, "size": max(20, int(1.5 * max(args.shots))), "seed": seed}
+        pool = {"kind": args.kind, "height": h, "width": w, "size": max(args.pool, 20), "seed": seed}
         key = _key(args.kind, seed, "prior", 0)
         if key not in results or _key(args.kind, seed, CLASSICAL[0], 0) not in results:
             scores = evaluate_dataset(test, method_table(d_max, "disparity"))
@@ -169,14 +183,23 @@ def run(args: argparse.Namespace, results: dict) -> None:
                 key = _key(args.kind, seed, variant, shots)
                 if key in results:
                     continue
-                model = OASISDC(d_max=d_max, use_residual=use_residual, use_scale=use_scale)
-                steps = 10 if args.quick else recipe_steps(shots)
-                model, seconds = finetune(shots, pool, seed, work / key, steps=steps, crop=crop, model=model)
+                gain = args.residual_gain
+                head = None if gain is None else ResidualHead(3, d_max=d_max, residual_gain=gain)
+                model = OASISDC(head=head, d_max=d_max, use_residual=use_residual, use_scale=use_scale)
+                steps = 10 if args.quick else args.steps or recipe_steps(shots)
+                module_args = {}
+                if args.train_residual != "recipe":
+                    module_args["train_residual"] = args.train_residual == "yes"
+                model, seconds = finetune(
+                    shots, pool, seed, work / key, steps=steps, crop=crop, model=model, module_args=module_args
+                )
                 t0 = time.perf_counter()
                 score = evaluate_dataset(
                     test, {variant: lambda b, m=model: m(b["image"], b["sparse"], b["relative"]).depth}
                 )
-                results[key] = {**score[variant], "fit_seconds": seconds, "steps": steps}
+                recipe = {"steps": steps, "residual_gain": model.head.residual_gain, "pool": pool["size"]}
+                recipe["train_residual"] = bool(model.head.residual.weight.requires_grad)
+                results[key] = {**score[variant], "fit_seconds": seconds, **recipe}
                 _save(args.results[0], results)
                 prior = results[_key(args.kind, seed, "prior", 0)]
                 print(f"{key}: {steps} steps in {seconds:.0f} s; RMSE {score[variant]['rmse_m']:.3f} m "

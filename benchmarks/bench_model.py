@@ -223,13 +223,78 @@ def measure(height: int, width: int, batch: int, device: torch.device, repeats: 
     return res
 
 
+MODES = ("eager", "sync-free", "compile", "reduce-overhead", "graph")
+"""Inference modes: the default forward; ``sync_free=True``; ``FrameRunner`` compiled (``torch.compile`` fullgraph,
+inductor), compiled with ``mode="reduce-overhead"`` (CUDA graphs by inductor), and captured as a CUDA graph."""
+
+
+def measure_modes(height: int, width: int, batch: int, device: torch.device, repeats: int, modes) -> dict:
+    """Inference time per batch in each mode, the first call's time (compile / capture) and the change of the output."""
+    from oasis_modules.runner import FrameRunner
+
+    torch.manual_seed(0)
+    model = OASISDC().to(device).eval()
+    with torch.no_grad():  # a trained-looking residual: the fresh layer is zero
+        model.head.residual.weight.normal_(0, 0.01)
+    image, sparse, relative, _ = _inputs(height, width, batch, device)
+    res = {"size": f"{height}x{width}", "batch": batch, "modes": {}}
+    with torch.no_grad():
+        want = model(image, sparse, relative).depth
+    for mode in modes:
+        if mode in ("reduce-overhead", "graph") and device.type != "cuda":
+            continue
+        if mode in ("eager", "sync-free"):
+            model.sync_free = mode == "sync-free"
+
+            def fn():
+                with torch.no_grad():
+                    return model(image, sparse, relative)
+        else:
+            options = {"mode": "reduce-overhead"} if mode == "reduce-overhead" else None
+            runner = FrameRunner(model, "cuda-graph" if mode == "graph" else "compile", compile_options=options)
+
+            def fn(runner=runner):
+                return runner(image, sparse, relative)
+
+        _sync(device)
+        t0 = time.perf_counter()
+        got = fn().depth
+        _sync(device)
+        first = time.perf_counter() - t0
+        times = _time_ms(fn, repeats, device)
+        res["modes"][mode] = {**times, "first_s": first, "max_change_m": float((got - want).abs().max())}
+    return res
+
+
 # ------------------------------------------------------------------------------------------ driver
 def _worker(args) -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.allocator == "retain":
+        from oasis_modules.allocator import retain_freed_memory
+
+        retain_freed_memory()
     device = torch.device(args.device)
     h, w = (int(v) for v in args.worker[0].split("x"))
+    if args.modes_worker:
+        modes = [m for m in args.modes.split(",") if m]
+        print(json.dumps(measure_modes(h, w, int(args.worker[1]), device, args.repeats, modes)))
+        return
     print(json.dumps(measure(h, w, int(args.worker[1]), device, args.repeats)))
+
+
+def _modes_table(rows: list[dict], device: str) -> None:
+    print(f"\n## Inference modes, {device}: ms per batch (median), frames per second, against eager in the same run")
+    print("| size | batch | mode | ms per batch | ms per frame | frames / s | time / eager | first call [s] "
+          "| max change vs eager [m] |")  # fmt: skip
+    print("| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    for row in rows:
+        eager = row["modes"].get("eager", {}).get("median")
+        for mode, m in row["modes"].items():
+            ratio = f"{m['median'] / eager:.2f}" if eager else "n/a"
+            print(f"| {row['size']} | {row['batch']} | {mode} | {m['median']:.1f} | {m['median'] / row['batch']:.2f} "
+                  f"| {1e3 * row['batch'] / m['median']:.1f} | {ratio} | {m['first_s']:.1f} "
+                  f"| {m['max_change_m']:.2e} |")  # fmt: skip
 
 
 _TIMES = ("prior_ms", "head_ms", "refiner_ms", "fwd_ms", "train_ms", "cspn_ms", "refiner_train_ms", "cspn_train_ms")
@@ -285,8 +350,24 @@ def main() -> None:
     parser.add_argument(
         "--threads", type=int, default=0, help="CPU threads (0: torch's default); 1 is steadier on a shared machine"
     )
+    parser.add_argument(
+        "--modes",
+        default=None,
+        help=f"comma-separated inference modes to compare, of {','.join(MODES)} (default: eager,sync-free,compile on "
+        "the CPU, all on a GPU; 'none' skips the comparison)",
+    )
+    parser.add_argument(
+        "--allocator",
+        choices=("default", "retain"),
+        default="default",
+        help="glibc malloc as it is, or oasis_modules.retain_freed_memory() in every worker (what the CLI does)",
+    )
+    parser.add_argument("--only-modes", action="store_true", help="only the inference-mode comparison")
     parser.add_argument("--worker", nargs=2, metavar=("HxW", "BATCH"), help=argparse.SUPPRESS)
+    parser.add_argument("--modes-worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.modes is None:
+        args.modes = ",".join(MODES if args.device.startswith("cuda") else MODES[:3])
     if args.worker:
         _worker(args)
         return
@@ -299,17 +380,23 @@ def main() -> None:
     name = torch.cuda.get_device_name(0) if args.device.startswith("cuda") else f"CPU, {threads} thread(s)"
     print(f"# bench_model: torch {torch.__version__}, {name}")
     load_before = os.getloadavg()[0]
-    rows = []
+    print(f"# glibc malloc: {args.allocator}")
+    rows, mode_rows = [], []
+    cmd = [sys.executable, __file__, "--device", args.device, "--repeats", str(args.repeats)]
+    cmd += ["--threads", str(args.threads), "--allocator", args.allocator, "--modes", args.modes]
     for size, batch in grid:
-        t0 = time.perf_counter()
-        cmd = [sys.executable, __file__, "--device", args.device, "--repeats", str(args.repeats)]
-        cmd += ["--threads", str(args.threads)]
-        proc = subprocess.run([*cmd, "--worker", size, str(batch)], capture_output=True, text=True)
-        if proc.returncode != 0:
-            print(f"{size} batch {batch}: failed\n{proc.stderr[-2000:]}")
-            continue
-        rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
-        print(f"  measured {size} batch {batch} in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+        for extra, out in ([] if args.only_modes else [([], rows)]) + (
+            [] if args.modes == "none" else [(["--modes-worker"], mode_rows)]
+        ):
+            t0 = time.perf_counter()
+            proc = subprocess.run([*cmd, *extra, "--worker", size, str(batch)], capture_output=True, text=True)
+            if proc.returncode != 0:
+                print(f"{size} batch {batch} {extra}: failed\n{proc.stderr[-2000:]}")
+                continue
+            out.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+            print(f"  measured {size} batch {batch} {extra} in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    if mode_rows:
+        _modes_table(mode_rows, name)
     if rows:
         _table(rows, name, "median")
         _table(rows, name, "min")

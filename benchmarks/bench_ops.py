@@ -11,6 +11,9 @@ With ``--against PATH`` (another checkout of this repository, e.g. ``git worktre
 both checkouts in alternating subprocesses, ``--rounds`` times each, and prints both and the time ratio: the reference
 measured in the same run.
 
+``--allocator retain`` runs every worker with glibc told to keep freed memory (``oasis_modules.allocator``; the
+command line sets it), ``--allocator default retain`` the reference without and this checkout with it.
+
 Run: ``python benchmarks/bench_ops.py --against /tmp/base`` (about 3 minutes on the 2-core build machine).
 """
 
@@ -28,8 +31,22 @@ _HERE = pathlib.Path(__file__).resolve()
 _STAGES = ("align", "poisson", "refiner", "forward")
 
 
-def _worker(repo: str, size: str) -> dict:
+def _retain_freed_memory() -> None:
+    """This checkout's ``oasis_modules.allocator.retain_freed_memory``, loaded by path: the reference may lack it."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("_allocator", _HERE.parents[1] / "oasis_modules" / "allocator.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    if not module.retain_freed_memory():
+        raise RuntimeError("--allocator retain needs glibc")
+
+
+def _worker(repo: str, size: str, allocator: str = "default") -> dict:
     from _opcount import count_ops  # this checkout's counter: it imports only torch
+
+    if allocator == "retain":
+        _retain_freed_memory()
 
     sys.path[:0] = [repo, str(pathlib.Path(repo) / "benchmarks")]
     import torch
@@ -71,9 +88,9 @@ def _worker(repo: str, size: str) -> dict:
         return {k: {"ops": count(f), "ms": median_ms(f, repeats)} for k, f in fns.items()}
 
 
-def _run(repo: str, size: str) -> dict:
+def _run(repo: str, size: str, allocator: str) -> dict:
     proc = subprocess.run(
-        [sys.executable, str(_HERE), "--worker", repo, size], capture_output=True, text=True, check=False
+        [sys.executable, str(_HERE), "--worker", repo, size, allocator], capture_output=True, text=True, check=False
     )
     if proc.returncode != 0:
         raise RuntimeError(f"{repo} at {size} failed:\n{proc.stderr[-2000:]}")
@@ -85,7 +102,15 @@ def main() -> None:
     parser.add_argument("--against", help="another checkout of this repository, the reference")
     parser.add_argument("--sizes", default="48x160,352x1216", help="comma-separated HxW")
     parser.add_argument("--rounds", type=int, default=3, help="subprocesses per checkout and size")
-    parser.add_argument("--worker", nargs=2, help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--allocator",
+        nargs="+",
+        choices=("default", "retain"),
+        default=["default"],
+        help="glibc malloc as it is, or with this checkout's retain_freed_memory() (what the oasis-dc CLI sets), in "
+        "both checkouts' workers; two values: the reference with the first, this checkout with the second",
+    )
+    parser.add_argument("--worker", nargs=3, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
         print(json.dumps(_worker(*args.worker)))
@@ -93,12 +118,13 @@ def main() -> None:
     repos = {"this checkout": str(_HERE.parents[1])}
     if args.against:
         repos = {"reference": str(pathlib.Path(args.against).resolve()), **repos}
-    print(f"# bench_ops: {', '.join(f'{k} = {v}' for k, v in repos.items())}")
+    allocators = dict(zip(repos, args.allocator * 2 if len(args.allocator) == 1 else args.allocator, strict=False))
+    print(f"# bench_ops: {', '.join(f'{k} = {v} (glibc malloc: {allocators[k]})' for k, v in repos.items())}")
     for size in (s.strip() for s in args.sizes.split(",") if s.strip()):
         runs: dict[str, list[dict]] = {k: [] for k in repos}
         for _ in range(args.rounds):
             for name, repo in repos.items():
-                runs[name].append(_run(repo, size))
+                runs[name].append(_run(repo, size, allocators[name]))
         print(f"\n## {size}, inference: kernel-launching operations / all ATen calls; CPU ms (1 thread, median)")
         names = list(repos)
         head = " | ".join(f"{n} ops | {n} ms" for n in names)

@@ -76,6 +76,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0 if argv else 2
     args, rest = parser.parse_known_args(argv[:1])
+    # large CPU temporaries reuse freed memory instead of page-faulting in new memory (OASIS_DC_MALLOC=default: off)
+    from oasis_modules.allocator import _apply_from_environment
+
+    _apply_from_environment()
     return _COMMANDS[args.command][0](argv[1:] + rest)
 
 

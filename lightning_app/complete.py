@@ -35,13 +35,23 @@ def complete_frame(
     space: str = "disparity",
     d_max: float = 80.0,
     checkpoint: str | None = None,
+    device: str | torch.device = "cpu",
+    cuda_graph: bool = True,
 ) -> torch.Tensor:
-    """Dense depth ``(1, 1, H, W)`` of one frame: OASIS-DC from ``checkpoint``, or the Poisson prior without one."""
+    """Dense depth ``(1, 1, H, W)`` of one frame: OASIS-DC from ``checkpoint``, or the Poisson prior without one.
+
+    With a checkpoint on a CUDA ``device`` and ``cuda_graph=True`` the model runs through
+    :class:`~oasis_modules.runner.FrameRunner` (its sync-free forward replayed as one CUDA graph; worth it when
+    several frames of one size follow, and equal to the eager result to the solver tolerance); otherwise eagerly.
+    The result is on the CPU.
+    """
+    device = torch.device(device)
+    image, sparse, relative = (t.to(device) for t in (image, sparse, relative))
     if checkpoint is None:
         from oasis_modules import PoissonPrior
 
         with torch.no_grad():
-            return PoissonPrior(space=space, d_max=d_max)(relative, sparse).clamp(0, d_max)
+            return PoissonPrior(space=space, d_max=d_max)(relative, sparse).clamp(0, d_max).cpu()
     from lightning_app.module import OASISLitModule
 
     module = OASISLitModule.load_from_checkpoint(checkpoint, map_location="cpu")
@@ -51,8 +61,13 @@ def complete_frame(
         raise ValueError(
             f"the checkpoint's prior aligns in space={model.prior.space!r}, but the relative map is {space!r}."
         )
+    model = model.to(device)
+    if device.type == "cuda" and cuda_graph:
+        from oasis_modules.runner import FrameRunner
+
+        return FrameRunner(model, "cuda-graph")(image, sparse, relative).depth.cpu()
     with torch.no_grad():
-        return model(image, sparse, relative).depth
+        return model(image, sparse, relative).depth.cpu()
 
 
 def complete_main(argv: list[str]) -> int:
@@ -69,7 +84,21 @@ def complete_main(argv: list[str]) -> int:
     p.add_argument("--d-max", type=float, default=80.0, help="largest depth in metres")
     p.add_argument("--out", required=True, type=Path, help="output 16-bit PNG (KITTI scale), plus <out>_preview.png")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
+    p.add_argument(
+        "--cuda-graph",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="on a GPU, run the checkpoint's model as one CUDA-graph replay (sync-free path); --no-cuda-graph: eager",
+    )
     args = p.parse_args(argv)
+    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(device)
+    except RuntimeError:
+        p.error(f"--device {args.device!r} is not a torch device (cpu, cuda, cuda:1, ...)")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        p.error(f"--device {args.device} asks for CUDA, but this torch sees no GPU")
     if args.out.exists() and not args.overwrite:
         p.error(f"{args.out} exists; pass --overwrite to replace it")
     image = _read_image(args.image)
@@ -92,7 +121,16 @@ def complete_main(argv: list[str]) -> int:
             p.error(f"--space {args.space} contradicts the model's output, which is {space}")
     if relative.shape[-2:] != image.shape[-2:]:
         p.error(f"the relative map is {tuple(relative.shape[-2:])} but the image is {tuple(image.shape[-2:])} (H, W)")
-    depth = complete_frame(image, sparse, relative, space=space, d_max=args.d_max, checkpoint=args.checkpoint)
+    depth = complete_frame(
+        image,
+        sparse,
+        relative,
+        space=space,
+        d_max=args.d_max,
+        checkpoint=args.checkpoint,
+        device=device,
+        cuda_graph=args.cuda_graph,
+    )
     write_depth_png(args.out, depth[0, 0])
     preview = args.out.with_name(args.out.stem + "_preview.png")
     write_png_atomic(preview, colorize_depth(depth[0, 0], args.d_max))

@@ -146,6 +146,12 @@ class OASISLitModule(pl.LightningModule):
         prior_cache: how many training frames' priors to keep, per orientation (0 disables the cache).
         train_crop: ``(height, width)`` of random training crops, taken after the prior of the whole frame was
             computed (so the crop sees the same prior as inference does); ``None`` trains on whole frames.
+        train_residual: train the head's residual layer; ``False`` keeps it at its zero initialisation, so that
+            ``D0 = P`` and only the features that guide the refiner are learned (what the recipe does with one
+            labelled frame, where the residual overfits it: ``docs/results.md``). Our choice; the paper trains both.
+        cuda_graph: on a GPU, predict through :class:`~oasis_modules.runner.FrameRunner` (the sync-free forward
+            replayed as one CUDA graph per batch shape); ``False``: the eager forward. Training and validation are
+            never captured.
         model_spec: the architecture as a dict (what :func:`model_spec` returns); it is saved with the
             hyper-parameters, so that ``load_from_checkpoint`` rebuilds a custom ``model`` without being given it.
 
@@ -167,6 +173,8 @@ class OASISLitModule(pl.LightningModule):
         hflip: bool = True,
         prior_cache: int = 512,
         train_crop: tuple[int, int] | None = None,
+        train_residual: bool = True,
+        cuda_graph: bool = True,
         model_spec: dict | None = None,
     ) -> None:
         super().__init__()
@@ -192,6 +200,9 @@ class OASISLitModule(pl.LightningModule):
             eps=1e-4 if loss_normalised else 1e-3,
         )
         self._cache = _PriorCache(prior_cache)
+        self._runner = None
+        if not train_residual:
+            self.model.head.residual.requires_grad_(False)
         self.val_metrics = self._make_metrics()
         self.test_metrics = self._make_metrics()
 
@@ -315,7 +326,14 @@ class OASISLitModule(pl.LightningModule):
         self._log_metrics(self.test_metrics, "test")
 
     def predict_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> dict:
-        out = self.model(batch["image"], batch["sparse"], batch["relative"])
+        if self.hparams.get("cuda_graph", True) and batch["image"].device.type == "cuda":
+            from oasis_modules.runner import FrameRunner
+
+            if self._runner is None:  # one graph per batch shape; the last, smaller batch gets its own
+                self._runner = FrameRunner(self.model, "cuda-graph")
+            out = self._runner(batch["image"], batch["sparse"], batch["relative"])
+        else:
+            out = self.model(batch["image"], batch["sparse"], batch["relative"])
         return {"depth": out.depth, "prior": out.prior, "key": batch.get("key")}
 
     # ------------------------------------------------------------------------------------------------ optim

@@ -16,16 +16,29 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-__all__ = ["RECIPE_STEPS", "finetune", "recipe_steps"]
+__all__ = ["RECIPE_STEPS", "RECIPE_TRAIN_RESIDUAL", "finetune", "recipe_steps", "recipe_trains_residual"]
 
-RECIPE_STEPS = {1: 300, 10: 300, 100: 600}
+RECIPE_STEPS = {1: 300, 10: 600, 100: 1500}
 """Training steps per subset size (the paper: "from ~100 iterations for 1-shot up to 3,000" for 100-shot; ours are
 set by measurement on the CPU budget, ``docs/training.md``)."""
+
+RECIPE_TRAIN_RESIDUAL = {1: False, 10: True, 100: True}
+"""Whether the head's residual layer is trained (``OASISLitModule(train_residual=...)``): with one labelled frame it
+overfits that frame (``docs/results.md``), so a 1-shot run learns only the features that guide the refiner."""
+
+
+def _regime(table: dict, shots: int):
+    return table[max([s for s in table if s <= shots] or [1])]
 
 
 def recipe_steps(shots: int) -> int:
     """The step budget for ``shots`` frames: the table's value, or the nearest smaller size's."""
-    return RECIPE_STEPS[max([s for s in RECIPE_STEPS if s <= shots] or [1])]
+    return _regime(RECIPE_STEPS, shots)
+
+
+def recipe_trains_residual(shots: int) -> bool:
+    """Whether a ``shots``-frame run trains the residual layer: the table's value, or the nearest smaller size's."""
+    return _regime(RECIPE_TRAIN_RESIDUAL, shots)
 
 
 def finetune(
@@ -60,7 +73,8 @@ def finetune(
         model: the :class:`~oasis_modules.OASISDC` to train (default: a fresh ``OASISDC(d_max)``).
         select: with more than one shot, keep the checkpoint best on the held-out subset frames.
         validations: how many times the held-out frames are scored during a run (with ``select``).
-        module_args: further keyword arguments of :class:`~lightning_app.module.OASISLitModule`.
+        module_args: further keyword arguments of :class:`~lightning_app.module.OASISLitModule` (by default
+            ``train_residual`` is :func:`recipe_trains_residual`).
 
     Returns:
         The trained model in eval mode, and the wall time of the fit in seconds.
@@ -90,7 +104,8 @@ def finetune(
         steps_per_epoch=per_epoch,
     )
     model = OASISDC(d_max=d_max) if model is None else model
-    module = OASISLitModule(model=model, d_max=d_max, train_crop=tuple(crop), lr=lr, **(module_args or {}))
+    module_args = {"train_residual": recipe_trains_residual(shots), **(module_args or {})}
+    module = OASISLitModule(model=model, d_max=d_max, train_crop=tuple(crop), lr=lr, **module_args)
     callbacks = []
     if select:
         callbacks.append(

@@ -14,6 +14,7 @@ The building blocks, each usable alone:
 """
 
 from oasis_modules.alignment import MIN_DEPTH, align_scale_shift
+from oasis_modules.allocator import retain_freed_memory
 from oasis_modules.hyperbolic import expmap0, logmap0, mobius_add, poincare_distance, project
 from oasis_modules.losses import DepthCompletionLoss, l1_l2_loss, silog_loss
 from oasis_modules.mde import (
@@ -24,7 +25,7 @@ from oasis_modules.mde import (
     load_depth_anything_v2,
 )
 from oasis_modules.oasisdc import OASISDC, OASISDCOutput
-from oasis_modules.poisson import DEFAULT_MAX_ITER, PoissonInfo, anchor_mask, poisson_prior
+from oasis_modules.poisson import DEFAULT_MAX_ITER, DEFAULT_SYNC_FREE_ITER, PoissonInfo, anchor_mask, poisson_prior
 from oasis_modules.prior import PoissonPrior
 from oasis_modules.refiner import HyperbolicAffinityRefiner, RefinerExtras
 from oasis_modules.residual_head import ResidualHead
@@ -33,6 +34,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "DEFAULT_MAX_ITER",
+    "DEFAULT_SYNC_FREE_ITER",
     "MIN_DEPTH",
     "OASISDC",
     "DepthAnythingV2",
@@ -57,5 +59,6 @@ __all__ = [
     "poincare_distance",
     "poisson_prior",
     "project",
+    "retain_freed_memory",
     "silog_loss",
 ]

@@ -11,8 +11,9 @@ from oasis_modules._checks import (
     check_positive,
     check_same_shape_device,
     compute_dtype,
+    not_finite_error,
 )
-from oasis_modules.poisson import anchor_mask
+from oasis_modules.poisson import _anchors, _host_reads_allowed, _masked_not_finite, anchor_mask
 
 __all__ = ["MIN_DEPTH", "align_scale_shift"]
 
@@ -148,6 +149,38 @@ def _robust_weights(x: torch.Tensor, y: torch.Tensor, w0: torch.Tensor, valid: t
     return w
 
 
+def _few_anchors_error(few: list[int], counts: list[int]) -> ValueError:
+    return ValueError(f"align_scale_shift needs at least 2 anchors per sample; sample(s) {few} have {counts}.")
+
+
+def _bad_disparity_error(count: int) -> ValueError:
+    return ValueError(f"sparse must be positive at the anchors in space='disparity', but {count} are not.")
+
+
+def _host_checks(rel: torch.Tensor, s: torch.Tensor, mask: torch.Tensor | None, space: str) -> None:
+    """The value checks of ``sync_free=True``, all in one host read, raising the default path's errors in its order.
+
+    A finite ``relative``; ``sparse`` finite under ``mask``; positive anchors in ``space="disparity"``; at least 2
+    anchors per sample.
+    """
+    anchors = _anchors(s, mask)
+    zero = torch.zeros((), dtype=torch.int64, device=rel.device)
+    bad_mask = zero if mask is None else (mask & ~torch.isfinite(s)).sum()
+    bad_disparity = (anchors & (s <= 0)).sum() if space == "disparity" else zero
+    counts = anchors.flatten(1).sum(1)
+    flags = torch.cat([torch.stack([(~torch.isfinite(rel)).sum(), bad_mask, bad_disparity]), counts])
+    bad_rel, n_mask, n_disparity, *per_sample = flags.tolist()  # the one host read
+    if bad_rel:
+        raise not_finite_error("relative", bad_rel)
+    if n_mask:
+        raise _masked_not_finite(n_mask)
+    if n_disparity:
+        raise _bad_disparity_error(n_disparity)
+    few = [i for i, c in enumerate(per_sample) if c < 2]
+    if few:
+        raise _few_anchors_error(few, [per_sample[i] for i in few])
+
+
 def align_scale_shift(
     relative: torch.Tensor,
     sparse: torch.Tensor,
@@ -156,6 +189,7 @@ def align_scale_shift(
     space: str = "disparity",
     robust: bool = True,
     d_max: float | None = None,
+    sync_free: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     r"""Fit a per-sample scale and shift of a relative monocular map to the sparse anchors, and apply it.
 
@@ -182,6 +216,15 @@ def align_scale_shift(
         space: ``"disparity"`` or ``"depth"``, the space in which ``relative`` is affine to the truth.
         robust: down-weight outliers.
         d_max: optional largest depth in metres.
+        sync_free: read nothing on the host, for ``torch.compile(fullgraph=True)`` and CUDA graphs. The anchors are
+            not packed into an array of the largest anchor count (that count is a host read): the fit runs over
+            every pixel with zero weight off the anchors, the same arithmetic but for the order of the sums (the
+            result equals the default path's to float rounding), at a cost that grows with ``H W`` instead of the
+            anchor count. The value checks (a finite ``relative``, ``sparse`` finite under ``mask``, positive
+            anchors in disparity space, 2 anchors per sample) run first in one host read, except while
+            ``torch.compile`` traces or a CUDA graph is captured: there a sample with fewer than 2 anchors comes
+            out NaN (and so does the prior built on it, which reports ``converged=False``), as does a non-finite
+            ``relative``.
 
     Returns:
         ``(metric, scale, shift)``: the aligned map ``(B, 1, H, W)`` in metres and the per-sample ``(B,)`` scale and
@@ -222,32 +265,36 @@ def align_scale_shift(
     if space not in _SPACES:
         raise ValueError(f"space must be one of {_SPACES}, got {space!r}.")
     check_positive(d_max, "d_max")
-    check_finite(relative, "relative")
+    if not sync_free:
+        check_finite(relative, "relative")
+    elif _host_reads_allowed(relative.device):
+        _host_checks(relative, sparse, mask, space)
     out_dtype, work = compute_dtype(relative, sparse)
     rel = relative.to(work)
     s = sparse.to(work)
-    anchors = anchor_mask(s, mask)
-    if space == "disparity":
-        bad_anchor = anchors & (s <= 0)
-        if bool(bad_anchor.any()):
-            raise ValueError(
-                f"sparse must be positive at the anchors in space='disparity', but {int(bad_anchor.sum())} are not."
-            )
     b = rel.shape[0]
-    counts = anchors.flatten(1).sum(1)
-    few = (counts < 2).nonzero().flatten().tolist()
-    if few:
-        raise ValueError(
-            f"align_scale_shift needs at least 2 anchors per sample; sample(s) {few} have "
-            f"{[int(counts[i]) for i in few]}."
-        )
-    x, y, valid = _pack_anchors(rel.flatten(1), s.flatten(1), anchors.flatten(1), int(counts.max()))
+    if sync_free:
+        anchors = _anchors(s, mask)  # checked by _host_checks, where a host read is allowed
+        valid = anchors.flatten(1)
+        x = torch.where(valid, rel.flatten(1), 0.0)  # what the packing pads with, but in place
+        y = torch.where(valid, s.flatten(1), 1.0)
+    else:
+        anchors = anchor_mask(s, mask)
+        if space == "disparity":
+            bad_anchor = anchors & (s <= 0)
+            if bool(bad_anchor.any()):
+                raise _bad_disparity_error(int(bad_anchor.sum()))
+        counts = anchors.flatten(1).sum(1)
+        few = (counts < 2).nonzero().flatten().tolist()
+        if few:
+            raise _few_anchors_error(few, [int(counts[i]) for i in few])
+        x, y, valid = _pack_anchors(rel.flatten(1), s.flatten(1), anchors.flatten(1), int(counts.max()))
     if space == "disparity":
         y = 1.0 / y
     w0 = valid.to(work)
     scale, shift = _weighted_fit(x, y, _robust_weights(x, y, w0, valid) if robust else w0)
-    far = _farthest(s, anchors) * _FAR_FACTOR if d_max is None else torch.full((b,), float(d_max))
-    far = far.to(device=rel.device, dtype=work).view(b, 1, 1, 1)
+    far = _farthest(s, anchors) * _FAR_FACTOR if d_max is None else rel.new_full((b,), float(d_max))
+    far = far.view(b, 1, 1, 1)
     fitted = scale.view(b, 1, 1, 1) * rel + shift.view(b, 1, 1, 1)
     if space == "disparity":
         metric = 1.0 / torch.maximum(fitted, 1.0 / far)

@@ -10,6 +10,7 @@ from torch import nn
 
 from oasis_modules import _checks as chk
 from oasis_modules.alignment import MIN_DEPTH
+from oasis_modules.hyperbolic import _no_autocast
 from oasis_modules.poisson import anchor_mask, poisson_prior
 from oasis_modules.prior import PoissonPrior
 from oasis_modules.refiner import HyperbolicAffinityRefiner
@@ -50,6 +51,9 @@ def _register_pytree() -> None:
 
 
 _register_pytree()
+
+
+_AMP_DTYPES = (None, torch.bfloat16, torch.float16)
 
 
 def _module_d_max(module: nn.Module) -> float | None:
@@ -93,6 +97,17 @@ class OASISDC(nn.Module):
         use_scale: align the relative map to the sparse depth before the Poisson solve.
         d_max: largest depth in metres (80 for KITTI, 10 for NYUv2). ``None``: the given head's or refiner's, else
             80. Every given module must agree with it.
+        sync_free: run the prior without host reads (:class:`~oasis_modules.PoissonPrior` ``sync_free``), so that
+            the whole forward and backward read nothing on the host: ``torch.compile(model, fullgraph=True)`` and
+            CUDA-graph capture (:class:`~oasis_modules.runner.GraphRunner`) need it. ``None`` keeps the prior's
+            setting (``False`` for the default prior); ``True`` / ``False`` set it, also on a given ``prior``. The
+            attribute :attr:`sync_free` reads and sets it later. The head and the refiner read nothing on the host in
+            either mode.
+        amp_dtype: ``torch.bfloat16`` or ``torch.float16``: run the head and the refiner under autocast to that
+            dtype (their convolutions; the refiner's distances and propagation stay float32), ``None`` (default):
+            float32. The prior always runs in float32 (autocast is switched off around it, also when the caller
+            turns it on): the solve needs the precision. The outputs are float32 either way. The accuracy cost and
+            the speed are measured in ``docs/performance.md`` (``benchmarks/bench_amp.py``).
 
     Shape:
         - image: :math:`(B, 3, H, W)` in ``[0, 1]``
@@ -121,6 +136,8 @@ class OASISDC(nn.Module):
         use_residual: bool = True,
         use_scale: bool = True,
         d_max: float | None = None,
+        sync_free: bool | None = None,
+        amp_dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
         for name, module, kind in (
@@ -136,6 +153,9 @@ class OASISDC(nn.Module):
         self.d_max = chk.positive_float(d_max, "d_max")
         self.use_residual = bool(use_residual)
         self.use_scale = bool(use_scale)
+        if amp_dtype not in _AMP_DTYPES:
+            raise ValueError(f"amp_dtype must be one of {_AMP_DTYPES}, got {amp_dtype!r}.")
+        self.amp_dtype = amp_dtype
         if prior is None:
             prior = PoissonPrior(space="disparity", d_max=self.d_max)
         if head is None:
@@ -157,15 +177,35 @@ class OASISDC(nn.Module):
         self.prior = prior
         self.head = head
         self.refiner = refiner
+        if sync_free is not None:
+            self.sync_free = sync_free
+
+    @property
+    def sync_free(self) -> bool:
+        """Whether the prior runs without host reads (the head and the refiner never read on the host)."""
+        return self.prior.sync_free
+
+    @sync_free.setter
+    def sync_free(self, value: bool) -> None:
+        self.prior.sync_free = bool(value)
 
     def compute_prior(self, sparse: torch.Tensor, relative: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The prior ``P`` and the guide ``E`` it followed (aligned with ``use_scale``, else ``relative`` clamped)."""
+        """The prior ``P`` and the guide ``E`` it followed (aligned with ``use_scale``, else ``relative`` clamped).
+
+        Always in float32 at least: autocast is switched off around it.
+        """
+        with _no_autocast(relative.device):
+            return self._compute_prior(sparse, relative)
+
+    def _compute_prior(self, sparse: torch.Tensor, relative: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if self.use_scale:
             prior, guide = self.prior(relative, sparse, return_aligned=True)
             return prior, guide
         chk.tensor_4d(relative, "relative", 1)
         guide = relative.clamp(MIN_DEPTH, self.d_max)
-        prior = poisson_prior(guide, sparse, tol=self.prior.tol, max_iter=self.prior.max_iter)
+        prior = poisson_prior(
+            guide, sparse, tol=self.prior.tol, max_iter=self.prior.max_iter, sync_free=self.prior.sync_free
+        )
         return prior, guide
 
     def refine_prior(
@@ -173,6 +213,14 @@ class OASISDC(nn.Module):
     ) -> OASISDCOutput:
         """The learnable stages (head and refiner) from a precomputed prior ``P`` and guide ``E``."""
         chk.tensor_4d(sparse, "sparse", 1)
+        if self.amp_dtype is None:
+            return self._refine_prior(image, sparse, prior, guide)
+        with torch.autocast(image.device.type, dtype=self.amp_dtype):
+            return self._refine_prior(image, sparse, prior, guide)
+
+    def _refine_prior(
+        self, image: torch.Tensor, sparse: torch.Tensor, prior: torch.Tensor, guide: torch.Tensor
+    ) -> OASISDCOutput:
         mask = anchor_mask(sparse)
         if self.use_residual:
             init, feats, residual = self.head(image, prior, guide, mask, return_residual=True)
@@ -202,4 +250,7 @@ class OASISDC(nn.Module):
         return self.refine_prior(image, sparse, prior, guide)
 
     def extra_repr(self) -> str:
-        return f"use_residual={self.use_residual}, use_scale={self.use_scale}, d_max={self.d_max}"
+        return (
+            f"use_residual={self.use_residual}, use_scale={self.use_scale}, d_max={self.d_max}, "
+            f"sync_free={self.sync_free}" + (f", amp_dtype={self.amp_dtype}" if self.amp_dtype is not None else "")
+        )

@@ -7,7 +7,7 @@ from torch import nn
 
 from oasis_modules._checks import check_positive
 from oasis_modules.alignment import _SPACES, align_scale_shift
-from oasis_modules.poisson import DEFAULT_MAX_ITER, _check_solver_options, poisson_prior
+from oasis_modules.poisson import DEFAULT_MAX_ITER, DEFAULT_SYNC_FREE_ITER, _check_solver_options, poisson_prior
 
 __all__ = ["PoissonPrior"]
 
@@ -25,7 +25,12 @@ class PoissonPrior(nn.Module):
         robust: down-weight outlying anchors in the alignment.
         d_max: optional largest depth in metres (80 for KITTI, 10 for NYUv2); bounds the aligned map.
         tol: relative residual at which the solver stops.
-        max_iter: solver iteration cap, ``None`` for the default.
+        max_iter: solver iteration cap, ``None`` for the default (with ``sync_free``: the fixed iteration count,
+            ``None`` for :data:`~oasis_modules.poisson.DEFAULT_SYNC_FREE_ITER`).
+        sync_free: read nothing on the host in ``forward``, for ``torch.compile(fullgraph=True)`` and CUDA graphs:
+            both stages run with ``sync_free=True`` (:func:`~oasis_modules.align_scale_shift`,
+            :func:`~oasis_modules.poisson_prior`; what it changes is said there). The value checks run once
+            before, in one host read each, except while ``torch.compile`` traces or a CUDA graph is captured.
 
     Shape:
         - relative: :math:`(B, 1, H, W)`
@@ -51,17 +56,19 @@ class PoissonPrior(nn.Module):
         d_max: float | None = None,
         tol: float = 1e-6,
         max_iter: int | None = None,
+        sync_free: bool = False,
     ) -> None:
         super().__init__()
         if space not in _SPACES:
             raise ValueError(f"space must be one of {_SPACES}, got {space!r}.")
         check_positive(d_max, "d_max")
-        _check_solver_options(tol, max_iter)
+        _check_solver_options(tol, max_iter, sync_free)
         self.space = space
         self.robust = bool(robust)
         self.d_max = None if d_max is None else float(d_max)
         self.tol = float(tol)
         self.max_iter = max_iter
+        self.sync_free = bool(sync_free)
 
     def forward(
         self,
@@ -72,14 +79,18 @@ class PoissonPrior(nn.Module):
     ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         """Return the prior ``P`` (and, with ``return_aligned=True``, the aligned monocular map ``E``)."""
         aligned, _, _ = align_scale_shift(
-            relative, sparse, mask, space=self.space, robust=self.robust, d_max=self.d_max
+            relative, sparse, mask, space=self.space, robust=self.robust, d_max=self.d_max, sync_free=self.sync_free
         )
-        prior = poisson_prior(aligned, sparse, mask, tol=self.tol, max_iter=self.max_iter)
+        prior = poisson_prior(aligned, sparse, mask, tol=self.tol, max_iter=self.max_iter, sync_free=self.sync_free)
         return (prior, aligned) if return_aligned else prior
 
     def extra_repr(self) -> str:
-        max_iter = self.max_iter if self.max_iter is not None else f"None ({DEFAULT_MAX_ITER})"
-        return f"space={self.space!r}, robust={self.robust}, d_max={self.d_max}, tol={self.tol:g}, max_iter={max_iter}"
+        default = DEFAULT_SYNC_FREE_ITER if self.sync_free else DEFAULT_MAX_ITER
+        max_iter = self.max_iter if self.max_iter is not None else f"None ({default})"
+        return (
+            f"space={self.space!r}, robust={self.robust}, d_max={self.d_max}, tol={self.tol:g}, max_iter={max_iter}, "
+            f"sync_free={self.sync_free}"
+        )
 
     def __repr__(self) -> str:
         return f"{self.__class__.__name__}({self.extra_repr()})"

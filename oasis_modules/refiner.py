@@ -190,12 +190,19 @@ class HyperbolicAffinityRefiner(nn.Module):
             # a neighbour outside the image gets u = _FAR, so its weight exp(-huge) is 0 (a finite value: no
             # inf * 0 in the gradients): the bias of p + o is 0 inside the image and _FAR outside
             outside = nnf.pad(torch.zeros_like(inv), (r, r, r, r), value=_FAR)
+            # without a graph the temporaries are reused in place: at KITTI size every fresh map of E channels or
+            # of k^2 window offsets is tens of MB of new pages (oasis_modules.allocator)
+            graph = torch.is_grad_enabled() and (emb.requires_grad or gates.requires_grad or c.requires_grad)
+            diff = None if graph else torch.empty_like(emb)
             upper = []
             for dy in range(r + 1):  # one window row at a time: few operations, temporaries of n maps
                 args, bias = [], []
                 for dx in range(-r, r + 1) if dy > 0 else range(1, r + 1):
                     ys, xs = slice(r + dy, r + dy + h), slice(r + dx, r + dx + w)
-                    diff_sq = (emb - emb_pad[..., ys, xs]).square().sum(1, keepdim=True)
+                    if diff is None:
+                        diff_sq = (emb - emb_pad[..., ys, xs]).square().sum(1, keepdim=True)
+                    else:
+                        diff_sq = torch.sub(emb, emb_pad[..., ys, xs], out=diff).square_().sum(1, keepdim=True)
                     args.append(diff_sq * inv * inv_pad[..., ys, xs])
                     bias.append(outside[..., ys, xs])
                 upper.append(_arcosh1p(torch.cat(args, 1)) + torch.cat(bias, 1))
@@ -214,8 +221,10 @@ class HyperbolicAffinityRefiner(nn.Module):
             for i in sorted(range(len(self.kernel_sizes)), key=lambda j: -self.kernel_sizes[j]):
                 k = self.kernel_sizes[i]
                 p = (n - k) // 2
-                e = torch.exp(u_all[:, p : p + k, p : p + k] * scales[i])
-                term = e * (gates[:, i] / e.sum((1, 2))).unsqueeze(1).unsqueeze(1)
+                e = u_all[:, p : p + k, p : p + k] * scales[i]
+                e = torch.exp(e) if graph else e.exp_()
+                factor = (gates[:, i] / e.sum((1, 2))).unsqueeze(1).unsqueeze(1)
+                term = e * factor if graph else e.mul_(factor)
                 if weights is None:
                     weights = term
                 else:

@@ -12,7 +12,7 @@ from oasis_modules import _checks as chk
 
 __all__ = ["ResidualHead"]
 
-_SLOPE = 0.1  # LeakyReLU slope
+_SLOPE = 0.1  # LeakyReLU slope (in place on the normalised map: one temporary less per layer)
 _GROUPS = 4  # groups of the group normalisation
 
 
@@ -35,11 +35,24 @@ class _Block(nn.Sequential):
         super().__init__(
             _conv(cin, cout, stride),
             _norm(cout),
-            nn.LeakyReLU(_SLOPE),
+            nn.LeakyReLU(_SLOPE, inplace=True),
             _conv(cout, cout),
             _norm(cout),
-            nn.LeakyReLU(_SLOPE),
+            nn.LeakyReLU(_SLOPE, inplace=True),
         )
+
+
+def _replicate_bottom_right(x: torch.Tensor, pad_h: int, pad_w: int) -> torch.Tensor:
+    """Edge-replicate ``pad_h`` rows below and ``pad_w`` columns right of ``(B, C, H, W)``.
+
+    ``nnf.pad(mode="replicate")`` by concatenation: the same values, but a backward of plain slicing sums, since
+    Inductor (torch 2.13, CPU) fails on ``replication_pad2d_backward`` for a channels-last gradient at odd sizes.
+    """
+    if pad_h:
+        x = torch.cat([x, x[..., -1:, :].expand(*x.shape[:-2], pad_h, x.shape[-1])], -2)
+    if pad_w:
+        x = torch.cat([x, x[..., -1:].expand(*x.shape[:-1], pad_w)], -1)
+    return x
 
 
 class ResidualHead(nn.Module):
@@ -122,7 +135,7 @@ class ResidualHead(nn.Module):
         for level in range(levels - 2, -1, -1):  # from the deepest level up
             cin = self.features[level + 1] + self.features[level] + 1  # upsampled, skip, E
             c = self.features[level]
-            self.decoder.append(nn.Sequential(_conv(cin, c), _norm(c), nn.LeakyReLU(_SLOPE)))
+            self.decoder.append(nn.Sequential(_conv(cin, c), _norm(c), nn.LeakyReLU(_SLOPE, inplace=True)))
         self.residual = nn.Conv2d(self.features[0], 1, 3, padding=1)
         nn.init.zeros_(self.residual.weight)
         nn.init.zeros_(self.residual.bias)
@@ -159,8 +172,8 @@ class ResidualHead(nn.Module):
         pad_h = (h + self.stride - 1) // self.stride * self.stride - h
         pad_w = (w + self.stride - 1) // self.stride * self.stride - w
         if pad_h or pad_w:
-            x = nnf.pad(x, (0, pad_w, 0, pad_h), mode="replicate")
-            e = nnf.pad(e, (0, pad_w, 0, pad_h), mode="replicate")
+            x = _replicate_bottom_right(x, pad_h, pad_w)
+            e = _replicate_bottom_right(e, pad_h, pad_w)
         skips, guides = [], [e]
         for level, block in enumerate(self.encoder):
             x = block(x)

@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 import torch
+from _host_reads import HOST_READS, OpNames
 from _scenes import smooth_depth, uniform_points
 
 from oasis_modules import MIN_DEPTH, align_scale_shift, alignment
@@ -325,3 +326,80 @@ def test_bad_inputs():
         align_scale_shift(x, -x, torch.ones(1, 1, 6, 6, dtype=torch.bool))
     with pytest.raises(ValueError, match=r"relative must have shape \(B, 1, H, W\)"):
         align_scale_shift(x[0], x)
+
+
+# ------------------------------------------------------------------------------------------- sync-free path
+def _outlier_scene(dtype=torch.float64):
+    """Three samples with different anchor counts, noise and 10 % outliers, so the robust steps matter."""
+    depth, mask = _scene(b=3, dtype=dtype)
+    mask[1, :, :10] = False
+    mask[2, :, :20] = False
+    g = torch.Generator().manual_seed(3)
+    noisy = depth * (1 + 0.01 * torch.randn(depth.shape, generator=g, dtype=dtype))
+    outlier = torch.rand(depth.shape, generator=g) < 0.1
+    sparse = torch.where(mask, torch.where(outlier, 3 * noisy, noisy), torch.zeros_like(depth))
+    rel = (1 / depth - SHIFTS.view(-1, 1, 1, 1).to(dtype)) / SCALES.view(-1, 1, 1, 1).to(dtype)
+    return rel, sparse
+
+
+@pytest.mark.parametrize("space", ["disparity", "depth"])
+@pytest.mark.parametrize("robust", [False, True])
+@pytest.mark.parametrize(("dtype", "rtol"), [(torch.float32, 1e-3), (torch.float64, 1e-10)])
+def test_sync_free_equals_default_path(space, robust, dtype, rtol):
+    rel, sparse = _outlier_scene(dtype)
+    counts = (sparse > 0).flatten(1).sum(1).tolist()
+    assert len(set(counts)) == 3
+    want = align_scale_shift(rel, sparse, space=space, robust=robust, d_max=80.0)
+    got = align_scale_shift(rel, sparse, space=space, robust=robust, d_max=80.0, sync_free=True)
+    for a, b in zip(got, want, strict=True):  # the same arithmetic up to the order of the sums
+        torch.testing.assert_close(a, b, rtol=rtol, atol=0)
+
+
+def test_sync_free_gradient_equals_default_path():
+    rel, sparse = _outlier_scene()
+    weight = torch.randn(rel.shape, generator=torch.Generator().manual_seed(0), dtype=rel.dtype)
+    grads = []
+    for sync_free in (False, True):
+        r, s = rel.clone().requires_grad_(), sparse.clone().requires_grad_()
+        metric, scale, shift = align_scale_shift(r, s, sync_free=sync_free)
+        ((metric * weight).sum() + scale.sum() + shift.sum()).backward()
+        grads.append((r.grad, s.grad))
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(b, a, rtol=1e-9, atol=1e-12)
+
+
+def test_sync_free_reads_nothing_on_the_host(monkeypatch):
+    rel, sparse = _outlier_scene(torch.float32)
+    rel.requires_grad_()
+    with OpNames() as default:
+        align_scale_shift(rel, sparse)[0].sum().backward()
+    assert default.ops & HOST_READS  # the recorder sees the default path's reads
+    monkeypatch.setattr(alignment, "_host_reads_allowed", lambda device: False)  # as while compiling / capturing
+    with OpNames() as free:
+        align_scale_shift(rel, sparse, sync_free=True)[0].sum().backward()
+    assert not free.ops & HOST_READS
+
+
+def test_sync_free_keeps_the_error_contract(monkeypatch):
+    depth, mask = _scene(b=3)
+    sparse = torch.where(mask, depth, torch.zeros_like(depth))
+    few = sparse.clone()
+    few[1] = 0
+    few[1, 0, 3, 3] = 2.0
+    with pytest.raises(ValueError, match=r"at least 2 anchors per sample; sample\(s\) \[1\] have \[1\]"):
+        align_scale_shift(1 / depth, few, sync_free=True)
+    bad = depth.clone()
+    bad[0, 0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="relative must be finite everywhere, but it holds 1 NaN"):
+        align_scale_shift(bad, sparse, sync_free=True)
+    with pytest.raises(ValueError, match="sparse must be positive at the anchors in space='disparity', but 2 are"):
+        negative = sparse.clone()
+        negative[0, 0, :1, :2] = -1.0
+        align_scale_shift(depth, negative, mask | (negative < 0), sync_free=True)
+    with pytest.raises(ValueError, match="sparse must be finite where mask is True, but 1 masked value"):
+        align_scale_shift(depth, bad, mask | ~torch.isfinite(bad), sync_free=True)
+    # where no host read is allowed, a sample without 2 anchors comes out NaN, never a silent number
+    monkeypatch.setattr(alignment, "_host_reads_allowed", lambda device: False)
+    metric, scale, _ = align_scale_shift(1 / depth, torch.where(torch.arange(3).view(3, 1, 1, 1) == 1, 0, few),
+                                         sync_free=True)  # fmt: skip
+    assert torch.isfinite(metric[[0, 2]]).all() and torch.isnan(metric[1]).all() and torch.isnan(scale[1])

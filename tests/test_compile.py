@@ -94,3 +94,81 @@ def test_refiner_compiles_at_two_sizes():
             init = 2 + torch.rand(2, 1, h, w)
             sparse = torch.where(torch.rand(2, 1, h, w) < 0.2, 3 + torch.rand(2, 1, h, w), 0.0)
             torch.testing.assert_close(compiled(features, init, sparse), refiner(features, init, sparse))
+
+
+def _tiny_model(sync_free: bool):
+    """The real architecture at the smallest widths: what is traced is the same, the graph is small."""
+    from oasis_modules import OASISDC, PoissonPrior, ResidualHead
+
+    torch.manual_seed(0)
+    head = ResidualHead(3, features=(4, 8), d_max=10.0)
+    refiner = HyperbolicAffinityRefiner(head.out_channels, (3,), iterations=1, embed_dim=2, d_max=10.0)
+    model = OASISDC(PoissonPrior(d_max=10.0, max_iter=MAX_ITER if sync_free else None), head, refiner)
+    model.sync_free = sync_free
+    with torch.no_grad():  # random weights everywhere: the fresh residual layer is zero
+        for p in model.parameters():
+            if p.dim() > 1:
+                p.normal_(0, 0.1)
+    return model
+
+
+def _model_inputs(h: int, w: int):
+    guide, sparse = _inputs(h, w)
+    g = torch.Generator().manual_seed(h)
+    return torch.rand(2, 3, h, w, generator=g), sparse, (1.0 / guide).requires_grad_()
+
+
+def _step(model, image, sparse, relative):
+    """Forward and backward of a training step: the parameters' and the relative map's gradients."""
+    from oasis_modules import DepthCompletionLoss
+
+    model.zero_grad()
+    relative.grad = None
+    out = model(image, sparse, relative)
+    DepthCompletionLoss(d_max=10.0)(out.depth, sparse).backward()
+    return out.depth.detach(), [relative.grad.clone()] + [p.grad.clone() for p in model.parameters()]
+
+
+def test_whole_model_compiles_fullgraph_and_trains_through_it():
+    model = _tiny_model(sync_free=True)
+    compiled = torch.compile(model, fullgraph=True, dynamic=False)  # one graph per size, no break anywhere
+    for h, w in ((16, 24), (17, 23)):
+        inputs = _model_inputs(h, w)
+        out, grads = _step(compiled, *inputs)
+        ref, ref_grads = _step(model, *inputs)
+        torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
+        scale = max(float(b.abs().max()) for b in ref_grads)
+        for a, b in zip(grads, ref_grads, strict=True):  # the prior's adjoint solve included (relative's gradient)
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5 * scale)
+    # inference (what FrameRunner(mode="compile") runs): no graph, so the refiner's in-place buffers are traced
+    image, sparse, relative = _model_inputs(16, 24)
+    with torch.no_grad():
+        torch.testing.assert_close(
+            compiled(image, sparse, relative).depth, model(image, sparse, relative).depth, rtol=1e-5, atol=1e-5
+        )
+
+
+def test_user_network_with_the_default_prior_compiles_with_default_settings():
+    from oasis_modules import PoissonPrior
+
+    class Net(torch.nn.Module):  # a user's network: a convolution in front of the default (host-reading) prior
+        def __init__(self):
+            super().__init__()
+            self.conv = torch.nn.Conv2d(1, 1, 3, padding=1)
+            self.prior = PoissonPrior(d_max=10.0, robust=False)  # the robust fit: compile time, not coverage
+
+        def forward(self, relative, sparse):
+            return self.prior(torch.nn.functional.softplus(self.conv(relative)) + 0.1, sparse) * 2.0
+
+    torch.manual_seed(0)
+    net = Net().double()  # float64: the robust fit's gradient amplifies float32 rounding differences
+    compiled = torch.compile(net)
+    for h, w in SIZES:
+        _, sparse, relative = _model_inputs(h, w)
+        relative, sparse = relative.detach().double(), sparse.double()
+        out = compiled(relative, sparse)
+        ref = net(relative, sparse)
+        torch.testing.assert_close(out, ref, rtol=1e-9, atol=1e-9)
+        (got,) = torch.autograd.grad(out.sum(), net.conv.weight)
+        (want,) = torch.autograd.grad(ref.sum(), net.conv.weight)
+        torch.testing.assert_close(got, want, rtol=1e-7, atol=1e-9)

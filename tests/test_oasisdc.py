@@ -2,6 +2,7 @@ import dataclasses
 
 import pytest
 import torch
+from _host_reads import HOST_READS, OpNames
 from _scenes import lidar_rows, smooth_depth
 
 from oasis_modules.losses import DepthCompletionLoss
@@ -241,3 +242,100 @@ def test_autocast_end_to_end():
     assert out.depth.dtype == torch.float32 and torch.isfinite(out.depth).all()
     assert float((out.depth - ref.depth).detach().abs().max()) < 1.0
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+# ------------------------------------------------------------------------------------------- sync-free path
+def _trained_looking(model):
+    """Random weights in every layer (a fresh head's residual layer is zero, which would hide a path)."""
+    torch.manual_seed(0)
+    with torch.no_grad():
+        for p in model.parameters():
+            if p.dim() > 1:
+                p.normal_(0, 0.1)
+    return model
+
+
+def _uneven_scene(h, w):
+    image, sparse, relative, depth = _scene(b=2, h=h, w=w)
+    sparse[1, :, : h // 2] = 0  # different anchor counts per sample
+    counts = (sparse > 0).flatten(1).sum(1).tolist()
+    assert counts[0] != counts[1] and min(counts) >= 2
+    return image, sparse, relative, depth
+
+
+def test_sync_free_switch():
+    model = OASISDC(d_max=10.0)
+    assert not model.sync_free and "sync_free=False" in repr(model)
+    model.sync_free = True
+    assert model.prior.sync_free and "sync_free=True" in repr(model.prior)
+    prior = PoissonPrior(d_max=10.0)
+    assert OASISDC(prior, d_max=10.0, sync_free=True).sync_free and prior.sync_free
+    assert not OASISDC(PoissonPrior(d_max=10.0, sync_free=True), d_max=10.0, sync_free=False).sync_free
+
+
+@pytest.mark.parametrize(("h", "w"), [(24, 40), (33, 47)])
+def test_sync_free_forward_and_backward_read_nothing_on_the_host(h, w, monkeypatch):
+    from oasis_modules import alignment, poisson
+
+    image, sparse, relative, depth = _uneven_scene(h, w)
+    model = _trained_looking(OASISDC(d_max=80.0))
+    relative.requires_grad_()
+
+    def step():
+        out = model(image, sparse, relative)
+        DepthCompletionLoss()(out.depth, depth).backward()
+        return out.depth.detach()
+
+    with OpNames() as default:
+        want = step()
+    assert default.ops & HOST_READS  # the recorder sees the default path's host reads
+    model.sync_free = True
+    # as while torch.compile traces or a CUDA graph is captured: the one-read value checks are skipped too
+    monkeypatch.setattr(poisson, "_host_reads_allowed", lambda device: False)
+    monkeypatch.setattr(alignment, "_host_reads_allowed", lambda device: False)
+    with OpNames() as free:
+        got = step()
+    assert not free.ops & HOST_READS
+    torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
+
+
+def test_sync_free_gradients_equal_the_default_path():
+    image, sparse, relative, depth = _uneven_scene(24, 32)
+    model = _trained_looking(OASISDC(d_max=80.0)).double()
+    grads = []
+    for sync_free in (False, True):
+        model.sync_free = sync_free
+        model.zero_grad()
+        rel = relative.double().requires_grad_()
+        out = model(image.double(), sparse.double(), rel)
+        DepthCompletionLoss()(out.depth, depth.double()).backward()
+        grads.append([rel.grad] + [p.grad for p in model.parameters()])
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(b, a, rtol=1e-6, atol=1e-9 * float(a.abs().max()))
+
+
+# ------------------------------------------------------------------------------------------- mixed precision
+@pytest.mark.parametrize("amp_dtype", [torch.bfloat16, torch.float16])
+def test_amp_runs_head_and_refiner_in_low_precision_and_the_prior_in_float32(amp_dtype):
+    image, sparse, relative, depth = _scene(b=2, h=24, w=40)
+    model = _trained_looking(OASISDC(d_max=80.0))
+    ref = model(image, sparse, relative)
+    model.amp_dtype = amp_dtype
+    out = model(image, sparse, relative)
+    assert torch.equal(out.prior, ref.prior) and torch.equal(out.guide, ref.guide)  # the solve: float32, unchanged
+    assert all(getattr(out, f).dtype == torch.float32 for f in ("depth", "init", "residual", "alpha", "gates"))
+    assert not torch.equal(out.depth, ref.depth)  # the head did run in low precision
+    torch.testing.assert_close(out.depth, ref.depth, rtol=0, atol=0.05 * 80.0)
+    DepthCompletionLoss()(out.depth, depth).backward()
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+    # the caller's own autocast does not reach the prior either
+    model.amp_dtype = None
+    with torch.autocast("cpu", dtype=amp_dtype):
+        wrapped = model(image, sparse, relative)
+    assert torch.equal(wrapped.prior, ref.prior)
+    assert "amp_dtype=torch." in repr(OASISDC(amp_dtype=amp_dtype))
+
+
+def test_amp_dtype_is_checked():
+    with pytest.raises(ValueError, match=r"amp_dtype must be one of \(None, torch.bfloat16, torch.float16\)"):
+        OASISDC(amp_dtype=torch.float64)

@@ -28,8 +28,24 @@ def test_forward_is_alignment_then_solve():
 def test_no_parameters_and_repr():
     module = PoissonPrior(space="depth", robust=False, d_max=10.0, tol=1e-5, max_iter=50)
     assert list(module.parameters()) == [] and list(module.buffers()) == []
-    assert repr(module) == "PoissonPrior(space='depth', robust=False, d_max=10.0, tol=1e-05, max_iter=50)"
+    assert repr(module) == (
+        "PoissonPrior(space='depth', robust=False, d_max=10.0, tol=1e-05, max_iter=50, sync_free=False)"
+    )
     assert "max_iter=None (500)" in repr(PoissonPrior())
+    assert "max_iter=None (20), sync_free=True" in repr(PoissonPrior(sync_free=True))
+
+
+@pytest.mark.parametrize("space", ["disparity", "depth"])
+def test_sync_free_equals_default_path(space):
+    _, sparse, relative = _inputs(40, 64)
+    sparse, relative = torch.cat([sparse, sparse]), torch.cat([relative, relative.flip(-1)])
+    sparse[1, :, :20] = 0  # different anchor counts per sample
+    if space == "depth":
+        relative = 1.0 / relative
+    want = PoissonPrior(space=space, d_max=80.0)(relative, sparse, return_aligned=True)
+    got = PoissonPrior(space=space, d_max=80.0, sync_free=True)(relative, sparse, return_aligned=True)
+    for a, b in zip(got, want, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
 
 
 def test_differentiable_with_respect_to_both_inputs():

@@ -114,6 +114,20 @@ def test_kitti_object_hold_out():
         assert not bool(((t["sparse"] > 0) & (t["gt"] > 0)).any())  # the scored 20 % are not in the input
 
 
+def test_sync_free_prior_equals_the_default_path_on_the_real_kitti_frames():
+    from oasis_modules import PoissonPrior
+
+    tasks = _tasks("kitti_dc")
+    if not tasks:
+        pytest.skip("kitti_dc is absent")
+    for t in tasks:
+        with torch.no_grad():
+            want = PoissonPrior(d_max=80.0)(t["relative"], t["sparse"], return_aligned=True)
+            got = PoissonPrior(d_max=80.0, sync_free=True)(t["relative"], t["sparse"], return_aligned=True)
+        for a, b in zip(got, want, strict=True):  # the prior and the aligned map, in metres
+            assert float((a - b).abs().max()) < 1e-3, (t["name"], float((a - b).abs().max()))
+
+
 def test_decoded_units_match_the_documented_ranges():
     tasks = {(t["set"], t["name"]): t for s in ("kitti_dc", "nyu_v2", "diode_indoor") for t in _tasks(s)}
     if ("kitti_dc", "0000000005") in tasks:

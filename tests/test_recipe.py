@@ -36,3 +36,32 @@ def test_one_shot_keeps_its_last_step(tmp_path):
     pool = {"kind": "indoor", "height": 32, "width": 48, "size": 4, "seed": 1}
     trained, _ = finetune(1, pool, 1, tmp_path, steps=2, crop=(16, 16))
     assert trained.d_max == 10.0 and not (tmp_path / "checkpoints").exists()
+
+
+def test_recipe_trains_the_residual_only_with_more_than_one_frame(tmp_path):
+    from lightning_app.recipe import RECIPE_TRAIN_RESIDUAL, recipe_trains_residual
+
+    assert [recipe_trains_residual(s) for s in (1, 5, 10, 100)] == [False, False, True, True]
+    assert RECIPE_TRAIN_RESIDUAL[1] is False
+    pool = {"kind": "indoor", "height": 32, "width": 48, "size": 4, "seed": 1}
+    model = OASISDC(d_max=10.0)
+    head_before = {k: v.clone() for k, v in model.head.state_dict().items()}
+    trained, _ = finetune(1, pool, 1, tmp_path, steps=3, crop=(16, 16), model=model)
+    after = trained.head.state_dict()
+    assert torch.equal(after["residual.weight"], head_before["residual.weight"])  # still zero: D0 = P
+    assert not torch.equal(after["encoder.0.0.weight"], head_before["encoder.0.0.weight"])  # the features learn
+
+
+def test_the_synthetic_configs_follow_the_recipe():
+    from pathlib import Path
+
+    import yaml
+
+    from lightning_app.recipe import recipe_trains_residual
+
+    configs = Path(__file__).resolve().parents[1] / "lightning_app" / "configs"
+    for kind in ("street", "indoor"):
+        for shots in (1, 10, 100):
+            cfg = yaml.safe_load((configs / f"synthetic_{kind}_{shots}shot.yaml").read_text())
+            assert cfg["trainer"]["max_steps"] == recipe_steps(shots), (kind, shots)
+            assert cfg["model"].get("train_residual", True) == recipe_trains_residual(shots), (kind, shots)

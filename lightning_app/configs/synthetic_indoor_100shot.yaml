@@ -20,7 +20,7 @@ data:
   steps_per_epoch: 50
   val_limit: 50
 trainer:
-  max_steps: 600
+  max_steps: 1500
   max_epochs: -1
   accelerator: auto
   devices: 1

@@ -1,5 +1,6 @@
 # OASIS-DC few-shot fine-tuning: generated NYU-like rooms (a simulation, no download), 1-shot.
-# Every regime uses the same model, loss, optimiser and batch; only the subset and the step budget change.
+# Every regime uses the same model, loss, optimiser and batch; only the subset, the step budget and (one shot:
+# the residual stays untrained) train_residual change.
 seed_everything: 0
 model:
   d_max: 10.0
@@ -10,6 +11,7 @@ model:
   schedule: onecycle
   hflip: true
   train_crop: [96, 128]             # random crops, as the benchmarks train
+  train_residual: false            # one frame: the residual overfits it (docs/results.md); the refiner still learns
 data:
   dataset: synthetic
   dataset_args: {kind: indoor, height: 240, width: 320, size: 200}
