@@ -6,8 +6,9 @@ temporary, so at KITTI size (one ``(1, 49, 352, 1216)`` float32 map is 84 MB) ea
 the kernel zero-fills page by page on first touch: ``torch.exp`` of such a map takes 82 ms into a new tensor and
 22 ms into an existing one (one thread, AVX2). :func:`retain_freed_memory` asks glibc (``mallopt``) to serve large
 blocks from its heap and not to trim that heap, so that a freed temporary is reused by the next one without page
-faults (after the first few: a repeatedly allocated 84 MB temporary stops faulting after 0-5 repetitions). Measured on the 2-core build machine at 352x1216 (``benchmarks/bench_ops.py --allocator``, one thread):
-the whole ``OASISDC`` forward takes about 0.55 of the time with it.
+faults (after the first few: a repeatedly allocated 84 MB temporary stops faulting after 0-5 repetitions). Measured
+on the 2-core build machine at 352x1216, one thread (``benchmarks/bench_ops.py --allocator default retain``, against
+the tree before issue 11): the whole ``OASISDC`` forward takes 0.64 of that tree's time with it, 0.93 without.
 
 The cost: the process keeps its peak memory instead of returning it (an inference process at a fixed size reaches
 its peak on the first frame anyway), and it applies to the whole process, so the library never calls it on import:

@@ -202,7 +202,8 @@ class HyperbolicAffinityRefiner(nn.Module):
                     if diff is None:
                         diff_sq = (emb - emb_pad[..., ys, xs]).square().sum(1, keepdim=True)
                     else:
-                        diff_sq = torch.sub(emb, emb_pad[..., ys, xs], out=diff).square_().sum(1, keepdim=True)
+                        # in place, not out=: torch.export may trace this branch with autograd on
+                        diff_sq = diff.copy_(emb).sub_(emb_pad[..., ys, xs]).square_().sum(1, keepdim=True)
                     args.append(diff_sq * inv * inv_pad[..., ys, xs])
                     bias.append(outside[..., ys, xs])
                 upper.append(_arcosh1p(torch.cat(args, 1)) + torch.cat(bias, 1))
