@@ -8,7 +8,7 @@ the kernel zero-fills page by page on first touch: ``torch.exp`` of such a map t
 blocks from its heap and not to trim that heap, so that a freed temporary is reused by the next one without page
 faults (after the first few: a repeatedly allocated 84 MB temporary stops faulting after 0-5 repetitions). Measured
 on the 2-core build machine at 352x1216, one thread (``benchmarks/bench_ops.py --allocator default retain``, against
-the tree before issue 11): the whole ``OASISDC`` forward takes 0.64 of that tree's time with it, 0.93 without.
+the tree before issue 11): the whole ``OASISDC`` forward takes 0.60 of that tree's time with it, 0.86 without.
 
 The cost: the process keeps its peak memory instead of returning it (an inference process at a fixed size reaches
 its peak on the first frame anyway), and it applies to the whole process, so the library never calls it on import:
