@@ -99,7 +99,7 @@ class OASISDC(nn.Module):
             80. Every given module must agree with it.
         sync_free: run the prior without host reads (:class:`~oasis_modules.PoissonPrior` ``sync_free``), so that
             the whole forward and backward read nothing on the host: ``torch.compile(model, fullgraph=True)`` and
-            CUDA-graph capture (:class:`~oasis_modules.runner.GraphRunner`) need it. ``None`` keeps the prior's
+            CUDA-graph capture (:class:`~oasis_modules.runner.FrameRunner`) need it. ``None`` keeps the prior's
             setting (``False`` for the default prior); ``True`` / ``False`` set it, also on a given ``prior``. The
             attribute :attr:`sync_free` reads and sets it later. The head and the refiner read nothing on the host in
             either mode.
