@@ -65,9 +65,35 @@ _COMMANDS = {
 }
 
 
+_USER_ERRORS = (ValueError, TypeError, FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError,
+                PermissionError)  # fmt: skip
+"""What a user's input can raise (the package's errors name the argument or file): one line, exit status 2."""
+
+
+def _one_line(err: BaseException) -> str:
+    text = " ".join(str(err).split()) or type(err).__name__
+    return text if len(text) <= 600 else text[:597] + "..."
+
+
+def _one_line_usage_errors(command: str) -> None:
+    """Make every argparse parser of this process report a bad option in one line (not the usage block)."""
+
+    def error(self: argparse.ArgumentParser, message: str) -> None:
+        self.exit(2, f"oasis-dc {command}: error: {message} (oasis-dc {command} --help lists the options)\n")
+
+    argparse.ArgumentParser.error = error  # type: ignore[method-assign]
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Dispatch ``oasis-dc <command> [options]``."""
+    """Dispatch ``oasis-dc <command> [options]``.
+
+    A user error (a bad option value, a missing or malformed file: the exceptions of ``_USER_ERRORS``) prints one
+    line, ``oasis-dc <command>: error: <what>``, and exits with status 2; ``--debug`` anywhere on the line shows the
+    traceback instead. Anything else is a bug and keeps its traceback.
+    """
     argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    argv = [a for a in argv if a != "--debug"]
     parser = argparse.ArgumentParser(prog="oasis-dc", description="Few-shot depth completion with OASIS-DC.")
     parser.add_argument(
         "command", choices=sorted(_COMMANDS), help="; ".join(f"{k}: {v[1]}" for k, v in _COMMANDS.items())
@@ -80,7 +106,14 @@ def main(argv: list[str] | None = None) -> int:
     from oasis_modules.allocator import _apply_from_environment
 
     _apply_from_environment()
-    return _COMMANDS[args.command][0](argv[1:] + rest)
+    _one_line_usage_errors(args.command)
+    if debug:
+        return _COMMANDS[args.command][0](argv[1:] + rest)
+    try:
+        return _COMMANDS[args.command][0](argv[1:] + rest)
+    except _USER_ERRORS as err:
+        print(f"oasis-dc {args.command}: error: {_one_line(err)} (--debug shows the traceback)", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -50,11 +50,23 @@ def method_table(d_max: float, space: str = "disparity", models: dict | None = N
     return methods
 
 
-def evaluate_dataset(dataset, methods: dict[str, Method], limit: int | None = None) -> dict[str, dict]:
+def evaluate_dataset(
+    dataset,
+    methods: dict[str, Method],
+    limit: int | None = None,
+    *,
+    on_error: str = "stop",
+    skipped: list | None = None,
+) -> dict[str, dict]:
     """Run every method on every frame (up to ``limit``); per method: RMSE, MAE (m, per-image mean), time (s).
 
-    The errors are :class:`~oasis_modules.metrics.KITTIMetrics` (the devkit convention), converted to metres.
+    The errors are :class:`~oasis_modules.metrics.KITTIMetrics` (the devkit convention), converted to metres. A
+    frame that a method refuses (a ``ValueError``: too few sparse points, a constant or non-finite map) stops the run
+    with an error naming the frame and the method (``on_error="stop"``), or, with ``on_error="skip"``, is left out
+    for every method (so that all rows score the same frames) and its key and reason are appended to ``skipped``.
     """
+    if on_error not in ("stop", "skip"):
+        raise ValueError(f"on_error must be 'stop' or 'skip', got {on_error!r}.")
     n = len(dataset) if limit is None else min(limit, len(dataset))
     scores = {name: KITTIMetrics(clamp_pred=MIN_DEPTH) for name in methods}
     times: dict[str, list[float]] = {name: [] for name in methods}
@@ -65,11 +77,24 @@ def evaluate_dataset(dataset, methods: dict[str, Method], limit: int | None = No
         batch = {k: (v.unsqueeze(0) if isinstance(v, torch.Tensor) else v) for k, v in item.items()}
         if not bool(valid_depth_mask(batch["gt"]).any()):
             continue
-        for name, fn in methods.items():
-            t0 = time.perf_counter()
-            with torch.no_grad():
-                pred = fn(batch)
-            times[name].append(time.perf_counter() - t0)
+        preds, spent = {}, {}
+        try:
+            for name, fn in methods.items():
+                t0 = time.perf_counter()
+                try:
+                    with torch.no_grad():
+                        preds[name] = fn(batch)
+                except ValueError as err:  # name the frame: the user can fix or remove that file
+                    raise ValueError(f"frame {item.get('key', i)!r}, method {name!r}: {err}") from err
+                spent[name] = time.perf_counter() - t0
+        except ValueError as err:
+            if on_error == "stop":
+                raise
+            if skipped is not None:
+                skipped.append((item.get("key", i), " ".join(str(err).split())))
+            continue
+        for name, pred in preds.items():
+            times[name].append(spent[name])
             scores[name].update(pred, batch["gt"])
     out = {}
     for name, metric in scores.items():
@@ -167,8 +192,19 @@ def evaluate_main(argv: list[str]) -> int:
     p.add_argument("--checkpoint", action="append", default=[], help="a fitted OASIS-DC checkpoint (repeatable)")
     p.add_argument("--d-max", type=float, default=80.0, help="largest depth in metres")
     p.add_argument("--limit", type=int, default=None, help="at most this many frames")
+    p.add_argument(
+        "--on-error",
+        choices=("stop", "skip"),
+        default="stop",
+        help="a frame a method refuses (too few points, a bad map): stop naming it (default), or skip it for every "
+        "method and list it",
+    )
     p.add_argument("--out", type=Path, default=Path("outputs/evaluate"), help="where table.md and results.json go")
+    from lightning_app.complete import _anchor_filter, _anchor_options
+
+    _anchor_options(p)
     args = p.parse_args(argv)
+    anchor_filter = _anchor_filter(p, args)
     from oasis_modules.data import DepthFolder
 
     relative = args.relative
@@ -182,6 +218,7 @@ def evaluate_main(argv: list[str]) -> int:
         gt_depth_scale=args.gt_depth_scale,
         relative=relative,
         relative_space=args.space if args.weights is None else None,
+        anchor_filter=anchor_filter or None,
     )
     if not ds.has_gt:
         p.error(f"{args.data} has no gt/ folder: there is nothing to score against")
@@ -196,16 +233,24 @@ def evaluate_main(argv: list[str]) -> int:
         p.error("--surrogate-source needs --surrogate STRENGTH")
     models = {}
     for ckpt in args.checkpoint:
-        from lightning_app.module import OASISLitModule
+        from lightning_app.module import load_checkpoint
 
-        module = OASISLitModule.load_from_checkpoint(ckpt, map_location="cpu").eval()
+        module = load_checkpoint(ckpt)
+        if anchor_filter is not None:  # the folder already filtered (on) or the user turned it off
+            module.model.anchor_filter = None
         models[f"OASIS-DC ({Path(ckpt).name})"] = module.model
     methods = method_table(args.d_max, space, models)
     reference = "Poisson prior (training-free)"
     if args.surrogate is not None and args.surrogate_source == "gt":
         methods, reference = _label_oracle(methods), f"{reference} [oracle structure]"
-    results = evaluate_dataset(ds, methods, args.limit)
+    skipped: list = []
+    results = evaluate_dataset(ds, methods, args.limit, on_error=args.on_error, skipped=skipped)
+    if anchor_filter:
+        maps += f"; sparse points seen through foreground edges dropped ({anchor_filter!r})"
     header = f"Data: {args.data} ({maps})\n\n"
+    if skipped:
+        header += f"Skipped {len(skipped)} frame(s) (--on-error skip): " + "; ".join(f"{k}: {r}" for k, r in skipped)
+        header += "\n\n"
     md, js = write_results(args.out, results, header=header, reference=reference)
     print(header + format_table(results, reference))
     print(f"wrote {md} and {js}")

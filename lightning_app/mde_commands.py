@@ -3,8 +3,14 @@
 ``convert-weights IN OUT.safetensors`` checks a checkpoint against the model and rewrites it as safetensors.
 ``precompute-mde --weights W --images DIR --out DIR`` writes the monocular map of every image of a folder, one file
 per image named after it, with a progress bar. It is resumable: maps already written are skipped, and each map is
-written to a temporary file and moved into place, so an interrupted run never leaves a partial map. The settings
-go to ``mde_manifest.json`` in the output folder; resuming with other settings is refused.
+written to a temporary file and moved into place, so an interrupted run never leaves a partial map (a temporary
+file left by a killed run is removed by a later run once it is an hour old). The settings go to ``mde_manifest.json``
+in the output folder; resuming with other settings is refused.
+
+Images are read by the package's one image reader (:func:`oasis_modules.data._io.read_rgb_float`), as the datasets
+read them: 8-bit images are scaled by 1/255, 16-bit ones by 1/65535; a float or other pixel type is refused. A file
+that cannot be read (empty, corrupt, a float TIFF) or whose map cannot be written is reported and skipped: the other
+maps are written, and the command ends with one ``failed: <image>: <reason>`` line per bad file and exit status 1.
 """
 
 from __future__ import annotations
@@ -15,11 +21,11 @@ import sys
 from collections.abc import Iterator
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from oasis_modules.data._io import read_rgb_float
 from oasis_modules.mde import (
     KINDS,
     MANIFEST_NAME,
@@ -79,18 +85,19 @@ def convert_weights_main(argv: list[str]) -> int:
 
 
 def read_rgb(path: str | Path) -> torch.Tensor:
-    """Read an image file as a ``(1, 3, H, W)`` float32 RGB tensor in ``[0, 1]`` (8- or 16-bit; grey becomes RGB).
+    """Read an image file as a ``(1, 3, H, W)`` float32 RGB tensor in ``[0, 1]``.
+
+    The package's one image reader, :func:`~oasis_modules.data._io.read_rgb_float`: 8-bit values ``/ 255``, 16-bit
+    ones ``/ 65535``; grey is repeated over RGB, alpha dropped; the file is decoded as stored (no EXIF rotation), as
+    the datasets read it.
 
     Raises:
-        ValueError: if OpenCV cannot decode the file.
+        FileNotFoundError: if the file does not exist.
+        ValueError: naming the file, if it is empty or undecodable, or not an 8- or 16-bit image of 1, 3 or 4
+            channels (a float32 TIFF, say).
 
     """
-    data = np.fromfile(str(path), dtype=np.uint8)
-    image = cv2.imdecode(data, cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH)
-    if image is None:
-        raise ValueError(f"{str(path)!r} could not be decoded as an image.")
-    scale = 65535.0 if image.dtype == np.uint16 else 255.0
-    rgb = cv2.cvtColor(image, cv2.COLOR_BGR2RGB).astype(np.float32) / np.float32(scale)
+    rgb = read_rgb_float(Path(path))
     return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).unsqueeze(0)
 
 
@@ -167,6 +174,11 @@ def _batches(items: list[tuple[Path, torch.Tensor]], size: int) -> Iterator[list
         yield run
 
 
+def _one_line(err: BaseException) -> str:
+    """An error as one line of text (a multi-line library message would break the one-line-per-file report)."""
+    return " ".join(str(err).split()) or type(err).__name__
+
+
 def precompute_mde_main(argv: list[str]) -> int:
     """``oasis-dc precompute-mde``: write the monocular maps of a folder of images, resumably."""
     parser = argparse.ArgumentParser(
@@ -226,7 +238,7 @@ def precompute_mde_main(argv: list[str]) -> int:
                 try:
                     loaded.append((rel, read_rgb(args.images / rel)))
                 except (ValueError, OSError) as err:
-                    failed.append(f"{rel}: {err}")
+                    failed.append(f"{rel}: {_one_line(err)}")
                     bar.update(1)
             for batch in _batches(loaded, args.batch_size):
                 x = torch.cat([t for _, t in batch]).to(device)
@@ -236,10 +248,12 @@ def precompute_mde_main(argv: list[str]) -> int:
                         targets[rel].parent.mkdir(parents=True, exist_ok=True)
                         write_map(targets[rel], m[0], png_scale=args.png_scale)
                     except (ValueError, OSError) as err:
-                        failed.append(f"{rel}: {err}")
+                        failed.append(f"{rel}: {_one_line(err)}")
                 bar.update(len(batch))
     written = len(pending) - len(failed)
     print(f"{written} map(s) written, {done} already there, {len(failed)} failed; in {args.out}")
+    if failed:
+        print(f"{parser.prog}: {len(failed)} image(s) failed (the other maps are written):", file=sys.stderr)
     for line in failed:
         print(f"  failed: {line}", file=sys.stderr)
     return 1 if failed else 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 from collections import OrderedDict
 
 import lightning.pytorch as pl
@@ -14,9 +15,21 @@ from oasis_modules.losses import DepthCompletionLoss
 from oasis_modules.metrics import KITTIMetrics, PooledMAE, PooledRMSE
 from oasis_modules.oasisdc import OASISDC, OASISDCOutput
 
-__all__ = ["OASISLitModule", "build_model", "model_spec_of"]
+__all__ = ["OASISLitModule", "build_model", "load_checkpoint", "model_spec_of"]
 
 _SCHEDULES = ("onecycle", "cosine", "constant")
+_BAD_FRAMES = ("skip", "stop")
+MAX_SKIPPED_IN_A_ROW = 10
+"""With ``bad_frames="skip"``, a run stops after this many training steps in a row were skipped: the data or the
+settings are broken, not one frame."""
+
+
+def _frame_names(batch: dict) -> list:
+    """The keys of a batch's frames (their file stems), or their indices when the batch has none."""
+    keys = batch.get("key")
+    return list(keys) if isinstance(keys, (list, tuple)) else list(range(int(batch["image"].shape[0])))
+
+
 MODEL_SPEC_VERSION = 2
 """Architecture version saved with checkpoints; 2: E at the encoder input, group normalisation, bounded residual."""
 
@@ -40,7 +53,16 @@ def model_spec_of(model: OASISDC) -> dict:
             "iterations": refiner.iterations,
             "embed_dim": refiner.embed_dim,
         },
+        "anchor_filter": _filter_spec(model.anchor_filter),
     }
+
+
+def _filter_spec(f) -> dict | None:
+    if f is None:
+        return None
+    offset = None if f.lidar_offset is None else list(f.lidar_offset)
+    k = None if f.intrinsics is None else f.intrinsics.tolist()
+    return {"window": f.window, "min_parallax": f.min_parallax, "lidar_offset": offset, "intrinsics": k}
 
 
 def build_model(spec: dict) -> OASISDC:
@@ -68,7 +90,15 @@ def build_model(spec: dict) -> OASISDC:
         head.out_channels, d_max=d_max, **{**spec["refiner"], "kernel_sizes": tuple(spec["refiner"]["kernel_sizes"])}
     )
     prior = PoissonPrior(d_max=d_max, **spec["prior"])
-    return OASISDC(prior, head, refiner, spec["use_residual"], spec["use_scale"], d_max=d_max)
+    filt = spec.get("anchor_filter")  # absent in checkpoints saved before issue 12: no filter
+    if filt is not None:
+        from oasis_modules import TrustedAnchors
+
+        k = filt.get("intrinsics")
+        filt = TrustedAnchors(
+            filt["window"], filt["min_parallax"], filt["lidar_offset"], None if k is None else torch.tensor(k)
+        )
+    return OASISDC(prior, head, refiner, spec["use_residual"], spec["use_scale"], d_max=d_max, anchor_filter=filt)
 
 
 def _warmup_cosine(step: int, warmup: int, total: int) -> float:
@@ -149,6 +179,15 @@ class OASISLitModule(pl.LightningModule):
         train_residual: train the head's residual layer; ``False`` keeps it at its zero initialisation, so that
             ``D0 = P`` and only the features that guide the refiner are learned (what the recipe does with one
             labelled frame, where the residual overfits it: ``docs/results.md``). Our choice; the paper trains both.
+        anchor_filter: give the model a :class:`~oasis_modules.TrustedAnchors` (KITTI's LiDAR geometry) if it has
+            none, so that training, evaluation, prediction and the saved checkpoint drop the LiDAR points seen through
+            foreground edges (``docs/anchors.md``; our addition, off by default as in the paper). A dataset can filter
+            instead, with each frame's ``K``: ``dataset_args: {anchor_filter: true}``.
+        bad_frames: what a training step does with a batch it cannot learn from (a frame the prior refuses, such
+            as one with fewer than 2 LiDAR points; a non-finite loss; a non-finite gradient): ``"skip"`` (default)
+            warns, naming the frames, and takes no optimiser step, so no weight is touched; after
+            :data:`MAX_SKIPPED_IN_A_ROW` skipped steps in a row the run stops. ``"stop"`` raises at once, naming the
+            frames. Validation and test always stop on a frame the model refuses, naming it.
         cuda_graph: on a GPU, predict through :class:`~oasis_modules.runner.FrameRunner` (the sync-free forward
             replayed as one CUDA graph per batch shape); ``False``: the eager forward. Training and validation are
             never captured.
@@ -174,12 +213,16 @@ class OASISLitModule(pl.LightningModule):
         prior_cache: int = 512,
         train_crop: tuple[int, int] | None = None,
         train_residual: bool = True,
+        anchor_filter: bool = False,
+        bad_frames: str = "skip",
         cuda_graph: bool = True,
         model_spec: dict | None = None,
     ) -> None:
         super().__init__()
         if schedule not in _SCHEDULES:
             raise ValueError(f"schedule must be one of {_SCHEDULES}, got {schedule!r}.")
+        if bad_frames not in _BAD_FRAMES:
+            raise ValueError(f"bad_frames must be one of {_BAD_FRAMES}, got {bad_frames!r}.")
         if not 0 <= warmup_fraction < 1:
             raise ValueError(f"warmup_fraction must be in [0, 1), got {warmup_fraction!r}.")
         if not (isinstance(prior_cache, int) and prior_cache >= 0):
@@ -188,6 +231,10 @@ class OASISLitModule(pl.LightningModule):
             raise ValueError(f"train_crop must be (height, width) of at least 8 pixels each, got {train_crop!r}.")
         if model is None:
             model = build_model(model_spec) if model_spec is not None else OASISDC(d_max=d_max)
+        if anchor_filter and model.anchor_filter is None:
+            from oasis_modules import TrustedAnchors
+
+            model.anchor_filter = TrustedAnchors()
         self.save_hyperparameters(ignore=["model", "model_spec"])
         self.hparams["model_spec"] = model_spec_of(model)
         self.model = model
@@ -201,6 +248,8 @@ class OASISLitModule(pl.LightningModule):
         )
         self._cache = _PriorCache(prior_cache)
         self._runner = None
+        self._skipped_in_a_row = 0
+        self._step_frames: list = []
         if not train_residual:
             self.model.head.residual.requires_grad_(False)
         self.val_metrics = self._make_metrics()
@@ -269,7 +318,26 @@ class OASISLitModule(pl.LightningModule):
         return {k: torch.stack([v[i, :, t : t + ch, lf : lf + cw] for i, (t, lf) in windows]) for k, v in maps.items()}
 
     # ------------------------------------------------------------------------------------------------ steps
-    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor | None:
+        self._step_frames = _frame_names(batch)
+        try:
+            loss, terms = self._training_loss(batch)
+        except ValueError as err:  # a frame the prior refuses: named, then skipped or stopped on (``bad_frames``)
+            return self._bad_step(str(err))
+        if not bool(torch.isfinite(loss)):
+            return self._bad_step(f"the loss is {float(loss)}")
+        self._skipped_in_a_row = 0
+        bs = batch["image"].shape[0]
+        self.log("train/loss", loss, prog_bar=True, batch_size=bs)
+        if self._trainer is not None and self.trainer.optimizers:
+            self.log("train/lr", self.trainer.optimizers[0].param_groups[0]["lr"], batch_size=bs)
+        for name, value in terms.items():
+            self.log(f"train/{name}", value, batch_size=bs)
+        return loss
+
+    def _training_loss(self, batch: dict) -> tuple[torch.Tensor, dict]:
+        # the anchors the model uses, before the flip (the anchor filter's geometry is not mirror-symmetric)
+        batch = {**batch, "sparse": self.model.filter_anchors(batch["sparse"])}
         flips = None
         if self.hparams.hflip:
             flips = torch.rand(batch["image"].shape[0], device=batch["image"].device) < 0.5
@@ -279,17 +347,34 @@ class OASISLitModule(pl.LightningModule):
         if self.hparams.train_crop is not None:
             maps = self._random_crop(maps, self.hparams.train_crop)
         out = self.model.refine_prior(maps["image"], maps["sparse"], maps["prior"], maps["guide"])
-        loss, terms = self.criterion(out.depth, maps["gt"], return_terms=True)
-        bs = batch["image"].shape[0]
-        self.log("train/loss", loss, prog_bar=True, batch_size=bs)
-        if self._trainer is not None and self.trainer.optimizers:
-            self.log("train/lr", self.trainer.optimizers[0].param_groups[0]["lr"], batch_size=bs)
-        for name, value in terms.items():
-            self.log(f"train/{name}", value, batch_size=bs)
-        return loss
+        return self.criterion(out.depth, maps["gt"], return_terms=True)
+
+    def _bad_step(self, why: str) -> None:
+        """Skip this training step (no optimiser step) or stop, as ``bad_frames`` says; the message names the frames."""
+        message = f"training step {self.global_step}, frame(s) {self._step_frames}: {why}"
+        if self.hparams.get("bad_frames", "skip") == "stop":
+            raise ValueError(f"{message} (bad_frames='stop'; bad_frames='skip' skips such steps)")
+        self._skipped_in_a_row += 1
+        if self._skipped_in_a_row >= MAX_SKIPPED_IN_A_ROW:
+            raise RuntimeError(f"{self._skipped_in_a_row} training steps in a row were skipped, the last: {message}")
+        warning = f"{message}; the step is skipped, no weight changes (bad_frames='skip')"
+        warnings.warn(warning, RuntimeWarning, stacklevel=2)
+        return None
+
+    def on_before_optimizer_step(self, optimizer) -> None:
+        """A non-finite gradient never reaches the weights: the step is dropped as a bad step (``bad_frames``)."""
+        grads = [p.grad for p in self.model.parameters() if p.grad is not None]
+        if not grads or bool(torch.stack([torch.isfinite(g).all() for g in grads]).all()):
+            return
+        for p in self.model.parameters():
+            p.grad = None  # the optimiser skips parameters without a gradient: nothing moves
+        self._bad_step("the gradient is not finite")
 
     def _evaluate(self, batch: dict, metrics: nn.ModuleDict, stage: str) -> OASISDCOutput:
-        out = self.model(batch["image"], batch["sparse"], batch["relative"])
+        try:
+            out = self.model(batch["image"], batch["sparse"], batch["relative"])
+        except ValueError as err:
+            raise ValueError(f"{stage}, frame(s) {_frame_names(batch)}: {err}") from err
         gt = batch["gt"]
         loss = self.criterion(out.depth, gt)
         bs = batch["image"].shape[0]
@@ -347,3 +432,46 @@ class OASISLitModule(pl.LightningModule):
         warmup = int(round(self.hparams.warmup_fraction * total)) if self.hparams.schedule == "onecycle" else 0
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: _warmup_cosine(step, warmup, total))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+
+def load_checkpoint(path) -> OASISLitModule:
+    """An :class:`OASISLitModule` from a checkpoint of ``oasis-dc fit``, in eval mode on the CPU.
+
+    The file is read as the monocular weights are (:func:`~oasis_modules.mde.read_state_dict`'s reader):
+    ``torch.load(weights_only=True)``, tensors and plain containers only, so a pickle that asks for anything else is
+    refused and nothing in it runs; an archive that declares gigabytes is refused before it is inflated.
+
+    Raises:
+        FileNotFoundError: if ``path`` is not a file.
+        ValueError: if it is not a readable torch file, or not an OASIS-DC checkpoint (a Depth Anything V2 checkpoint,
+            say), or its weights do not fit its architecture; the message names the file.
+
+    """
+    from pathlib import Path
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist or is not a file.")
+    from oasis_modules.mde.reading import _check_declared_size, _load_torch
+
+    _check_declared_size(path)  # refuse an archive that would inflate to gigabytes, before reading it
+    ckpt = _load_torch(path)  # weights_only: a pickle that wants code is refused, naming what it asked for
+    spec = ckpt.get("hyper_parameters", {}).get("model_spec") if isinstance(ckpt, dict) else None
+    if not isinstance(ckpt, dict) or "state_dict" not in ckpt or not isinstance(spec, dict):
+        found = sorted(ckpt)[:6] if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise ValueError(
+            f"checkpoint {str(path)!r} is not an OASIS-DC checkpoint from `oasis-dc fit` (expected 'state_dict' and "
+            f"'hyper_parameters' with a 'model_spec'; found {found}). Depth Anything V2 weights go to --weights."
+        )
+    hparams = dict(ckpt["hyper_parameters"])
+    try:
+        import inspect
+
+        known = set(inspect.signature(OASISLitModule.__init__).parameters) - {"self", "model", "model_spec"}
+        # the CLI saves its own bookkeeping (``_instantiator``, ...) beside the module's arguments
+        module = OASISLitModule(**{k: v for k, v in hparams.items() if k in known}, model_spec=spec)
+        module.load_state_dict(ckpt["state_dict"])
+    except (TypeError, ValueError, RuntimeError, KeyError) as err:
+        first = str(err).strip().splitlines()[0]
+        raise ValueError(f"checkpoint {str(path)!r} does not fit this oasis-dc: {first}") from None
+    return module.eval()

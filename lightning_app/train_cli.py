@@ -16,9 +16,12 @@ CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 
 
 class OASISCLI(LightningCLI):
-    """``LightningCLI`` with the OASIS-DC defaults: a checkpoint of the last step, seeded runs.
+    """``LightningCLI`` with the OASIS-DC defaults: a checkpoint of the last step, seeded runs, atomic saves.
 
-    The configs of regimes with held-out frames add a checkpoint on the validation RMSE (``val/rmse_mm``).
+    The configs of regimes with held-out frames add a checkpoint on the validation RMSE (``val/rmse_mm``). Every
+    checkpoint is saved through :class:`~lightning_app.checkpoint_io.AtomicCheckpointIO` (written beside its target,
+    synced and renamed: a full disk leaves the previous checkpoint, never a truncated one); ``--trainer.plugins``
+    replaces that default, so a run that passes its own plugins should list it among them.
     """
 
     def add_arguments_to_parser(self, parser) -> None:
@@ -29,7 +32,8 @@ class OASISCLI(LightningCLI):
                         "class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
                         "init_args": {"save_last": True, "filename": "{step}"},
                     }
-                ]
+                ],
+                "trainer.plugins": [{"class_path": "lightning_app.checkpoint_io.AtomicCheckpointIO"}],
             }
         )
 

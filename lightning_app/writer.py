@@ -1,4 +1,10 @@
-"""Writing depth maps: KITTI-format 16-bit PNGs and colour-mapped previews, atomically."""
+"""Writing depth maps: KITTI-format 16-bit PNGs and colour-mapped previews, atomically.
+
+Every file goes through :func:`oasis_modules.mde.maps_io.atomic_write`: a hidden temporary file
+(``.<name>.<8 random>.tmp``) beside the target, synced and renamed into place. A temporary file left by a killed run
+is removed by the first write to its folder once it is more than an hour old (``STALE_TEMP_AGE_S``); a younger one,
+which a concurrent writer may still be filling, and any file of another name are left alone.
+"""
 
 from __future__ import annotations
 
@@ -21,7 +27,8 @@ _MAX_UINT16 = 65535
 def write_png_atomic(path: str | os.PathLike, array: np.ndarray) -> Path:
     """Write ``array`` as a PNG at ``path`` atomically (a temporary file in the same folder, then ``os.replace``).
 
-    A reader never sees a half-written file, and an existing file is only replaced once the new one is complete.
+    A reader never sees a half-written file, and an existing file is only replaced once the new one is complete;
+    stale temporary files of a killed run in the folder are cleaned as described in the module's documentation.
     """
     ok, buf = cv2.imencode(".png", array)
     if not ok:

@@ -5,6 +5,8 @@ The building blocks, each usable alone:
 - :func:`poisson_prior`: the Poisson pseudo-depth prior, solved exactly by multigrid-preconditioned CG.
 - :func:`align_scale_shift`: per-sample scale-and-shift alignment of a relative monocular map to sparse depth.
 - :class:`PoissonPrior`: both, as an ``nn.Module`` without parameters.
+- :func:`trusted_anchors` / :class:`TrustedAnchors`: drop LiDAR points seen through foreground edges (an option of
+  the prior, the alignment and the model).
 - :class:`ResidualHead`, :class:`HyperbolicAffinityRefiner` and the Poincare-ball operations: the learnable core;
   :class:`OASISDC`: the whole model; :class:`DepthCompletionLoss`: masked L1 + L2 and scale-invariant log losses.
 - Subpackages: :mod:`oasis_modules.mde` (Depth Anything V2 from local weights, relative-map sources),
@@ -15,6 +17,7 @@ The building blocks, each usable alone:
 
 from oasis_modules.alignment import MIN_DEPTH, align_scale_shift
 from oasis_modules.allocator import retain_freed_memory
+from oasis_modules.anchors import KITTI_LIDAR_OFFSET, TrustedAnchors, lidar_offset_from_extrinsics, trusted_anchors
 from oasis_modules.hyperbolic import expmap0, logmap0, mobius_add, poincare_distance, project
 from oasis_modules.losses import DepthCompletionLoss, l1_l2_loss, silog_loss
 from oasis_modules.mde import (
@@ -35,6 +38,7 @@ __version__ = "0.1.0"
 __all__ = [
     "DEFAULT_MAX_ITER",
     "DEFAULT_SYNC_FREE_ITER",
+    "KITTI_LIDAR_OFFSET",
     "MIN_DEPTH",
     "OASISDC",
     "DepthAnythingV2",
@@ -47,12 +51,14 @@ __all__ = [
     "RefinerExtras",
     "RelativeDepthSource",
     "ResidualHead",
+    "TrustedAnchors",
     "__version__",
     "align_scale_shift",
     "anchor_mask",
     "as_relative_source",
     "expmap0",
     "l1_l2_loss",
+    "lidar_offset_from_extrinsics",
     "load_depth_anything_v2",
     "logmap0",
     "mobius_add",
@@ -61,4 +67,5 @@ __all__ = [
     "project",
     "retain_freed_memory",
     "silog_loss",
+    "trusted_anchors",
 ]

@@ -74,6 +74,14 @@ def check_finite(x: torch.Tensor, name: str) -> None:
         raise not_finite_error(name, int(bad.sum()))
 
 
+def check_finite_all(tensors: dict[str, torch.Tensor]) -> None:
+    """:func:`check_finite` for several tensors in one host read; the error names the first bad one."""
+    counts = torch.stack([(~torch.isfinite(t)).sum() for t in tensors.values()]).tolist()
+    for name, count in zip(tensors, counts, strict=True):
+        if count:
+            raise not_finite_error(name, count)
+
+
 def not_finite_error(name: str, count: int) -> ValueError:
     """The error of :func:`check_finite`, for callers that counted the bad values themselves."""
     return ValueError(f"{name} must be finite everywhere, but it holds {count} NaN or infinite value(s).")
@@ -156,6 +164,12 @@ def _shape_4d(x: torch.Tensor, name: str, channels: int | None, what: str = "") 
             f"{name} must have shape (B, {c}, H, W){what}, got {tuple(x.shape)}.",
             actual_shape=list(x.shape),
             expected_shape=["B", c, "H", "W"],
+        )
+    if x.shape[0] == 0:
+        raise ShapeError(
+            f"{name} has batch size 0 (shape {tuple(x.shape)}): at least one sample is needed.",
+            actual_shape=list(x.shape),
+            expected_shape=[">=1", x.shape[1], "H", "W"],
         )
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 
 from oasis_modules._checks import (
@@ -13,12 +15,10 @@ from oasis_modules._checks import (
     compute_dtype,
     not_finite_error,
 )
-from oasis_modules.poisson import _anchors, _host_reads_allowed, _masked_not_finite, anchor_mask
+from oasis_modules.poisson import MIN_DEPTH, _anchors, _host_reads_allowed, _masked_not_finite, anchor_mask
 
 __all__ = ["MIN_DEPTH", "align_scale_shift"]
 
-MIN_DEPTH = 1e-3
-"""Smallest depth (metres) :func:`align_scale_shift` returns."""
 
 _FAR_FACTOR = 10.0  # without d_max, depth is capped at this multiple of the farthest anchor
 _ROBUST_STEPS = 12
@@ -153,32 +153,69 @@ def _few_anchors_error(few: list[int], counts: list[int]) -> ValueError:
     return ValueError(f"align_scale_shift needs at least 2 anchors per sample; sample(s) {few} have {counts}.")
 
 
-def _bad_disparity_error(count: int) -> ValueError:
-    return ValueError(f"sparse must be positive at the anchors in space='disparity', but {count} are not.")
+def _range(rel: torch.Tensor, anchors: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per sample ``(B,)``: the mid-range and half-range of ``rel`` over the anchors, and whether it is constant."""
+    r = rel.detach()
+    inf = torch.tensor(float("inf"), dtype=r.dtype, device=r.device)
+    lo = torch.where(anchors, r, inf).amin((1, 2, 3))
+    hi = torch.where(anchors, r, -inf).amax((1, 2, 3))
+    centre, half = lo / 2 + hi / 2, hi / 2 - lo / 2
+    return centre, half, half <= torch.finfo(r.dtype).eps * torch.maximum(lo.abs(), hi.abs())
 
 
-def _host_checks(rel: torch.Tensor, s: torch.Tensor, mask: torch.Tensor | None, space: str) -> None:
+def _constant_error(samples: list[int], values: list[float]) -> ValueError:
+    return ValueError(
+        f"relative is constant over the anchors of sample(s) {samples} (value {values}): a map without variation "
+        "carries no depth to align; use oasis_modules.baselines.laplace_fill for a completion without a guide."
+    )
+
+
+def _normalised(rel: torch.Tensor, anchors: torch.Tensor, sync_free: bool) -> tuple[torch.Tensor, ...]:
+    """``(rel - c) / k`` per sample, with ``c`` and ``k`` the mid-range and half-range of ``rel`` over the anchors.
+
+    The fit is affine-invariant, so this changes nothing but the range of the numbers it works with: a map scaled by
+    1e19 or 1e-30 aligns like the unscaled one. ``c`` and ``k`` carry no gradient (the result does not depend on
+    them). A map that is constant over a sample's anchors has nothing to align: the default path raises; the sync-free
+    path (no host read) gives that sample a zero map, so its fit is the constant one, the mean anchor.
+    """
+    b = rel.shape[0]
+    centre, half, constant = _range(rel, anchors)
+    if not sync_free and bool(constant.any()):
+        idx = constant.nonzero().flatten().tolist()
+        raise _constant_error(idx, [float(centre[i]) for i in idx])
+    tiny = torch.finfo(rel.dtype).tiny
+    ok = torch.isfinite(half) & (half > tiny) & ~constant
+    centre = torch.where(ok, centre, torch.zeros_like(centre)).view(b, 1, 1, 1)
+    half = torch.where(ok, half, torch.full_like(half, float("inf"))).view(b, 1, 1, 1)
+    return (rel - centre) / half, centre.view(b), half.view(b)
+
+
+def _host_checks(
+    rel: torch.Tensor, s: torch.Tensor, mask: torch.Tensor | None, space: str, d_max: float | None = None
+) -> None:
     """The value checks of ``sync_free=True``, all in one host read, raising the default path's errors in its order.
 
-    A finite ``relative``; ``sparse`` finite under ``mask``; positive anchors in ``space="disparity"``; at least 2
-    anchors per sample.
+    A finite ``relative``; ``sparse`` finite under ``mask``; at least 2 anchors per sample; a ``relative`` that is not
+    constant over them.
     """
-    anchors = _anchors(s, mask)
+    anchors = _anchors(s, mask, d_max)
     zero = torch.zeros((), dtype=torch.int64, device=rel.device)
     bad_mask = zero if mask is None else (mask & ~torch.isfinite(s)).sum()
-    bad_disparity = (anchors & (s <= 0)).sum() if space == "disparity" else zero
     counts = anchors.flatten(1).sum(1)
-    flags = torch.cat([torch.stack([(~torch.isfinite(rel)).sum(), bad_mask, bad_disparity]), counts])
-    bad_rel, n_mask, n_disparity, *per_sample = flags.tolist()  # the one host read
+    centre, _, constant = _range(rel, anchors)
+    flags = torch.cat([torch.stack([(~torch.isfinite(rel)).sum(), bad_mask]), counts, constant.to(counts.dtype)])
+    bad_rel, n_mask, *rest = flags.tolist()  # the one host read
+    per_sample, flat = rest[: len(rest) // 2], rest[len(rest) // 2 :]
     if bad_rel:
         raise not_finite_error("relative", bad_rel)
     if n_mask:
         raise _masked_not_finite(n_mask)
-    if n_disparity:
-        raise _bad_disparity_error(n_disparity)
     few = [i for i, c in enumerate(per_sample) if c < 2]
     if few:
         raise _few_anchors_error(few, [per_sample[i] for i in few])
+    if any(flat):
+        idx = [i for i, c in enumerate(flat) if c]
+        raise _constant_error(idx, [float(centre[i]) for i in idx])
 
 
 def align_scale_shift(
@@ -190,6 +227,7 @@ def align_scale_shift(
     robust: bool = True,
     d_max: float | None = None,
     sync_free: bool = False,
+    anchor_filter: Callable[[torch.Tensor], torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     r"""Fit a per-sample scale and shift of a relative monocular map to the sparse anchors, and apply it.
 
@@ -212,7 +250,8 @@ def align_scale_shift(
     Args:
         relative: ``(B, 1, H, W)`` relative map; must be finite.
         sparse: ``(B, 1, H, W)`` sparse metric depth, 0 / negative / non-finite = missing.
-        mask: optional ``(B, 1, H, W)`` bool anchor mask used instead of ``sparse > 0``.
+        mask: optional ``(B, 1, H, W)`` bool mask of the pixels that may be anchors: it selects among the values
+            :func:`~oasis_modules.anchor_mask` accepts (finite, in ``(MIN_DEPTH, d_max]``), never adds one.
         space: ``"disparity"`` or ``"depth"``, the space in which ``relative`` is affine to the truth.
         robust: down-weight outliers.
         d_max: optional largest depth in metres.
@@ -225,6 +264,8 @@ def align_scale_shift(
             ``torch.compile`` traces or a CUDA graph is captured: there a sample with fewer than 2 anchors comes
             out NaN (and so does the prior built on it, which reports ``converged=False``), as does a non-finite
             ``relative``.
+        anchor_filter: optional ``sparse -> (B, 1, H, W) bool`` (a :class:`~oasis_modules.TrustedAnchors`): only the
+            anchors it marks enter the fit (and ``mask``'s, when both are given). ``None``: every valid point.
 
     Returns:
         ``(metric, scale, shift)``: the aligned map ``(B, 1, H, W)`` in metres and the per-sample ``(B,)`` scale and
@@ -265,29 +306,32 @@ def align_scale_shift(
     if space not in _SPACES:
         raise ValueError(f"space must be one of {_SPACES}, got {space!r}.")
     check_positive(d_max, "d_max")
+    if anchor_filter is not None:
+        trusted = anchor_filter(sparse)
+        mask = trusted if mask is None else mask & trusted
     if not sync_free:
         check_finite(relative, "relative")
     elif _host_reads_allowed(relative.device):
-        _host_checks(relative, sparse, mask, space)
+        _host_checks(relative, sparse, mask, space, d_max)
     out_dtype, work = compute_dtype(relative, sparse)
     rel = relative.to(work)
     s = sparse.to(work)
     b = rel.shape[0]
     if sync_free:
-        anchors = _anchors(s, mask)  # checked by _host_checks, where a host read is allowed
+        anchors = _anchors(s, mask, d_max)  # checked by _host_checks, where a host read is allowed
+    else:
+        anchors = anchor_mask(s, mask, d_max)
+    if sync_free:
+        rel, centre, half = _normalised(rel, anchors, sync_free)
         valid = anchors.flatten(1)
         x = torch.where(valid, rel.flatten(1), 0.0)  # what the packing pads with, but in place
         y = torch.where(valid, s.flatten(1), 1.0)
     else:
-        anchors = anchor_mask(s, mask)
-        if space == "disparity":
-            bad_anchor = anchors & (s <= 0)
-            if bool(bad_anchor.any()):
-                raise _bad_disparity_error(int(bad_anchor.sum()))
         counts = anchors.flatten(1).sum(1)
         few = (counts < 2).nonzero().flatten().tolist()
         if few:
             raise _few_anchors_error(few, [int(counts[i]) for i in few])
+        rel, centre, half = _normalised(rel, anchors, sync_free)
         x, y, valid = _pack_anchors(rel.flatten(1), s.flatten(1), anchors.flatten(1), int(counts.max()))
     if space == "disparity":
         y = 1.0 / y
@@ -301,4 +345,6 @@ def align_scale_shift(
     else:
         metric = torch.minimum(fitted, far)
     metric = metric.clamp_min(MIN_DEPTH)
+    # the fit's scale and shift in the units of the relative map as given
+    scale, shift = scale / half, shift - scale * (centre / half)
     return metric.to(out_dtype), scale.to(out_dtype), shift.to(out_dtype)

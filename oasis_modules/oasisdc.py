@@ -9,9 +9,11 @@ import torch
 from torch import nn
 
 from oasis_modules import _checks as chk
+from oasis_modules import poisson as _poisson
 from oasis_modules.alignment import MIN_DEPTH
+from oasis_modules.anchors import TrustedAnchors
 from oasis_modules.hyperbolic import _no_autocast
-from oasis_modules.poisson import anchor_mask, poisson_prior
+from oasis_modules.poisson import poisson_prior
 from oasis_modules.prior import PoissonPrior
 from oasis_modules.refiner import HyperbolicAffinityRefiner
 from oasis_modules.residual_head import ResidualHead
@@ -108,6 +110,11 @@ class OASISDC(nn.Module):
             float32. The prior always runs in float32 (autocast is switched off around it, also when the caller
             turns it on): the solve needs the precision. The outputs are float32 either way. The accuracy cost and
             the speed are measured in ``docs/performance.md`` (``benchmarks/bench_amp.py``).
+        anchor_filter: an optional :class:`~oasis_modules.TrustedAnchors` (our addition; the paper keeps every
+            point): :meth:`filter_anchors` zeroes the points it does not trust (LiDAR returns seen through a
+            foreground edge) at the start of ``forward``, so the prior's constraints, the alignment, the head's LiDAR
+            mask and the refiner's learned ``alpha`` (which blends the sparse depth back in) all see the same
+            filtered map. ``None`` (default): every valid point is used. ``docs/anchors.md`` has the measurements.
 
     Shape:
         - image: :math:`(B, 3, H, W)` in ``[0, 1]``
@@ -138,12 +145,14 @@ class OASISDC(nn.Module):
         d_max: float | None = None,
         sync_free: bool | None = None,
         amp_dtype: torch.dtype | None = None,
+        anchor_filter: TrustedAnchors | None = None,
     ) -> None:
         super().__init__()
         for name, module, kind in (
             ("prior", prior, PoissonPrior),
             ("head", head, ResidualHead),
             ("refiner", refiner, HyperbolicAffinityRefiner),
+            ("anchor_filter", anchor_filter, TrustedAnchors),
         ):
             if module is not None and not isinstance(module, kind):
                 raise TypeError(f"{name} must be a {kind.__name__} or None, got {type(module).__name__}.")
@@ -175,8 +184,10 @@ class OASISDC(nn.Module):
                 f"(head.out_channels = {head.out_channels})."
             )
         self.prior = prior
+        head.check_values = False  # forward checks the inputs once, here
         self.head = head
         self.refiner = refiner
+        self.anchor_filter = anchor_filter
         if sync_free is not None:
             self.sync_free = sync_free
 
@@ -188,6 +199,21 @@ class OASISDC(nn.Module):
     @sync_free.setter
     def sync_free(self, value: bool) -> None:
         self.prior.sync_free = bool(value)
+
+    def filter_anchors(self, sparse: torch.Tensor) -> torch.Tensor:
+        """``sparse`` as the model uses it: 0 where a value is not an anchor or is not trusted.
+
+        Not an anchor: not finite, or not in ``(MIN_DEPTH, d_max]`` (:func:`~oasis_modules.anchor_mask`); not
+        trusted: the ``anchor_filter`` drops it.
+
+        ``forward`` calls it; callers of :meth:`compute_prior` and :meth:`refine_prior` (a training loop with a
+        cached prior) call it first, once per frame. No gradient flows through the selection, only through the kept
+        values.
+        """
+        keep = _poisson._anchors(sparse, None, self.d_max)  # the package's rule: finite, in (MIN_DEPTH, d_max]
+        if self.anchor_filter is not None:
+            keep = keep & self.anchor_filter(sparse)
+        return torch.where(keep, sparse, torch.zeros_like(sparse))
 
     def compute_prior(self, sparse: torch.Tensor, relative: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The prior ``P`` and the guide ``E`` it followed (aligned with ``use_scale``, else ``relative`` clamped).
@@ -221,7 +247,8 @@ class OASISDC(nn.Module):
     def _refine_prior(
         self, image: torch.Tensor, sparse: torch.Tensor, prior: torch.Tensor, guide: torch.Tensor
     ) -> OASISDCOutput:
-        mask = anchor_mask(sparse)
+        mask = _poisson._anchors(sparse, None, self.d_max)
+        sparse = torch.where(mask, sparse, torch.zeros_like(sparse))  # the refiner blends only anchors back
         if self.use_residual:
             init, feats, residual = self.head(image, prior, guide, mask, return_residual=True)
         else:
@@ -246,11 +273,16 @@ class OASISDC(nn.Module):
         chk.tensor_4d(relative, "relative", 1)
         chk.same_grid(image, sparse, "image", "sparse")
         chk.same_grid(image, relative, "image", "relative")
+        if not self.sync_free or _poisson._host_reads_allowed(image.device):  # one host read, never when captured
+            chk.check_finite_all({"image": image, "relative": relative})
+        sparse = self.filter_anchors(sparse)
         prior, guide = self.compute_prior(sparse, relative)
         return self.refine_prior(image, sparse, prior, guide)
 
     def extra_repr(self) -> str:
         return (
             f"use_residual={self.use_residual}, use_scale={self.use_scale}, d_max={self.d_max}, "
-            f"sync_free={self.sync_free}" + (f", amp_dtype={self.amp_dtype}" if self.amp_dtype is not None else "")
+            f"sync_free={self.sync_free}"
+            + (f", amp_dtype={self.amp_dtype}" if self.amp_dtype is not None else "")
+            + (f", anchor_filter={self.anchor_filter!r}" if self.anchor_filter is not None else "")
         )

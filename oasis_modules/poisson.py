@@ -18,7 +18,11 @@ from oasis_modules._checks import (
 from oasis_modules._multigrid import MultigridHierarchy
 from oasis_modules._pcg import pcg_solve
 
-__all__ = ["DEFAULT_MAX_ITER", "DEFAULT_SYNC_FREE_ITER", "PoissonInfo", "poisson_prior"]
+__all__ = ["DEFAULT_MAX_ITER", "DEFAULT_SYNC_FREE_ITER", "MIN_DEPTH", "PoissonInfo", "poisson_prior"]
+
+MIN_DEPTH = 1e-3
+"""Smallest depth in metres: sparse values at or below it are missing (:func:`anchor_mask`), and
+:func:`~oasis_modules.align_scale_shift` returns nothing nearer."""
 
 DEFAULT_MAX_ITER = 500
 """Default iteration cap of :func:`poisson_prior`; the multigrid-preconditioned solver needs 10-30 iterations."""
@@ -136,12 +140,18 @@ def _check_solver_options(tol: float, max_iter: int | None, sync_free: bool = Fa
     return max_iter
 
 
-def anchor_mask(sparse: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-    """The anchors of a sparse depth map: ``mask`` if given, else where ``sparse`` is positive and finite.
+def anchor_mask(sparse: torch.Tensor, mask: torch.Tensor | None = None, d_max: float | None = None) -> torch.Tensor:
+    """The anchors of a sparse depth map: the finite values in ``(MIN_DEPTH, d_max]``, within ``mask`` if given.
+
+    The one rule of the package for what a measurement is: 0, negative, NaN and infinite values are missing, and so
+    are values at or below :data:`MIN_DEPTH` (1 mm) and, when ``d_max`` is given, above ``d_max`` (a 500 m return
+    with ``d_max=80`` is out of the model's range, not a constraint). ``mask`` selects among the values the rule
+    accepts; it cannot make a missing value an anchor.
 
     Args:
         sparse: ``(B, 1, H, W)`` sparse metric depth, 0 (or negative, NaN, inf) = missing.
-        mask: optional ``(B, 1, H, W)`` bool mask that overrides the rule.
+        mask: optional ``(B, 1, H, W)`` bool mask of the pixels that may be anchors.
+        d_max: optional largest depth in metres.
 
     Returns:
         ``(B, 1, H, W)`` bool.
@@ -149,17 +159,25 @@ def anchor_mask(sparse: torch.Tensor, mask: torch.Tensor | None = None) -> torch
     Raises:
         ValueError: if ``mask`` marks a pixel whose value is not finite.
 
+    Examples:
+        >>> s = torch.tensor([0.0, 0.0005, 5.0, 500.0, float("nan"), -2.0]).view(1, 1, 1, 6)
+        >>> anchor_mask(s, d_max=80.0).flatten().tolist()
+        [False, False, True, False, False, False]
+
     """
     if mask is not None:
         bad = mask & ~torch.isfinite(sparse)
         if bool(bad.any()):
             raise _masked_not_finite(int(bad.sum()))
-    return _anchors(sparse, mask)
+    return _anchors(sparse, mask, d_max)
 
 
-def _anchors(sparse: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+def _anchors(sparse: torch.Tensor, mask: torch.Tensor | None, d_max: float | None = None) -> torch.Tensor:
     """:func:`anchor_mask` without the value check (no host read)."""
-    return (sparse > 0) & torch.isfinite(sparse) if mask is None else mask
+    ok = (sparse > MIN_DEPTH) & torch.isfinite(sparse)
+    if d_max is not None:
+        ok = ok & (sparse <= d_max)
+    return ok if mask is None else mask & ok
 
 
 def _masked_not_finite(count: int) -> ValueError:
@@ -175,6 +193,7 @@ def poisson_prior(
     max_iter: int | None = None,
     return_info: bool = False,
     sync_free: bool = False,
+    d_max: float | None = None,
 ) -> torch.Tensor | tuple[torch.Tensor, PoissonInfo]:
     r"""Solve the OASIS-DC Poisson equation: the guide's gradients everywhere, the sparse depth where measured.
 
@@ -193,10 +212,10 @@ def poisson_prior(
 
     Args:
         guide: ``(B, 1, H, W)`` the guide, usually the aligned monocular depth in metres; must be finite.
-        sparse: ``(B, 1, H, W)`` sparse metric depth; a pixel is an anchor where it is positive and finite. Zero,
-            negative and non-finite values are missing measurements.
-        mask: optional ``(B, 1, H, W)`` bool anchor mask used instead of the rule above; ``sparse`` must be finite
-            where it is True.
+        sparse: ``(B, 1, H, W)`` sparse metric depth; a pixel is an anchor where it is finite and above
+            :data:`MIN_DEPTH` (and at most ``d_max``, when given): :func:`anchor_mask`. Everything else is missing.
+        mask: optional ``(B, 1, H, W)`` bool mask of the pixels that may be anchors: it selects among the values
+            :func:`anchor_mask` accepts, never adds one; ``sparse`` must be finite where it is True.
         tol: relative residual :math:`\|b - A x\| / \|b\|` at which a sample stops, with ``b`` the right-hand side
             of the correction :math:`x = P - g` on the unknown pixels (the residual of the guide itself).
         max_iter: iteration cap; ``None`` means :data:`DEFAULT_MAX_ITER`, ample for images up to 2048x2048. With
@@ -211,6 +230,13 @@ def poisson_prior(
             read, except while ``torch.compile`` traces or a CUDA graph is captured, where they cannot: there
             non-finite values propagate and the sample reports ``converged=False``. The backward (the adjoint
             solve) is sync-free too; it does not warn when the adjoint solve misses ``tol``.
+        d_max: optional largest depth in metres: sparse values above it are not anchors (:func:`anchor_mask`).
+
+    The system is solved on the inputs divided by a per-sample scale (the largest magnitude of the guide and the
+    anchors, rounded to a power of two: the equation is linear, so this changes nothing but the range of the
+    intermediate norms), so any finite
+    guide works, 1e20 included. The default path warns (``RuntimeWarning``, naming the samples) when a sample misses
+    ``tol`` within ``max_iter`` iterations.
 
     Returns:
         ``P`` ``(B, 1, H, W)`` in the promoted dtype of ``guide`` and ``sparse`` (computed in float32 at least), and
@@ -252,14 +278,22 @@ def poisson_prior(
     g = guide.to(work)
     s = sparse.to(work)
     if sync_free:
-        anchors = _anchors(s, mask)  # checked by _host_checks, where a host read is allowed
+        anchors = _anchors(s, mask, d_max)  # checked by _host_checks, where a host read is allowed
     else:
-        anchors = anchor_mask(s, mask)
+        anchors = anchor_mask(s, mask, d_max)
     b = g.shape[0]
     zero = torch.zeros((), dtype=work, device=g.device)
     s_clean = torch.where(anchors, s, zero)
+    # the equation is linear: solve it at unit scale so that no norm overflows (a guide of 1e20, say)
+    # (a power of two: scaling by it is exact, so the result does not change by a rounding error)
+    largest = torch.maximum(g.detach().abs().amax((1, 2, 3)), s_clean.detach().abs().amax((1, 2, 3)))
+    _, exponent = torch.frexp(largest)
+    unit = torch.ldexp(torch.ones_like(largest), exponent - 1).view(b, 1, 1, 1)
     if sync_free:
-        return _sync_free_solve(g, s_clean, anchors, zero, tol, iters, out_dtype, return_info)
+        out = _sync_free_solve(g / unit, s_clean / unit, anchors, zero, tol, iters, work, return_info)
+        if return_info:
+            return (out[0] * unit).to(out_dtype), out[1]
+        return (out * unit).to(out_dtype)
     if not bool(anchors.any()):
         out = g.clone()
         info = PoissonInfo(
@@ -268,10 +302,18 @@ def poisson_prior(
             torch.ones(b, dtype=torch.bool, device=g.device),
         )
         return (out.to(out_dtype), info) if return_info else out.to(out_dtype)
-    unknown, rhs = _system(g, s_clean, anchors, zero)
+    unknown, rhs = _system(g / unit, s_clean / unit, anchors, zero)
     solve = _solve_untraced if torch.compiler.is_compiling() else _solve
     x, iterations, residual, converged = solve(rhs, unknown, work, tol, iters, _check_every(g.device))
-    out = torch.where(anchors, s_clean, g + x).to(out_dtype)
+    out = torch.where(anchors, s_clean, g + x * unit).to(out_dtype)
+    if not torch.compiler.is_compiling() and not bool(converged.all()):
+        failed = (~converged).nonzero().flatten().tolist()
+        warnings.warn(
+            f"poisson_prior: sample(s) {failed} did not reach tol={tol:g} in max_iter={iters} iterations (relative "
+            f"residual {[float(residual[i]) for i in failed]}); the prior is approximate there.",
+            RuntimeWarning,
+            stacklevel=2,
+        )
     if return_info:
         return out, PoissonInfo(iterations, residual, converged)
     return out

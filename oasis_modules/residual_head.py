@@ -9,6 +9,7 @@ from torch import nn
 from torch.nn import functional as nnf
 
 from oasis_modules import _checks as chk
+from oasis_modules import poisson as _poisson
 
 __all__ = ["ResidualHead"]
 
@@ -89,6 +90,11 @@ class ResidualHead(nn.Module):
     Inputs of any ``H, W`` are padded (edge replication) to a multiple of the encoder's stride ``2^L`` and the
     outputs cropped back.
 
+    ``forward`` and ``encode`` refuse a non-finite ``image``, ``prior`` or ``relative`` (one NaN pixel would make the
+    whole output NaN): one host read per call, skipped while ``torch.compile`` traces or a CUDA graph is captured,
+    and when the attribute ``check_values`` is ``False`` (:class:`~oasis_modules.OASISDC` checks its own inputs and
+    turns it off).
+
     Args:
         in_image_channels: channels of the image (3 for RGB, 1 for grey).
         features: channels per encoder level, from full resolution down.
@@ -124,6 +130,7 @@ class ResidualHead(nn.Module):
         self.features = chk.channels(features, "features")
         self.d_max = chk.positive_float(d_max, "d_max")
         self.residual_gain = chk.positive_float(residual_gain, "residual_gain")
+        self.check_values = True
         levels = len(self.features)
         self.stride = 2 ** (levels - 1)
         cin = self.in_image_channels + 3  # X = [I, P, E, M_L]
@@ -152,6 +159,8 @@ class ResidualHead(nn.Module):
         chk.mask_4d(mask, "mask")
         for name, x in (("prior", prior), ("relative", relative), ("mask", mask)):
             chk.same_grid(image, x, "image", name)
+        if self.check_values and _poisson._host_reads_allowed(image.device):
+            chk.check_finite_all({"image": image, "prior": prior, "relative": relative})
 
     def encode(
         self, image: torch.Tensor, prior: torch.Tensor, relative: torch.Tensor, mask: torch.Tensor

@@ -83,12 +83,29 @@ def test_fewer_than_two_anchors_names_the_sample():
         align_scale_shift(1 / depth, sparse)
 
 
-def test_constant_relative_map_gives_a_constant_fit():
+def test_constant_relative_map_is_refused_or_gives_a_constant_fit(monkeypatch):
     depth, mask = _scene(b=1)
     sparse = torch.where(mask, depth, torch.zeros_like(depth))
-    metric, scale, _ = align_scale_shift(torch.ones_like(depth), sparse, space="depth", robust=False)
+    # a map without variation carries no depth: the default path says so (issue 13), naming the sample
+    with pytest.raises(ValueError, match=r"relative is constant over the anchors of sample\(s\) \[0\]"):
+        align_scale_shift(torch.ones_like(depth), sparse, space="depth", robust=False)
+    with pytest.raises(ValueError, match="relative is constant"):
+        align_scale_shift(torch.full_like(depth, 1e20), sparse, sync_free=True)
+    # where no host read may run, the sync-free path fits the constant (the mean anchor), never a NaN
+    monkeypatch.setattr(alignment, "_host_reads_allowed", lambda device: False)
+    metric, scale, _ = align_scale_shift(torch.ones_like(depth), sparse, space="depth", robust=False, sync_free=True)
     assert scale.item() == 0.0
     torch.testing.assert_close(metric, torch.full_like(depth, float(sparse[mask].mean())))
+
+
+@pytest.mark.parametrize("factor", [1e19, 1e-30, 3e-4, 1.0])
+def test_any_finite_scale_of_the_relative_map_aligns_alike(factor):
+    depth, mask = _scene(b=1)
+    sparse = torch.where(mask, depth, torch.zeros_like(depth))
+    ref = align_scale_shift(1 / depth, sparse, d_max=80.0)[0]
+    got, scale, shift = align_scale_shift(factor / depth, sparse, d_max=80.0)
+    torch.testing.assert_close(got, ref, rtol=2e-5, atol=1e-5)
+    torch.testing.assert_close(scale * (factor / depth) + shift, 1 / ref, rtol=2e-5, atol=1e-6)
 
 
 def _grad_inputs():
@@ -294,9 +311,14 @@ def test_tracking_gradients_does_not_change_the_values(robust):
 def test_constant_relative_map_has_a_finite_robust_gradient():
     depth, mask = _scene(b=1)
     sparse = torch.where(mask, depth, torch.zeros_like(depth))
+    # the sync-free path where no host read is allowed (the default path refuses a constant map)
+    import oasis_modules.alignment as alignment
+
     for value in (1.0, 0.1):  # 0.1: the mean of the anchors' values is not exactly 0.1 in floating point
         rel = torch.full_like(depth, value).requires_grad_()
-        metric, scale, _ = align_scale_shift(rel, sparse, robust=True)
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(alignment, "_host_reads_allowed", lambda device: False)
+            metric, scale, _ = align_scale_shift(rel, sparse, robust=True, sync_free=True)
         metric.sum().backward()
         assert scale.item() == 0.0 and torch.equal(rel.grad, torch.zeros_like(rel))
 
@@ -322,7 +344,8 @@ def test_bad_inputs():
     bad[0, 0, 0, 0] = float("inf")
     with pytest.raises(ValueError, match="relative must be finite everywhere"):
         align_scale_shift(bad, x)
-    with pytest.raises(ValueError, match="sparse must be positive at the anchors in space='disparity'"):
+    # a mask cannot make a negative value an anchor (issue 13): nothing is left to fit
+    with pytest.raises(ValueError, match=r"at least 2 anchors per sample; sample\(s\) \[0\] have \[0\]"):
         align_scale_shift(x, -x, torch.ones(1, 1, 6, 6, dtype=torch.bool))
     with pytest.raises(ValueError, match=r"relative must have shape \(B, 1, H, W\)"):
         align_scale_shift(x[0], x)
@@ -392,10 +415,10 @@ def test_sync_free_keeps_the_error_contract(monkeypatch):
     bad[0, 0, 0, 0] = float("nan")
     with pytest.raises(ValueError, match="relative must be finite everywhere, but it holds 1 NaN"):
         align_scale_shift(bad, sparse, sync_free=True)
-    with pytest.raises(ValueError, match="sparse must be positive at the anchors in space='disparity', but 2 are"):
-        negative = sparse.clone()
-        negative[0, 0, :1, :2] = -1.0
-        align_scale_shift(depth, negative, mask | (negative < 0), sync_free=True)
+    negative = sparse.clone()
+    negative[0, 0, :1, :2] = -1.0  # under the mask, but missing all the same: the same fit as without them
+    got = align_scale_shift(depth, negative, mask | (negative < 0), sync_free=True)[0]
+    torch.testing.assert_close(got, align_scale_shift(depth, negative, mask & (negative > 0), sync_free=True)[0])
     with pytest.raises(ValueError, match="sparse must be finite where mask is True, but 1 masked value"):
         align_scale_shift(depth, bad, mask | ~torch.isfinite(bad), sync_free=True)
     # where no host read is allowed, a sample without 2 anchors comes out NaN, never a silent number

@@ -137,7 +137,8 @@ def test_a_pickle_with_code_is_refused_and_its_code_does_not_run(tmp_path):
     torch.save({"model": {"w": torch.zeros(1)}, "hook": _touch(marker_zip)}, tmp_path / "zip.pth")
     for name in ("raw.pth", "zip.pth"):
         with pytest.raises(
-            CheckpointError, match=r"was refused: .*\(Unsupported global: GLOBAL exec\).*Nothing in it was run"
+            CheckpointError,
+            match=r"was refused: .*wants to call builtins\.exec, which can run any code.*Nothing in it was run",
         ):
             load_depth_anything_v2(tmp_path / name)
     assert not marker_raw.exists() and not marker_zip.exists()

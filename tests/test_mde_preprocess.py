@@ -96,5 +96,5 @@ def test_bad_arguments_are_refused():
         TypeError, match="images must be uint8 or a floating tensor in \\[0, 1\\], got dtype torch.int32"
     ):
         depth_anything_preprocess(torch.zeros(1, 3, 4, 4, dtype=torch.int32))
-    with pytest.raises(ValueError, match=r"images must not be empty, got shape \(0, 3, 4, 4\)"):
+    with pytest.raises(ValueError, match=r"images has batch size 0 \(shape \(0, 3, 4, 4\)\): at least one sample"):
         depth_anything_preprocess(torch.zeros(0, 3, 4, 4))

@@ -156,13 +156,27 @@ def test_invalid_sparse_values_are_missing_measurements():
     torch.testing.assert_close(poisson_prior(guide, dirty), poisson_prior(guide, sparse), atol=0, rtol=0)
 
 
-def test_explicit_mask_overrides_the_positive_rule():
+def test_explicit_mask_selects_among_valid_values():
     guide, sparse, mask = _case("uniform500")
-    shifted = torch.where(mask, sparse - 100.0, sparse)  # negative values, anchors only through the mask
-    out = poisson_prior(guide, shifted, mask, tol=1e-12)
-    torch.testing.assert_close(out[mask], shifted[mask], atol=0, rtol=0)
-    ref = poisson_prior_scipy(guide, shifted, mask)
-    np.testing.assert_allclose(out.numpy(), ref, atol=1e-8)
+    half = mask & (torch.rand(mask.shape, generator=torch.Generator().manual_seed(0)) < 0.5)
+    out = poisson_prior(guide, sparse, half, tol=1e-12)
+    torch.testing.assert_close(out[half], sparse[half], atol=0, rtol=0)
+    np.testing.assert_allclose(out.numpy(), poisson_prior_scipy(guide, sparse, half), atol=1e-8)
+    # a mask cannot make a missing value an anchor: negative values under it stay missing (issue 13)
+    shifted = torch.where(half, sparse - 100.0, sparse)
+    valid = half & (shifted > 0)
+    out = poisson_prior(guide, shifted, half, tol=1e-12)
+    np.testing.assert_allclose(out.numpy(), poisson_prior_scipy(guide, shifted, valid), atol=1e-8)
+
+
+def test_anchor_range_rule_with_d_max():
+    guide, sparse, mask = _case("uniform500")
+    far = sparse.clone()
+    far[mask] = far[mask] * 0 + 500.0  # every anchor beyond d_max: none is a constraint
+    torch.testing.assert_close(poisson_prior(guide, far, d_max=80.0), guide)
+    tiny = sparse.clone()
+    tiny[..., 0, 1] = 1e-30  # below MIN_DEPTH: missing, so it cannot drive the border negative
+    torch.testing.assert_close(poisson_prior(guide, tiny), poisson_prior(guide, sparse * (tiny > 1e-3)))
 
 
 def test_non_contiguous_inputs():
@@ -460,13 +474,27 @@ def test_sync_free_gradcheck_and_double_backward():
 
 
 @pytest.mark.parametrize("sync_free", [False, True])
-def test_info_never_converged_on_nan(sync_free):
-    # a finite guide whose correction overflows float32: the residual is NaN, which must not read as converged
+def test_huge_guides_solve_at_unit_scale(sync_free):
+    # a finite guide whose norms overflow float32 (issue 13): solved at unit scale, never a NaN residual
     guide, sparse = _batch_of_patterns(24, 30, no_anchor=False)
-    guide[1] = 3e38
-    out, info = poisson_prior(guide, sparse, return_info=True, sync_free=sync_free)
-    assert not torch.isfinite(info.residual[1]) and info.converged.tolist() == [True, False]
-    torch.testing.assert_close(out[:1], poisson_prior(guide[:1], sparse[:1]), rtol=1e-6, atol=1e-5)
+    big_g, big_s = guide.clone(), sparse.clone()
+    big_g[1], big_s[1] = guide[1] * 2.0**120, sparse[1] * 2.0**120
+    out, info = poisson_prior(big_g, big_s, return_info=True, sync_free=sync_free)
+    assert info.converged.tolist() == [True, True] and bool(torch.isfinite(info.residual).all())
+    torch.testing.assert_close(out[1] / 2.0**120, poisson_prior(guide[1:], sparse[1:], sync_free=sync_free)[0])
+    out, info = poisson_prior(torch.full_like(guide, 3e38), sparse, return_info=True, sync_free=sync_free)
+    assert bool(info.converged.all()) and bool(torch.isfinite(out).all())
+
+
+def test_info_never_converged_on_nan(monkeypatch):
+    # where no host check may run (a compiled or captured region) a NaN guide propagates: never "converged"
+    import oasis_modules.poisson as poisson
+
+    monkeypatch.setattr(poisson, "_host_reads_allowed", lambda device: False)
+    guide, sparse = _batch_of_patterns(24, 30, no_anchor=False)
+    guide[1, 0, 5, 5] = float("nan")
+    _, info = poisson_prior(guide, sparse, return_info=True, sync_free=True)
+    assert info.converged.tolist() == [True, False]
 
 
 def test_sync_free_keeps_the_error_contract():

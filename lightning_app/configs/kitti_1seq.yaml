@@ -9,6 +9,7 @@ model:
   w_silog: 1.0                     # the paper: L1+L2 and SI-log summed 1:1, on depths / d_max
   schedule: onecycle
   hflip: true
+  anchor_filter: false              # true: drop LiDAR points seen through foreground edges (docs/anchors.md)
 data:
   dataset: kitti
   root: data/kitti_depth            # data_depth_velodyne/, data_depth_annotated/, depth_selection/

@@ -45,6 +45,24 @@ def _resize(a: np.ndarray, size: tuple[int, int], dense: bool) -> np.ndarray:
     return cv2.resize(a, (w, h), interpolation=cv2.INTER_NEAREST)  # depth: never mixes two measurements
 
 
+def _as_anchor_filter(value: object):
+    """``anchor_filter`` as a :class:`~oasis_modules.TrustedAnchors` or ``None``."""
+    from oasis_modules.anchors import TrustedAnchors
+
+    if value is None or value is False:
+        return None
+    if value is True:
+        return TrustedAnchors()
+    if isinstance(value, dict):
+        return TrustedAnchors(**value)
+    if isinstance(value, TrustedAnchors):
+        return value
+    raise TypeError(
+        f"anchor_filter must be None, a bool, a dict of TrustedAnchors arguments or a TrustedAnchors, got "
+        f"{type(value).__name__}."
+    )
+
+
 class DepthCompletionDataset(Dataset):
     """Base class: turns the :class:`Frame` a subclass reads into the sample dictionary.
 
@@ -61,6 +79,11 @@ class DepthCompletionDataset(Dataset):
         relative_space: ``"disparity"`` or ``"depth"`` for a callable's output or a folder without manifest.
         crop_size: ``(h, w)`` crop applied to every frame, or ``None``.
         crop_mode: ``"bottom"`` (KITTI) or ``"center"``.
+        anchor_filter: drop the sparse points seen through foreground edges (:func:`~oasis_modules.trusted_anchors`,
+            with the sample's ``K`` when it is known): ``None`` / ``False`` (default) keeps every point, ``True``
+            uses :class:`~oasis_modules.TrustedAnchors` with KITTI's geometry, a dict gives its arguments, or a
+            :class:`~oasis_modules.TrustedAnchors`. The dropped points are 0 in ``sample["sparse"]``; their number
+            is ``sample["untrusted"]``.
 
     """
 
@@ -72,8 +95,10 @@ class DepthCompletionDataset(Dataset):
         relative_space: str | None = None,
         crop_size: tuple[int, int] | None = None,
         crop_mode: str = "bottom",
+        anchor_filter: object = None,
     ) -> None:
         super().__init__()
+        self.anchor_filter = _as_anchor_filter(anchor_filter)
         self.crop_size = None if crop_size is None else _check_size(crop_size)
         if crop_mode not in CROP_MODES:
             raise ValueError(f"crop_mode must be one of {CROP_MODES}, got {crop_mode!r}.")
@@ -160,6 +185,12 @@ class DepthCompletionDataset(Dataset):
             if corner is not None:
                 K = crop_intrinsics(K, *corner)
             sample["K"] = torch.from_numpy(K.astype(np.float32))
+        if self.anchor_filter is not None:
+            k = sample.get("K")
+            sparse_t = sample["sparse"][None]
+            keep = self.anchor_filter(sparse_t, intrinsics=None if k is None else k[None])
+            sample["untrusted"] = torch.tensor(int(((sparse_t > 0) & ~keep).sum()))
+            sample["sparse"] = torch.where(keep, sparse_t, torch.zeros_like(sparse_t))[0]
         sample["key"] = frame.key
         return sample
 
@@ -178,9 +209,15 @@ class DepthCompletionDataset(Dataset):
                     actual_shape=list(m.shape),
                     expected_shape=list(raw),
                 )
-            return torch.from_numpy(np.ascontiguousarray(m, dtype=np.float32))[None]
-        value = source(image[None], [frame.name]).value
-        return value[0].detach().to("cpu", torch.float32)
+            out = torch.from_numpy(np.ascontiguousarray(m, dtype=np.float32))[None]
+            where = f"the relative map of {frame.key!r} ({str(source.path_of(frame.name))!r})"
+        else:
+            out = source(image[None], [frame.name]).value[0].detach().to("cpu", torch.float32)
+            where = f"the relative map computed for {frame.key!r} ({str(frame.path)!r})"
+        bad = int((~torch.isfinite(out)).sum())
+        if bad:
+            raise ValueError(f"{where} holds {bad} NaN or infinite value(s); it must be finite everywhere.")
+        return out
 
     def _describe(self) -> Sequence[str]:
         return []
@@ -191,4 +228,6 @@ class DepthCompletionDataset(Dataset):
             parts.append(f"crop_size={self.crop_size}, crop_mode={self.crop_mode!r}")
         if self.relative_source is not None:
             parts.append(f"relative={self.relative_source!r}")
+        if self.anchor_filter is not None:
+            parts.append(f"anchor_filter={self.anchor_filter!r}")
         return f"{type(self).__name__}({', '.join(parts)})"

@@ -64,6 +64,8 @@ class DepthFolder(DepthCompletionDataset):
         crop_size: ``(h, w)`` crop of every frame, or ``None`` (frames of different sizes then need a custom
             collation).
         crop_mode: ``"bottom"`` or ``"center"``.
+        anchor_filter: drop LiDAR points seen through foreground edges, see
+            :class:`~oasis_modules.data.DepthCompletionDataset` (default: keep every point, as the paper).
 
     Raises:
         FileNotFoundError: if ``root`` or a needed folder or file is missing (the error names it).
@@ -97,11 +99,12 @@ class DepthFolder(DepthCompletionDataset):
         intrinsics: str | os.PathLike | np.ndarray | torch.Tensor | None = None,
         crop_size: tuple[int, int] | None = None,
         crop_mode: str = "center",
+        anchor_filter: object = None,
     ) -> None:
         self.root = check_root(root)
         if relative is None and (self.root / "relative").is_dir():
             relative = self.root / "relative"
-        super().__init__(relative, relative_space, crop_size, crop_mode)
+        super().__init__(relative, relative_space, crop_size, crop_mode, anchor_filter)
         check_positive(depth_scale, "depth_scale", allow_none=False)
         check_positive(gt_depth_scale, "gt_depth_scale")
         self.depth_scale = float(depth_scale)

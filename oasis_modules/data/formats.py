@@ -11,6 +11,9 @@
 | SUN RGB-D PNG | :func:`read_sun_depth` | bits rotated right by 3, then / 1000 m |
 | NYUv2 raw Kinect PGM | :func:`read_nyu_raw_depth` | little-endian disparity, ``351.3 / (1092.5 - v)`` m |
 | DIODE ``.npz`` | :func:`read_diode_depth` | float32 metres and a validity mask |
+
+Every reader names the file in its errors: a missing, empty, truncated or corrupt file (the PGM header parser is
+bounded by the file's length, so a cut header is an error, never a hang), a non-finite calibration entry.
 """
 
 from __future__ import annotations
@@ -18,10 +21,9 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from oasis_modules.data._io import read_depth_png
+from oasis_modules.data._io import _check_not_empty, _file_error, _imread, _read_text, read_depth_png
 
 __all__ = [
     "kitti_object_velo_to_camera",
@@ -52,19 +54,44 @@ def read_kitti_velodyne(path: str | os.PathLike) -> np.ndarray:
 
 
 def read_kitti_object_calib(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """The calibration of a KITTI object frame: ``P0``..``P3`` (3x4), ``R0_rect`` (3x3), ``Tr_velo_to_cam`` (3x4)."""
+    """The calibration of a KITTI object frame: ``P0``..``P3`` (3x4), ``R0_rect`` (3x3), ``Tr_velo_to_cam`` (3x4).
+
+    Every numeric entry must be finite (a NaN would project every point to nowhere); an entry that is not numbers
+    is skipped unless it is one of the three needed.
+
+    Raises:
+        FileNotFoundError: if the file does not exist.
+        ValueError: naming the file and the key, if ``P2``, ``R0_rect`` or ``Tr_velo_to_cam`` is missing, not
+            numbers or of the wrong size, or an entry holds NaN or inf.
+
+    """
     p = _existing(path)
-    shapes = {"R0_rect": (3, 3)}
+    shapes = {"P2": (3, 4), "R0_rect": (3, 3), "Tr_velo_to_cam": (3, 4)}
     out: dict[str, np.ndarray] = {}
-    for line in p.read_text().splitlines():
+    text: dict[str, str] = {}
+    for line in _read_text(p, "a KITTI object calibration file").splitlines():
         if ":" not in line:
             continue
         key, values = line.split(":", 1)
-        numbers = np.array([float(v) for v in values.split()], dtype=np.float64)
-        out[key.strip()] = numbers.reshape(shapes.get(key.strip(), (3, 4))) if numbers.size in (9, 12) else numbers
-    for key in ("P2", "R0_rect", "Tr_velo_to_cam"):
+        key = key.strip()
+        try:
+            numbers = np.array([float(v) for v in values.split()], dtype=np.float64)
+        except ValueError:
+            text[key] = values.strip()
+            continue
+        if not np.isfinite(numbers).all():
+            raise ValueError(f"{str(p)!r}: {key!r} must hold finite numbers, got non-finite values {values.split()}.")
+        out[key] = numbers.reshape(shapes.get(key, (3, 4))) if numbers.size in (9, 12) else numbers
+    for key, shape in shapes.items():
+        if key in text:
+            raise ValueError(f"{str(p)!r}: {key!r} must hold {shape[0] * shape[1]} numbers, got {text[key]!r}.")
         if key not in out:
             raise ValueError(f"{str(p)!r} has no {key} entry (a KITTI object calibration file is expected).")
+        if out[key].shape != shape:
+            raise ValueError(
+                f"{str(p)!r}: {key!r} must hold {shape[0] * shape[1]} numbers ({shape[0]}x{shape[1]}), got "
+                f"{out[key].size}."
+            )
     return out
 
 
@@ -129,11 +156,45 @@ def read_tum_depth(path: str | os.PathLike) -> np.ndarray:
 def read_sun_depth(path: str | os.PathLike) -> np.ndarray:
     """A SUN RGB-D / SUN3D depth PNG: the uint16 bits rotated right by 3 (``(v >> 3) | (v << 13)``), then mm."""
     p = _existing(path)
-    raw = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-    if raw is None or raw.dtype != np.uint16 or raw.ndim != 2:
-        raise ValueError(f"{str(p)!r} must be a 16-bit single-channel PNG (SUN RGB-D depth).")
+    raw = _imread(p)  # names the file if it is empty or undecodable
+    if raw.dtype != np.uint16 or raw.ndim != 2:
+        raise ValueError(
+            f"{str(p)!r} must be a 16-bit single-channel PNG (SUN RGB-D depth), got {raw.dtype} of shape {raw.shape}."
+        )
     rotated = (raw >> 3) | (raw << 13)
     return rotated.astype(np.float32) / 1000.0
+
+
+def _pnm_header(data: bytes, source: str, count: int = 4) -> tuple[list[bytes], int]:
+    """The first ``count`` header fields of a PNM file (``P5 width height maxval``) and where its payload starts.
+
+    Fields are separated by whitespace; a ``#`` starts a comment that runs to the end of the line. Every step moves
+    forward and stops at the end of ``data``, so an empty or cut header is a ``ValueError`` naming ``source``, never
+    an endless loop. The payload starts after the single whitespace byte that ends the last field.
+    """
+    fields: list[bytes] = []
+    pos, end = 0, len(data)
+    while len(fields) < count:
+        while pos < end and data[pos : pos + 1].isspace():
+            pos += 1
+        if pos < end and data[pos : pos + 1] == b"#":
+            newline = data.find(b"\n", pos)
+            pos = end if newline < 0 else newline + 1
+            continue
+        if pos >= end:
+            break
+        start = pos
+        while pos < end and not data[pos : pos + 1].isspace():
+            pos += 1
+        fields.append(data[start:pos])
+    if len(fields) < count:
+        raise ValueError(
+            f"{source} has a truncated PGM header: the file ends after {len(fields)} of the {count} header fields "
+            f"(magic, width, height, maxval): {fields!r}."
+        )
+    if pos >= end:
+        raise ValueError(f"{source} is truncated: the file ends right after the PGM header {fields!r}, with no pixels.")
+    return fields, pos + 1
 
 
 def read_nyu_raw_depth(path: str | os.PathLike) -> np.ndarray:
@@ -141,26 +202,33 @@ def read_nyu_raw_depth(path: str | os.PathLike) -> np.ndarray:
 
     The header says 16-bit (big-endian by the PGM specification) but the payload is little-endian. The value 2047
     means no return and decodes to 0. The map is in the depth camera's frame, not registered to the RGB.
+
+    Raises:
+        FileNotFoundError: if the file does not exist.
+        ValueError: naming the file, if it is empty, its header is cut or not a 16-bit binary PGM, or its pixel
+            data is shorter than the header says.
+
     """
     p = _existing(path)
+    _check_not_empty(p, "a 16-bit binary PGM (NYUv2 raw depth)")
     data = p.read_bytes()
-    fields, pos = [], 0
-    while len(fields) < 4:  # magic, width, height, maxval, with comments allowed
-        while data[pos : pos + 1].isspace():
-            pos += 1
-        if data[pos : pos + 1] == b"#":
-            pos = data.index(b"\n", pos) + 1
-            continue
-        end = pos
-        while not data[end : end + 1].isspace():
-            end += 1
-        fields.append(data[pos:end])
-        pos = end
-    pos += 1
-    if fields[0] != b"P5" or int(fields[3]) != 65535:
+    fields, pos = _pnm_header(data, repr(str(p)))
+    try:
+        w, h, maxval = int(fields[1]), int(fields[2]), int(fields[3])
+    except ValueError:
+        raise ValueError(
+            f"{str(p)!r}: the PGM width, height and maxval must be integers, got {fields[1:]!r}."
+        ) from None
+    if fields[0] != b"P5" or maxval != 65535:
         raise ValueError(f"{str(p)!r} is not a 16-bit binary PGM (got {fields[0]!r}, maxval {fields[3]!r}).")
-    w, h = int(fields[1]), int(fields[2])
-    raw = np.frombuffer(data[pos : pos + 2 * w * h], dtype="<u2").reshape(h, w).astype(np.float64)
+    if w < 1 or h < 1:
+        raise ValueError(f"{str(p)!r}: the PGM size must be positive, got {w} x {h}.")
+    size = len(data) - pos
+    if size < 2 * w * h:
+        raise ValueError(
+            f"{str(p)!r} is truncated: {size} bytes of pixel data for a {w} x {h} 16-bit image (expected {2 * w * h})."
+        )
+    raw = np.frombuffer(data, dtype="<u2", count=w * h, offset=pos).reshape(h, w).astype(np.float64)
     depth = np.where(raw < 2047, 351.3 / (1092.5 - raw), 0.0)
     return np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
 
@@ -171,10 +239,16 @@ def read_diode_depth(path: str | os.PathLike) -> np.ndarray:
     The mask must always be applied: DIODE stores values (up to hundreds of metres) where the scanner saw nothing.
     """
     p = _existing(path)
-    with np.load(p) as f:
-        if "depth" not in f or "mask" not in f:
-            raise ValueError(f"{str(p)!r} must hold 'depth' and 'mask' arrays, got {sorted(f.keys())}.")
-        depth, mask = np.squeeze(f["depth"]).astype(np.float32), np.squeeze(f["mask"]).astype(bool)
+    _check_not_empty(p, "a DIODE .npz with 'depth' and 'mask'")
+    try:
+        with np.load(p, allow_pickle=False) as f:
+            keys = sorted(f.keys())
+            if "depth" in keys and "mask" in keys:
+                depth, mask = np.squeeze(f["depth"]).astype(np.float32), np.squeeze(f["mask"]).astype(bool)
+    except Exception as err:  # noqa: BLE001 - zipfile, zlib, numpy and OS errors, re-raised naming the file
+        raise _file_error(p, "a DIODE .npz archive", err) from err
+    if "depth" not in keys or "mask" not in keys:
+        raise ValueError(f"{str(p)!r} must hold 'depth' and 'mask' arrays, got {keys}.")
     if depth.shape != mask.shape:
         raise ValueError(f"{str(p)!r}: depth {depth.shape} and mask {mask.shape} differ in shape.")
     return np.where(mask & np.isfinite(depth) & (depth > 0), depth, np.float32(0.0))

@@ -125,6 +125,8 @@ class KITTIDepthCompletion(DepthCompletionDataset):
             maps is looked up by the image's path relative to ``raw_root`` (``train`` / ``val``) or to the split's
             ``image`` folder (``depth_selection``).
         relative_space: the space of ``relative`` (``"disparity"`` or ``"depth"``).
+        anchor_filter: drop LiDAR points seen through foreground edges, see
+            :class:`~oasis_modules.data.DepthCompletionDataset` (default: keep every point, as the paper).
 
     Raises:
         FileNotFoundError: if ``root`` or a folder of the layout is missing (the error names the folder expected), or
@@ -161,8 +163,9 @@ class KITTIDepthCompletion(DepthCompletionDataset):
         lidar_to_camera: np.ndarray | torch.Tensor | None = None,
         relative: object = None,
         relative_space: str | None = None,
+        anchor_filter: object = None,
     ) -> None:
-        super().__init__(relative, relative_space, crop_size, "bottom")
+        super().__init__(relative, relative_space, crop_size, "bottom", anchor_filter)
         if split not in KITTI_SPLITS:
             raise ValueError(f"split must be one of {KITTI_SPLITS}, got {split!r}.")
         if isinstance(cameras, str) or not cameras or any(c not in _CAMERAS for c in cameras):

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from oasis_modules.data._base import DepthCompletionDataset, Frame
-from oasis_modules.data._io import check_dir, check_root
+from oasis_modules.data._io import _check_not_empty, _file_error, check_dir, check_root
 from oasis_modules.data.crop import NYU_CROP, NYU_SIZE
 
 __all__ = ["NYU_INTRINSICS", "NYU_SPLITS", "NYUv2DepthCompletion", "read_nyu_splits", "sample_sparse"]
@@ -29,6 +29,28 @@ def _h5py():
     except ImportError:  # pragma: no cover - h5py is a dependency
         raise ImportError("reading NYUv2 (.h5 / v7.3 .mat) needs h5py: pip install h5py") from None
     return h5py
+
+
+def _open_h5(path: Path, what: str):
+    """``h5py.File(path, "r")``; an empty, truncated or corrupt file is a ``ValueError`` naming the file."""
+    h5py = _h5py()
+    _check_not_empty(path, what)
+    try:
+        return h5py.File(path, "r")
+    except Exception as err:  # noqa: BLE001 - h5py's OSError carries no file name: re-raised naming it
+        raise _file_error(path, what, err) from err
+
+
+def _read_h5_frame(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """The ``rgb`` and ``depth`` arrays of one file of the preprocessed ``.h5`` layout; errors name the file."""
+    what = "an NYUv2 frame (HDF5 .h5 with 'rgb' and 'depth')"
+    with _open_h5(path, what) as f:
+        if "rgb" not in f or "depth" not in f:
+            raise ValueError(f"{str(path)!r} must hold 'rgb' and 'depth' ({_H5_LAYOUT}), has {list(f)}.")
+        try:
+            return np.asarray(f["rgb"]), np.asarray(f["depth"])
+        except Exception as err:  # noqa: BLE001 - a corrupt dataset: re-raised naming the file
+            raise _file_error(path, what, err) from err
 
 
 def read_nyu_splits(path: str | os.PathLike, count: int = 1449) -> dict[str, np.ndarray]:
@@ -61,15 +83,23 @@ def read_nyu_splits(path: str | os.PathLike, count: int = 1449) -> dict[str, np.
     if not p.is_file():
         raise FileNotFoundError(f"split_file {str(p)!r} does not exist.")
     h5py = _h5py()
+    _check_not_empty(p, "the NYU toolbox's splits.mat (a MATLAB file)")
     if h5py.is_hdf5(p):
-        with h5py.File(p, "r") as f:
-            raw = {k: np.asarray(f[k]) for k in ("trainNdxs", "testNdxs") if k in f}
+        what = "the NYU toolbox's splits.mat (a MATLAB v7.3 / HDF5 file)"
+        with _open_h5(p, what) as f:
+            try:
+                raw = {k: np.asarray(f[k]) for k in ("trainNdxs", "testNdxs") if k in f}
+            except Exception as err:  # noqa: BLE001 - a corrupt dataset: re-raised naming the file
+                raise _file_error(p, what, err) from err
     else:
         try:
             from scipy.io import loadmat
         except ImportError:  # pragma: no cover - scipy is a dev dependency
             raise ImportError(f"reading {str(p)!r} (a MATLAB v5 file) needs scipy: pip install scipy") from None
-        mat = loadmat(p)
+        try:
+            mat = loadmat(p)
+        except Exception as err:  # noqa: BLE001 - scipy raises ValueError, OSError, MatReadError...: name the file
+            raise _file_error(p, "the NYU toolbox's splits.mat (a MATLAB v5 file)", err) from err
         raw = {k: mat[k] for k in ("trainNdxs", "testNdxs") if k in mat}
     out = {}
     for split, name in (("train", "trainNdxs"), ("test", "testNdxs")):
@@ -205,7 +235,7 @@ class NYUv2DepthCompletion(DepthCompletionDataset):
         h5py = _h5py()
         if not h5py.is_hdf5(self._mat):
             raise ValueError(f"{str(self._mat)!r} is not a MATLAB v7.3 (HDF5) file, as nyu_depth_v2_labeled.mat is.")
-        with h5py.File(self._mat, "r") as f:
+        with _open_h5(self._mat, f"{_MAT_NAME} (a MATLAB v7.3 / HDF5 file)") as f:
             for name, ndim in (("images", 4), ("depths", 3)):
                 if name not in f or f[name].ndim != ndim:
                     got = "missing" if name not in f else f"shape {f[name].shape}"
@@ -242,22 +272,22 @@ class NYUv2DepthCompletion(DepthCompletionDataset):
         # One open file per worker process: h5py handles must not cross a fork.
         pid = os.getpid()
         if self._file is None or self._file[0] != pid:
-            self._file = (pid, _h5py().File(self._mat, "r"))
+            self._file = (pid, _open_h5(self._mat, f"{_MAT_NAME} (a MATLAB v7.3 / HDF5 file)"))
         return self._file[1]
 
     def _load(self, index: int) -> Frame:
         if self.layout == "mat":
             f = self._handle()
             i = int(self._indices[index])
-            rgb = np.asarray(f["images"][i]).transpose(2, 1, 0)  # (3, W, H) -> (H, W, 3)
-            depth = np.asarray(f["depths"][i]).T
             path = self._mat
+            try:
+                rgb = np.asarray(f["images"][i]).transpose(2, 1, 0)  # (3, W, H) -> (H, W, 3)
+                depth = np.asarray(f["depths"][i]).T
+            except Exception as err:  # noqa: BLE001 - a corrupt dataset: re-raised naming the file
+                raise _file_error(path, f"frame {i + 1} of {_MAT_NAME}", err) from err
         else:
             path = self._paths[index]
-            with _h5py().File(path, "r") as f:
-                if "rgb" not in f or "depth" not in f:
-                    raise ValueError(f"{str(path)!r} must hold 'rgb' and 'depth' ({_H5_LAYOUT}), has {list(f)}.")
-                rgb, depth = np.asarray(f["rgb"]), np.asarray(f["depth"])
+            rgb, depth = _read_h5_frame(path)
             if rgb.ndim == 3 and rgb.shape[0] == 3:
                 rgb = rgb.transpose(1, 2, 0)
         key = self.keys[index]

@@ -1,8 +1,10 @@
 """Loading Depth Anything V2 checkpoints from local files into a frozen model, and rewriting them as safetensors.
 
-The file is read by :func:`~oasis_modules.mde.read_state_dict` (safely: nothing is fetched from a hub, and a pickle
-with code in it is refused before any of it runs), the encoder is detected from the shapes, and every key is checked
-against the model before the weights are loaded with ``strict=True``.
+The file is read by :func:`~oasis_modules.mde.read_state_dict` (safely: nothing is fetched from a hub, a pickle
+with code in it is refused before any of it runs, a file that declares far more data than any Depth Anything V2
+checkpoint is refused before it is inflated, and a NaN, inf or bit-flipped weight is refused with its key), the
+encoder is detected from the shapes, and every key is checked against the model before the weights are loaded with
+``strict=True``.
 """
 
 from __future__ import annotations
@@ -179,8 +181,10 @@ def load_depth_anything_v2(
 
     Raises:
         FileNotFoundError: if the file does not exist.
-        CheckpointError: if the file is unsafe, unreadable, fails the checksum, holds another encoder than the one
-            named, does not fit the model, or says it is of another kind.
+        CheckpointError: if the file is unsafe (a pickle with code: the error names the global it asked for),
+            declares more data than any Depth Anything V2 checkpoint, is unreadable, fails the checksum, holds a
+            non-finite or implausibly large weight (the error names the first few keys and the count), holds
+            another encoder than the one named, does not fit the model, or says it is of another kind.
         ValueError: on a bad ``encoder``, ``kind``, ``max_depth``, ``device`` or ``dtype``.
 
     Examples:

@@ -3,16 +3,26 @@
 Nothing is fetched from a hub. A PyTorch pickle is read only through ``torch.load(..., weights_only=True)``, which
 rebuilds tensors and plain containers and refuses any other object, so a file with code in it is rejected before
 any of that code runs.
+
+Before a file is parsed, the sizes it declares are checked: a zip checkpoint's central directory (read without
+inflating anything), a safetensors header against the size of the file. A file that declares more than
+:data:`MAX_CHECKPOINT_BYTES`, or whose compressed entries would inflate to more than :data:`MAX_INFLATED_BYTES`, is
+refused. After it is read, every floating-point tensor is checked (one pass, no copy) for NaN, inf and values beyond
+:data:`MAX_ABS_WEIGHT`, which bit-flipped data and diverged training runs give and which a trained network never has.
 """
 
 from __future__ import annotations
 
+import _compat_pickle
 import hashlib
 import json
+import math
 import os
 import pickle
+import pickletools
 import re
 import warnings
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,7 +34,27 @@ from safetensors.torch import load_file
 from oasis_modules.mde.depth_anything import DEPTH_ANYTHING_V2_CONFIGS, KINDS
 from oasis_modules.mde.hf_layout import from_transformers_layout, is_transformers_layout
 
-__all__ = ["CheckpointError", "file_sha256", "read_state_dict"]
+__all__ = [
+    "MAX_ABS_WEIGHT",
+    "MAX_CHECKPOINT_BYTES",
+    "MAX_INFLATED_BYTES",
+    "CheckpointError",
+    "file_sha256",
+    "read_state_dict",
+]
+
+MAX_CHECKPOINT_BYTES = 6 << 30
+"""The most data a checkpoint may declare: 6 GiB. The largest Depth Anything V2 model, ViT-G (1.26 B parameters), is
+about 5.0 GB in float32; ViT-L, the largest released one, 1.34 GB."""
+
+MAX_INFLATED_BYTES = 2 << 30
+"""The most the compressed entries of a zip checkpoint may inflate to: 2 GiB. ``torch.save`` stores its entries
+uncompressed, so only an archive made by other means has compressed ones; 2 GiB is above the largest released
+checkpoint (ViT-L, 1.34 GB); a zip bomb of a few MiB declares more."""
+
+MAX_ABS_WEIGHT = 1e10
+"""The largest magnitude a loaded floating-point value may have. Trained weights are of order one; a flipped top
+exponent bit multiplies a float32 below 2 by 2**128 (and makes one between 1 and 2 inf or NaN)."""
 
 _TORCH_SUFFIXES = (".pth", ".pt", ".bin", ".ckpt")
 _SAFETENSORS = ".safetensors"
@@ -33,7 +63,21 @@ _PREFIXES = ("module.", "model.")  # DDP and Lightning-style wrappers, stripped 
 _WIDTH_KEYS = ("pretrained.cls_token", "backbone.embeddings.cls_token")
 _NAME_MAX_DEPTH = {"hypersim": 20.0, "vkitti": 80.0}  # the official metric file names carry their dataset
 _V1_NAME = re.compile(r"depth_anything_vit[slbg]14")
-_CODE_SIGNS = re.compile(r"global|reduce|class|function|build|object", re.IGNORECASE)
+_SHOWN = 3  # bad tensors named in an error
+_ZIP_MAGIC = b"PK\x03\x04"  # how torch.load tells its zip format from the legacy one
+_SAFETENSORS_MAX_HEADER = 100_000_000  # the safetensors library's own limit
+_SAFETENSORS_ITEMSIZE = {"F64": 8, "I64": 8, "U64": 8, "C64": 8, "F32": 4, "I32": 4, "U32": 4, "F16": 2, "BF16": 2}
+_SAFETENSORS_ITEMSIZE.update({"I16": 2, "U16": 2, "I8": 1, "U8": 1, "BOOL": 1, "F8_E4M3": 1, "F8_E5M2": 1})
+# torch's messages for a refused global, and the lines of advice in them that are not repeated (to load it unsafely)
+_REFUSED_GLOBAL = re.compile(r"GLOBAL (\S+) (?:was not an allowed global|whose module \S+ is blocked)")
+_TORCH_ADVICE = re.compile(r"weights.only|trust|Check the documentation|Please file an issue|safe_globals", re.I)
+# what a pickle can call to run code: refused by weights_only loading, named as such in the error
+_CODE_MODULES = {"os", "sys", "subprocess", "shutil", "socket", "ctypes", "importlib", "runpy", "pty", "code", "pdb"}
+_CODE_MODULES |= {"multiprocessing", "pickle", "_pickle", "marshal", "types", "webbrowser", "timeit", "asyncio", "io"}
+_CODE_BUILTINS = {"eval", "exec", "compile", "__import__", "getattr", "setattr", "delattr", "open", "breakpoint"}
+_CODE_BUILTINS |= {"input", "globals", "vars", "execfile", "apply"}
+_STRING_OPS = {"STRING", "BINSTRING", "SHORT_BINSTRING", "UNICODE", "BINUNICODE", "SHORT_BINUNICODE", "BINUNICODE8"}
+_NEUTRAL_OPS = {"FRAME", "PROTO", "MEMOIZE", "PUT", "BINPUT", "LONG_BINPUT", "MARK"}
 
 
 class CheckpointError(ValueError):
@@ -96,26 +140,119 @@ def _unwrap(obj: Any, source: str) -> dict[str, torch.Tensor]:
     return sd
 
 
+def _python3_name(module: str, name: str) -> str:
+    """The dotted name of a pickled global as Python 3 knows it (protocol 2 writes some under their Python 2 names)."""
+    module, name = _compat_pickle.NAME_MAPPING.get(
+        (module, name), (_compat_pickle.IMPORT_MAPPING.get(module, module), name)
+    )
+    return f"{'os' if module in ('posix', 'nt') else module}.{name}"
+
+
+def _torch_global(text: str) -> str | None:
+    """The global that torch's restricted unpickler refused, from its message (``GLOBAL eval`` means a builtin)."""
+    match = _REFUSED_GLOBAL.search(text)
+    if match is None:
+        return None
+    module, _, name = match.group(1).rpartition(".")
+    return _python3_name(module or "builtins", name)
+
+
+def _scan_globals(f: Any, found: list[str]) -> None:
+    """Add the globals one pickle names to ``found``, from its opcodes alone (nothing is built, nothing is run)."""
+    pushed: list[str | None] = []
+    memo: dict[int, str | None] = {}
+    for op, arg, _ in pickletools.genops(f):
+        if op.name == "GLOBAL":
+            module, _, name = str(arg).partition(" ")
+            found.append(_python3_name(module, name))
+        elif op.name == "STACK_GLOBAL" and len(pushed) >= 2 and None not in pushed[-2:]:
+            found.append(_python3_name(str(pushed[-2]), str(pushed[-1])))
+        elif op.name == "MEMOIZE" or op.name.endswith("PUT"):
+            memo[len(memo) if arg is None else arg] = pushed[-1] if pushed else None
+        elif op.name in _STRING_OPS:
+            pushed.append(arg.decode("latin-1") if isinstance(arg, bytes) else str(arg))
+        elif op.name.endswith("GET"):
+            pushed.append(memo.get(arg))
+        elif op.name not in _NEUTRAL_OPS:
+            pushed.append(None)
+
+
+def _pickled_global(path: Path) -> str | None:
+    """The first global a torch file's pickle names that weights-only loading does not build, or ``None``.
+
+    For the files torch's unpickler stops on before it reaches a global (a pickle of protocol 4 or more, whose first
+    opcode it does not know): their opcodes are parsed, never executed.
+    """
+    found: list[str] = []
+    try:
+        with open(path, "rb") as raw:
+            zipped = raw.read(4) == _ZIP_MAGIC
+        if zipped:  # the sizes were checked before: data.pkl is no bomb
+            with (
+                zipfile.ZipFile(path) as archive,
+                archive.open(next(n for n in archive.namelist() if n.endswith("data.pkl"))) as f,
+            ):
+                _scan_globals(f, found)
+        else:
+            with open(path, "rb") as f:
+                for _ in range(4):  # the legacy format is a magic number, a version, system info, then the data
+                    _scan_globals(f, found)
+    except Exception:  # a diagnosis only: what cannot be parsed is reported as an unreadable file
+        pass
+    return next((g for g in found if not _built_by_torch(g)), None)
+
+
+def _built_by_torch(name: str) -> bool:
+    """Whether ``torch.load(weights_only=True)`` builds the global ``name`` (tensors, storages, plain containers)."""
+    try:
+        from torch._weights_only_unpickler import _get_allowed_globals, _get_user_allowed_globals
+    except ImportError:  # a torch without these private helpers
+        return name.startswith("torch.") or name in ("collections.OrderedDict", "_codecs.encode", "builtins.set")
+    return name in _get_allowed_globals() or name in _get_user_allowed_globals()
+
+
+def _refusal(path: Path, name: str) -> str:
+    module, _, attr = name.rpartition(".")
+    if module.split(".")[0] in _CODE_MODULES or (module == "builtins" and attr in _CODE_BUILTINS):
+        what = f"it is a pickle that wants to call {name}, which can run any code"
+    else:
+        what = (
+            f"it is a pickle that asks for {name}, which is not a tensor or a plain container (building any other "
+            "object from a pickle can run code)"
+        )
+    return (
+        f"{str(path)!r} was refused: {what}. Nothing in it was run. Weights are read as tensors and plain containers "
+        "only: re-save them where they were made, as torch.save(model.state_dict(), ...) or as .safetensors."
+    )
+
+
+def _torch_detail(text: str) -> str:
+    """The reason torch gives for refusing a file, without its advice to load the file unsafely."""
+    if "legacy .tar format" in text:
+        return "it is in the legacy .tar format of early torch.save releases, which cannot be read safely"
+    text = text.split("WeightsUnpickler error:")[-1]
+    kept = [s.strip() for s in re.split(r"\n|(?<=\.)\s+", text) if s.strip() and not _TORCH_ADVICE.search(s)]
+    return " ".join(kept) or "no reason given"
+
+
 def _load_torch(path: Path) -> Any:
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # a pickle of a newer protocol than torch.save's: explained by the error
+            warnings.filterwarnings("ignore", message="Detected pickle protocol", category=UserWarning)
+            return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as err:
-        # The restricted unpickler explains itself on its "WeightsUnpickler error:" line; an object it will not
-        # build (a global, a reduce call) is what a pickle with code needs, anything else is a broken file.
-        text = str(err)
-        detail = text.split("WeightsUnpickler error:", 1)[-1].strip().splitlines()[0] if text else ""
-        detail = detail.split(" was not an allowed global")[0]
-        if not _CODE_SIGNS.search(detail):
-            raise CheckpointError(
-                f"{str(path)!r} could not be read as a PyTorch checkpoint (not a torch.save file, or corrupt): {detail}"
-            ) from None
+        # The restricted unpickler names the global it refused; a file it stops on earlier is parsed for one.
+        name = _torch_global(str(err)) or _pickled_global(path)
+        if name is not None:
+            raise CheckpointError(_refusal(path, name)) from None
         raise CheckpointError(
-            f"{str(path)!r} was refused: it is a pickle that holds objects other than tensors and plain containers "
-            f"({detail}), and such objects can run code when unpickled. Nothing in it was run. Re-save the "
-            "weights where they were made, as torch.save(model.state_dict(), ...) or as .safetensors."
+            f"{str(path)!r} could not be read as a PyTorch checkpoint (not a torch.save file, or corrupt): "
+            f"{_torch_detail(str(err))}"
         ) from None
     except (RuntimeError, EOFError, OSError, ValueError, KeyError) as err:
-        raise CheckpointError(f"{str(path)!r} could not be read as a PyTorch checkpoint: {err}") from None
+        raise CheckpointError(
+            f"{str(path)!r} could not be read as a PyTorch checkpoint: {_torch_detail(str(err))}"
+        ) from None
 
 
 def _load_safetensors(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
@@ -125,6 +262,126 @@ def _load_safetensors(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, st
         return load_file(str(path), device="cpu"), metadata
     except (SafetensorError, OSError, ValueError) as err:
         raise CheckpointError(f"{str(path)!r} could not be read as safetensors: {err}") from None
+
+
+def _zip_data_size(path: Path, on_disk: int) -> int:
+    """The uncompressed size a zip checkpoint declares, from its central directory (nothing is inflated)."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            entries = archive.infolist()
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, ValueError) as err:
+        raise CheckpointError(
+            f"{str(path)!r} is a zip archive (as torch.save writes) that cannot be read: {err}"
+        ) from None
+    for e in entries:
+        if e.compress_type == zipfile.ZIP_STORED and e.file_size != e.compress_size:
+            raise CheckpointError(
+                f"{str(path)!r} is corrupt: its entry {e.filename!r} declares {e.file_size:,} bytes but stores "
+                f"{e.compress_size:,}."
+            )
+    inflated = sum(e.file_size for e in entries if e.compress_type != zipfile.ZIP_STORED)
+    if inflated > MAX_INFLATED_BYTES:
+        raise CheckpointError(
+            f"{str(path)!r} was refused before it was inflated: its compressed entries would inflate to {inflated:,} "
+            f"bytes from {on_disk:,} bytes on disk, more than the {MAX_INFLATED_BYTES:,} allowed (MAX_INFLATED_BYTES). "
+            "torch.save does not compress, and the largest released Depth Anything V2 checkpoint (ViT-L) is about "
+            "1.34 GB: this is a zip bomb, or no checkpoint."
+        )
+    return sum(e.file_size for e in entries)
+
+
+def _safetensors_data_size(path: Path, on_disk: int) -> int:
+    """The tensor data a safetensors header declares, checked against the size of the file and each tensor's shape."""
+    with open(path, "rb") as f:
+        head = f.read(8)
+        n = int.from_bytes(head, "little") if len(head) == 8 else -1
+        if not 0 <= n <= min(on_disk - 8, _SAFETENSORS_MAX_HEADER):
+            raise CheckpointError(
+                f"{str(path)!r} could not be read as safetensors: it declares a header of {max(n, 0):,} bytes, but "
+                f"the file has {on_disk:,} bytes (a safetensors header is at most {_SAFETENSORS_MAX_HEADER:,})."
+            )
+        blob = f.read(n)
+    try:
+        header = json.loads(blob)
+    except ValueError as err:
+        raise CheckpointError(
+            f"{str(path)!r} could not be read as safetensors: its header is not JSON ({err})."
+        ) from None
+    if not isinstance(header, dict):
+        raise CheckpointError(
+            f"{str(path)!r} could not be read as safetensors: its header is a {type(header).__name__}."
+        )
+    end = 0
+    for name, info in header.items():
+        if name == "__metadata__":
+            continue
+        try:
+            begin, stop = (int(x) for x in info["data_offsets"])
+            shape, dtype = [int(d) for d in info["shape"]], str(info["dtype"])
+        except (KeyError, TypeError, ValueError):
+            raise CheckpointError(f"{str(path)!r} is corrupt: the header entry of {name!r} is malformed.") from None
+        needed = math.prod(shape) * _SAFETENSORS_ITEMSIZE.get(dtype, 0)
+        if begin < 0 or stop < begin or (dtype in _SAFETENSORS_ITEMSIZE and needed != stop - begin):
+            raise CheckpointError(
+                f"{str(path)!r} is corrupt: tensor {name!r} of shape {shape} and dtype {dtype} needs {needed:,} bytes, "
+                f"but its data_offsets [{begin}, {stop}] give {stop - begin:,}."
+            )
+        end = max(end, stop)
+    held = on_disk - 8 - n
+    if end != held:
+        raise CheckpointError(
+            f"{str(path)!r} declares {end:,} bytes of tensor data after its header, but holds {held:,}: the file is "
+            "truncated, or was changed."
+        )
+    return end
+
+
+def _check_declared_size(path: Path) -> None:
+    """Refuse a file that declares far more data than any Depth Anything V2 checkpoint, before it is parsed."""
+    on_disk = path.stat().st_size
+    if path.suffix.lower() == _SAFETENSORS:
+        declared, verb = _safetensors_data_size(path, on_disk), "declares"
+    else:
+        with open(path, "rb") as f:
+            zipped = f.read(4) == _ZIP_MAGIC
+        declared, verb = (_zip_data_size(path, on_disk), "declares") if zipped else (on_disk, "holds")
+    if declared > MAX_CHECKPOINT_BYTES:
+        raise CheckpointError(
+            f"{str(path)!r} {verb} {declared:,} bytes of data, more than the {MAX_CHECKPOINT_BYTES:,} bytes allowed "
+            "for a checkpoint (MAX_CHECKPOINT_BYTES; the largest Depth Anything V2 model, ViT-G, is about 5.0 GB in "
+            "float32): it is no Depth Anything V2 checkpoint."
+        )
+
+
+def _bad_values(t: torch.Tensor) -> str:
+    t = t if t.element_size() > 1 else t.float()  # float8 lacks some kernels; wider types keep their own range
+    nan = int(torch.isnan(t).sum())
+    inf = int(torch.isinf(t).sum())
+    big = int((torch.isfinite(t) & (t.abs() > MAX_ABS_WEIGHT)).sum())
+    counts = [f"{nan} NaN"] * bool(nan) + [f"{inf} inf"] * bool(inf) + [f"{big} beyond ±{MAX_ABS_WEIGHT:g}"] * bool(big)
+    return f"{t.numel()} values: {', '.join(counts)}"
+
+
+def _check_finite(sd: dict[str, torch.Tensor], source: str) -> None:
+    """Refuse a state dict with a NaN, an inf or a value beyond :data:`MAX_ABS_WEIGHT` (one pass, no copy)."""
+    bad = []
+    for k, t in sd.items():
+        if not t.is_floating_point() or t.numel() == 0:
+            continue
+        try:
+            lo, hi = torch.aminmax(t)
+        except (RuntimeError, NotImplementedError):  # dtypes without aminmax (float8): widened, one at a time
+            lo, hi = torch.aminmax(t.float())
+        if not -MAX_ABS_WEIGHT <= float(lo) <= float(hi) <= MAX_ABS_WEIGHT:  # false for NaN
+            bad.append(k)
+    if bad:
+        shown = "; ".join(f"{k} ({_bad_values(sd[k])})" for k in bad[:_SHOWN])
+        more = f"; and {len(bad) - _SHOWN} more" if len(bad) > _SHOWN else ""
+        raise CheckpointError(
+            f"{source} is corrupt: {len(bad)} of {len(sd)} tensors hold values that are not finite or beyond "
+            f"±{MAX_ABS_WEIGHT:g}, which no trained weight has (bit-flipped data, or a diverged training run; these "
+            f"weights give NaN output): {shown}{more}."
+        )
 
 
 def _hf_config_hints(path: Path, sd: dict[str, torch.Tensor]) -> _Hints:
@@ -186,6 +443,7 @@ def _read(path: str | os.PathLike, sha256: str | None) -> tuple[dict[str, torch.
     suffix = p.suffix.lower()
     if suffix not in (*_TORCH_SUFFIXES, _SAFETENSORS):
         raise CheckpointError(f"checkpoint {str(p)!r} must end in one of {(*_TORCH_SUFFIXES, _SAFETENSORS)}.")
+    _check_declared_size(p)
     if sha256 is not None:
         expected = str(sha256).strip().lower()
         if not re.fullmatch(r"[0-9a-f]{64}", expected):
@@ -198,6 +456,7 @@ def _read(path: str | os.PathLike, sha256: str | None) -> tuple[dict[str, torch.
         sd, hints = _unwrap(tensors, repr(str(p))), _metadata_hints(metadata)
     else:
         sd, hints = _unwrap(_load_torch(p), repr(str(p))), _Hints()
+    _check_finite(sd, repr(str(p)))
     if is_transformers_layout(sd):
         hints = _hf_config_hints(p, sd) if not hints.strong else hints
         sd = from_transformers_layout(sd)
@@ -210,7 +469,9 @@ def read_state_dict(path: str | os.PathLike, *, sha256: str | None = None) -> di
     """Read a checkpoint file safely into a state dict in the official ``pretrained.*`` / ``depth_head.*`` layout.
 
     ``.pth`` / ``.pt`` / ``.bin`` / ``.ckpt`` go through ``torch.load(map_location="cpu", weights_only=True)``,
-    ``.safetensors`` through safetensors. ``{"model": ...}`` and ``{"state_dict": ...}`` wrappers and DDP
+    ``.safetensors`` through safetensors. Before it is parsed, the sizes the file declares are checked
+    (:data:`MAX_CHECKPOINT_BYTES`, :data:`MAX_INFLATED_BYTES`); after, every floating-point tensor is checked to be
+    finite and within :data:`MAX_ABS_WEIGHT`. ``{"model": ...}`` and ``{"state_dict": ...}`` wrappers and DDP
     ``module.`` prefixes are removed; a transformers-layout file is converted
     (:func:`~oasis_modules.mde.hf_layout.from_transformers_layout`). The keys are not checked against a model here.
 
@@ -223,8 +484,10 @@ def read_state_dict(path: str | os.PathLike, *, sha256: str | None = None) -> di
 
     Raises:
         FileNotFoundError: if the file does not exist.
-        CheckpointError: on an unsupported suffix, a wrong checksum, a pickle with code (refused, not run), an
-            unreadable file, or content that is not a state dict of tensors.
+        CheckpointError: on an unsupported suffix, a wrong checksum, a file that declares more data than any Depth
+            Anything V2 checkpoint (or inconsistent sizes), a pickle with code (refused, not run; the error names
+            the global it asked for), an unreadable file, content that is not a state dict of tensors, or a tensor
+            with a NaN, an inf or a value beyond :data:`MAX_ABS_WEIGHT` (the error names the first few).
 
     """
     return _read(path, sha256)[0]

@@ -1,0 +1,298 @@
+"""Occlusion-aware anchors on the real samples: what dropping the see-through LiDAR points changes, and what it costs.
+
+:func:`oasis_modules.anchors.trusted_anchors` drops the points a LiDAR behind the camera sees past a foreground
+edge (``docs/anchors.md``). Filtering here means setting the dropped points of ``sparse`` to 0 before a method runs.
+On the real samples of ``../shared/data`` only (``benchmarks/real_samples.py``):
+
+* **KITTI-DC** frames 5 and 82, in the 1216x352 bottom crop and the full 1242x375 frame (real LiDAR, real
+  semi-dense ground truth, the leak-free surrogate map of the task): the Poisson prior, the Laplace fill and the
+  nearest fill with (a) all points, (b) the filter with its defaults (no calibration), (c) the filter with the
+  calibration (K, KITTI's LiDAR offset) and (d) the oracle filter (every point with a ground truth more than 1 m
+  nearer than it), with the morphological fill (IP-Basic style) on all points as the reference. Besides the errors:
+  how many points were dropped, the share of them with a ground truth value, the share of those the ground truth
+  says were right (within 0.5 m) and how many of the oracle's bad points the filter caught.
+* **Exact samples**, where every point is right: KITTI object (LiDAR hold-out), NYUv2 and DIODE at 500 points (the
+  tasks as given) and at 4 % of the pixels: what the filter's defaults cost; for NYUv2 / DIODE also the drop count
+  with ``lidar_offset=None`` (a sensor at the camera centre, the right setting there: nothing is dropped).
+* A **sensitivity check** (not a tuning: the defaults come from the geometry) on the KITTI-DC crop and DIODE at 4 %:
+  ``min_parallax`` 0.5 / 1 / 2 px and ``window`` 3 / 5 / 7; one timing line (median of 5, one thread).
+
+The errors are deterministic (no timing noise): RMSE and MAE in mm over the pixels with a ground truth, per frame.
+
+Run: ``OMP_NUM_THREADS=1 python benchmarks/bench_anchors.py [--json PATH]`` (about a minute on one core).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import statistics
+import sys
+import time
+
+import torch
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from real_samples import SHARED, _t, real_tasks  # noqa: E402
+
+from lightning_app.writer import atomic_write  # noqa: E402
+from oasis_modules import PoissonPrior  # noqa: E402
+from oasis_modules.anchors import KITTI_LIDAR_OFFSET, trusted_anchors  # noqa: E402
+from oasis_modules.baselines import laplace_fill, morphological_fill, nearest_fill  # noqa: E402
+from oasis_modules.data._io import read_depth_png  # noqa: E402
+from oasis_modules.synthetic import surrogate_relative_map, uniform_samples  # noqa: E402
+
+F_KITTI = 721.5377
+K_CROP = torch.tensor([[F_KITTI, 0.0, 596.5593], [0.0, F_KITTI, 149.854], [0.0, 0.0, 1.0]])
+K_FULL = torch.tensor([[F_KITTI, 0.0, 609.5593], [0.0, F_KITTI, 172.854], [0.0, 0.0, 1.0]])
+SENSITIVITY = ((5, 0.5), (5, 1.0), (5, 2.0), (3, 1.0), (7, 1.0))
+PAIR = ("Poisson prior", "Laplace fill")
+
+
+def _methods(d_max: float, relative: torch.Tensor) -> dict:
+    prior = PoissonPrior(space="disparity", d_max=d_max)
+    return {"Poisson prior": lambda s: prior(relative, s).clamp(0, d_max), "Laplace fill": laplace_fill,
+            "nearest fill": nearest_fill}  # fmt: skip
+
+
+def _score(pred: torch.Tensor, gt: torch.Tensor) -> tuple[float, float]:
+    """RMSE and MAE in mm over the pixels with a ground truth."""
+    e = (pred.double() - gt.double())[gt > 0]
+    return 1e3 * e.pow(2).mean().sqrt().item(), 1e3 * e.abs().mean().item()
+
+
+def _keep(s: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+    return torch.where(keep, s, torch.zeros_like(s))
+
+
+def _table(head: list[str], rows: list[list], text: int) -> str:
+    """A Markdown table: the first ``text`` columns left-aligned, the others right-aligned."""
+    rule = ["---"] * text + ["---:"] * (len(head) - text)
+    return "\n".join("| " + " | ".join(str(c) for c in r) + " |" for r in [head, rule, *rows])
+
+
+def _kitti_frames(root: pathlib.Path) -> list[dict]:
+    """Frames 5 and 82: the crop of ``real_tasks`` and the full frame (same surrogate recipe and seed)."""
+    frames = [dict(t, view="crop", K=K_CROP) for t in real_tasks(root, sets=("kitti_dc",))]
+    for i, frame in enumerate(("0000000005", "0000000082")):
+        sparse, gt = (
+            _t(read_depth_png(root / "kitti_dc" / d / f"{frame}.png", 256.0)) for d in ("velodyne_raw", "groundtruth")
+        )
+        frames.append(dict(name=frame, view="full", K=K_FULL, sparse=sparse, gt=gt, d_max=80.0, seed=i,
+                           relative=surrogate_relative_map(sparse, 1.0, i)))  # fmt: skip
+    return frames
+
+
+def point_rows(frames: list[dict]) -> list[dict]:
+    """Per KITTI-DC frame: LiDAR points, those with a ground truth, and those more than 1 m off it, either way."""
+    rows = []
+    for t in frames:
+        s, gt = t["sparse"], t["gt"]
+        both = (s > 0) & (gt > 0)
+        n, far, near = int(both.sum()), int((both & (s - gt > 1.0)).sum()), int((both & (gt - s > 1.0)).sum())
+        rows.append({"view": t["view"], "frame": t["name"], "points": int((s > 0).sum()), "with_gt": n,
+                     "farther_1m": far, "nearer_1m": near})  # fmt: skip
+    return rows
+
+
+def kitti_rows(frames: list[dict]) -> list[dict]:
+    """Every method x filter on every KITTI-DC frame, with the filter's statistics against the ground truth."""
+    rows = []
+    for t in frames:
+        s, gt = t["sparse"], t["gt"]
+        valid, has_gt = s > 0, gt > 0
+        bad = valid & has_gt & (s - gt > 1.0)
+        masks = {"all": valid, "filter (defaults)": trusted_anchors(s),
+                 "filter (calibration)": trusted_anchors(s, intrinsics=t["K"], lidar_offset=KITTI_LIDAR_OFFSET),
+                 "oracle (GT > 1 m nearer)": valid & ~bad}  # fmt: skip
+        base = {}
+        for kind, keep in masks.items():
+            drop = valid & ~keep
+            stats = {"points": int(valid.sum()), "dropped": int(drop.sum()), "with_gt": int((drop & has_gt).sum()),
+                     "right": int((drop & has_gt & ((s - gt).abs() < 0.5)).sum()), "caught": int((drop & bad).sum()),
+                     "bad": int(bad.sum())}  # fmt: skip
+            for name, method in _methods(t["d_max"], t["relative"]).items():
+                rmse, mae = _score(method(_keep(s, keep)), gt)
+                b = base.setdefault(name, (rmse, mae))
+                rows.append({"view": t["view"], "frame": t["name"], "method": name, "anchors": kind, "rmse_mm": rmse,
+                             "mae_mm": mae, "rmse_ratio": rmse / b[0], "mae_ratio": mae / b[1], **stats})  # fmt: skip
+        rmse, mae = _score(morphological_fill(s, d_max=100.0), gt)
+        rows.append({"view": t["view"], "frame": t["name"], "method": "morphological fill",
+                     "anchors": "all (reference)", "rmse_mm": rmse, "mae_mm": mae})  # fmt: skip
+    return rows
+
+
+def _pct(a: int, b: int) -> str:
+    return f"{a} ({100 * a / b:.0f} %)" if b else "0"
+
+
+def format_kitti(rows: list[dict]) -> str:
+    head = ["view", "frame", "method", "anchors", "RMSE [mm]", "MAE [mm]", "RMSE ratio", "MAE ratio", "dropped",
+            "with GT", "GT-right (< 0.5 m)", "oracle's bad caught"]  # fmt: skip
+    cells = []
+    for r in rows:
+        c = [r["view"], r["frame"], r["method"], r["anchors"], f"{r['rmse_mm']:.1f}", f"{r['mae_mm']:.1f}"]
+        if "dropped" not in r:  # the morphological reference
+            c += [""] * 6
+        else:
+            c += [f"{r['rmse_ratio']:.4f}", f"{r['mae_ratio']:.4f}", r["dropped"]]
+            stats = [_pct(r["with_gt"], r["dropped"]), _pct(r["right"], r["with_gt"]), f"{r['caught']} / {r['bad']}"]
+            c += [""] * 3 if r["anchors"] == "all" else stats
+        cells.append(c)
+    return _table(head, cells, 4)
+
+
+def format_kitti_summary(rows: list[dict]) -> str:
+    head = ["view", "method", "anchors", "mean RMSE [mm]", "mean MAE [mm]", "mean RMSE ratio", "mean MAE ratio"]
+    cells = []
+    for key in dict.fromkeys((r["view"], r["method"], r["anchors"]) for r in rows):
+        mine = [r for r in rows if (r["view"], r["method"], r["anchors"]) == key]
+        mean = {k: statistics.fmean(r[k] for r in mine) for k in ("rmse_mm", "mae_mm", "rmse_ratio", "mae_ratio")
+                if k in mine[0]}  # fmt: skip
+        ratios = [f"{mean[k]:.4f}" if k in mean else "" for k in ("rmse_ratio", "mae_ratio")]
+        cells.append([*key, f"{mean['rmse_mm']:.1f}", f"{mean['mae_mm']:.1f}", *ratios])
+    return _table(head, cells, 3)
+
+
+def exact_tasks(root: pathlib.Path) -> list[dict]:
+    """KITTI object (hold-out, as given); NYUv2 and DIODE at 500 points (as given) and at 4 % of the pixels."""
+    tasks = [dict(t, density="hold-out") for t in real_tasks(root, sets=("kitti_object",))]
+    for t in real_tasks(root, sets=("nyu_v2", "diode_indoor")):
+        tasks.append(dict(t, density="500 points"))
+        sparse = uniform_samples(t["gt"], int(0.04 * t["gt"].numel()), seed=t["seed"] + 50)
+        tasks.append(dict(t, density="4 %", sparse=sparse, relative=surrogate_relative_map(sparse, 1.0, t["seed"])))
+    return tasks
+
+
+def _pair(t: dict, keep: torch.Tensor) -> dict:
+    """The prior and the Laplace fill with all points and with ``keep``: errors in mm and the ratios."""
+    out = {}
+    for name, method in _methods(t["d_max"], t["relative"]).items():
+        if name in PAIR:
+            (ra, ma), (rf, mf) = (_score(method(s), t["gt"]) for s in (t["sparse"], _keep(t["sparse"], keep)))
+            out[name] = {"rmse_mm": ra, "mae_mm": ma, "rmse_filtered_mm": rf, "mae_filtered_mm": mf,
+                         "rmse_ratio": rf / ra, "mae_ratio": mf / ma}  # fmt: skip
+    return out
+
+
+def exact_rows(tasks: list[dict]) -> list[dict]:
+    rows = []
+    for t in tasks:
+        s = t["sparse"]
+        keep = trusted_anchors(s)
+        centre = None if t["set"].startswith("kitti") else int(((s > 0) & ~trusted_anchors(s, lidar_offset=None)).sum())
+        rows.append({"set": t["set"], "density": t["density"], "frame": t["name"], "points": int((s > 0).sum()),
+                     "dropped": int(((s > 0) & ~keep).sum()), "dropped_centre": centre, **_pair(t, keep)})  # fmt: skip
+    return rows
+
+
+def format_exact(rows: list[dict]) -> str:
+    head = ["set", "density", "frame", "points", "dropped (defaults)", "dropped (`lidar_offset=None`)"]
+    head += [f"{m} {k}" for m in ("prior", "Laplace") for k in ("RMSE [mm] all / filtered", "RMSE ratio", "MAE ratio")]
+    cells = []
+    for r in rows:
+        c = [r["set"], r["density"], r["frame"], r["points"], r["dropped"]]
+        c.append("n/a (LiDAR)" if r["dropped_centre"] is None else r["dropped_centre"])
+        for p in (r[name] for name in PAIR):
+            c += [
+                f"{p['rmse_mm']:.1f} / {p['rmse_filtered_mm']:.1f}",
+                f"{p['rmse_ratio']:.4f}",
+                f"{p['mae_ratio']:.4f}",
+            ]
+        cells.append(c)
+    summary = []
+    for key in dict.fromkeys((r["set"], r["density"]) for r in rows):
+        mine = [r for r in rows if (r["set"], r["density"]) == key]
+        for name in PAIR:
+            worst = max(mine, key=lambda r, n=name: r[n]["rmse_ratio"])
+            means = [f"{statistics.fmean(r[name][k] for r in mine):.4f}" for k in ("rmse_ratio", "mae_ratio")]
+            summary.append([*key, name, len(mine), *means, f"{worst[name]['rmse_ratio']:.4f} ({worst['frame']})"])
+    head2 = ["set", "density", "method", "frames", "mean RMSE ratio", "mean MAE ratio", "worst RMSE ratio (frame)"]
+    return _table(head, cells, 3) + "\n\n" + _table(head2, summary, 3)
+
+
+def sensitivity_rows(groups: dict[str, list[dict]]) -> list[dict]:
+    """Mean ratios (filtered / all points) over each group's frames, for each (window, min_parallax)."""
+    rows = []
+    for label, tasks in groups.items():
+        for window, min_parallax in SENSITIVITY:
+            per = []
+            for t in tasks:
+                keep = trusted_anchors(t["sparse"], window=window, min_parallax=min_parallax, intrinsics=t.get("K"))
+                per.append((int(((t["sparse"] > 0) & ~keep).sum()), _pair(t, keep)))
+            row = {"tasks": label, "window": window, "min_parallax": min_parallax,
+                   "dropped": statistics.fmean(d for d, _ in per)}  # fmt: skip
+            row.update({f"{n}/{k}": statistics.fmean(p[n][k] for _, p in per) for n in PAIR
+                        for k in ("rmse_ratio", "mae_ratio")})  # fmt: skip
+            rows.append(row)
+    return rows
+
+
+def format_sensitivity(rows: list[dict]) -> str:
+    keys = [f"{n}/{k}" for n in PAIR for k in ("rmse_ratio", "mae_ratio")]
+    head = ["tasks", "window", "min_parallax [px]", "mean dropped", "prior RMSE ratio", "prior MAE ratio",
+            "Laplace RMSE ratio", "Laplace MAE ratio"]  # fmt: skip
+    cells = [[r["tasks"], r["window"], f"{r['min_parallax']:g}", f"{r['dropped']:.0f}", *(f"{r[k]:.4f}" for k in keys)]
+             for r in rows]  # fmt: skip
+    return _table(head, cells, 1)
+
+
+def timing(t: dict, runs: int = 5) -> dict:
+    """Medians of ``runs`` interleaved runs (after one warm-up) of the filter (with K) and of the prior, in ms."""
+    prior = PoissonPrior(space="disparity", d_max=80.0)
+    calls = {"trusted_anchors": lambda: trusted_anchors(t["sparse"], intrinsics=K_CROP),
+             "Poisson prior": lambda: prior(t["relative"], t["sparse"])}  # fmt: skip
+    times: dict[str, list[float]] = {k: [] for k in calls}
+    for _ in range(runs + 1):
+        for k, call in calls.items():
+            t0 = time.perf_counter()
+            call()
+            times[k].append(time.perf_counter() - t0)
+    return {k: 1e3 * statistics.median(v[1:]) for k, v in times.items()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--root", type=pathlib.Path, default=SHARED, help="the shared data folder")
+    parser.add_argument("--json", type=pathlib.Path, default=None, help="store the numbers here (JSON)")
+    args = parser.parse_args()
+    if not (args.root / "kitti_dc" / "velodyne_raw").is_dir():
+        sys.exit(f"bench_anchors: {args.root / 'kitti_dc'} absent: no real LiDAR samples to measure (see ../shared).")
+    torch.set_num_threads(1)
+    print(f"# bench_anchors: torch {torch.__version__}, {torch.get_num_threads()} thread, CPU\n")
+    frames = _kitti_frames(args.root)
+    head = ["view", "frame", "LiDAR points", "with GT", "> 1 m farther than GT", "> 1 m nearer than GT"]
+    points = point_rows(frames)
+    cells = [[*list(r.values())[:4], f"{r['farther_1m']} ({100 * r['farther_1m'] / r['with_gt']:.2f} %)",
+              r["nearer_1m"]] for r in points]  # fmt: skip
+    print("## KITTI-DC: the see-through points\n\n" + _table(head, cells, 2) + "\n")
+    kitti = kitti_rows(frames)
+    print("## KITTI-DC frames 5 and 82 (crop 1216x352 and full 1242x375), per frame\n\n" + format_kitti(kitti))
+    print("\n## KITTI-DC, mean over the two frames (ratios: mean of the per-frame ratios)\n")
+    print(format_kitti_summary(kitti))
+    tasks = exact_tasks(args.root)
+    exact = exact_rows(tasks)
+    print("\n## Exact samples (every point right): what the filter's defaults cost\n\n" + format_exact(exact))
+    crop = [f for f in frames if f["view"] == "crop"]
+    diode = [t for t in tasks if t["set"] == "diode_indoor" and t["density"] == "4 %"]
+    sens = sensitivity_rows({"KITTI-DC crop (calibration)": crop, "DIODE @ 4 % (defaults)": diode})
+    print("\n## Sensitivity check (a check, not a tuning: the defaults, window 5 and 1 px, come from the geometry)\n")
+    print(format_sensitivity(sens))
+    times = timing(frames[0])
+    a, p = times["trusted_anchors"], times["Poisson prior"]
+    print(f"\ntiming: 352x1216 crop of frame {frames[0]['name']}, one thread, median of 5: trusted_anchors "
+          f"{a:.1f} ms, Poisson prior {p:.1f} ms ({a / p:.3f}x)")  # fmt: skip
+    if args.json:
+        results = {"torch": torch.__version__, "kitti_dc_points": points,
+                   "kitti_dc": kitti, "exact": exact, "sensitivity": sens, "timing_ms": times}  # fmt: skip
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write(args.json, lambda f: f.write(json.dumps(results, indent=1, sort_keys=True).encode()))
+        print(f"(stored in {args.json})")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,108 @@
+"""Atomic checkpoint saves: a checkpoint is written beside its target, synced, and renamed into place.
+
+Lightning's :class:`~lightning.pytorch.plugins.io.TorchCheckpointIO` writes through an ``fsspec`` transaction whose
+temporary file lies in the system's temporary folder, then moves it; across filesystems that move is a copy, and a
+full disk leaves a truncated ``last.ckpt`` or ``step=N.ckpt`` under a valid name, in place of the good one.
+:class:`AtomicCheckpointIO` writes a temporary file in the checkpoint's own folder instead, flushes and fsyncs it,
+and ``os.replace``-s it onto the name: a reader sees the old file or the new one, never part of one. The OASIS-DC
+command line (:mod:`lightning_app.train_cli`) uses it for every run.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+from pathlib import Path
+from typing import Any
+
+import torch
+from lightning.fabric.utilities.cloud_io import _is_local_file_protocol
+from lightning.fabric.utilities.types import _PATH
+from lightning.pytorch.plugins.io import TorchCheckpointIO
+
+__all__ = ["AtomicCheckpointIO"]
+
+_TMP_SUFFIX = ".tmp"  # the temporary file of ``last.ckpt`` is ``.last.ckpt.<random>.tmp``, in the same folder
+
+
+def _create_beside(dest: Path) -> tuple[int, Path]:
+    """Create a new hidden temporary file beside ``dest``, with the permissions ``open`` would give (umask)."""
+    while True:
+        tmp = dest.with_name(f".{dest.name}.{secrets.token_hex(4)}{_TMP_SUFFIX}")
+        try:
+            return os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666), tmp
+        except FileExistsError:
+            continue
+
+
+def _fsync_folder(folder: Path) -> None:
+    """Make a rename in ``folder`` durable; a no-op where folders cannot be opened (Windows)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """:class:`~lightning.pytorch.plugins.io.TorchCheckpointIO` that saves local checkpoints atomically.
+
+    The checkpoint is written by ``torch.save`` to a hidden temporary file beside the target (``.<name>.<random>.tmp``,
+    so in the same filesystem), flushed, fsynced and renamed onto the target with ``os.replace``; the folder is
+    fsynced after. If anything fails (a full disk, an interrupt) the temporary file is removed and the file already
+    under the name, the previous good checkpoint, is left as it was. Remote paths (``s3://...``) are saved by
+    Lightning's own plugin. Loading and removing are Lightning's.
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> folder = pathlib.Path(tempfile.mkdtemp())
+        >>> AtomicCheckpointIO().save_checkpoint({"global_step": 3}, folder / "last.ckpt")
+        >>> torch.load(folder / "last.ckpt", weights_only=True), [p.name for p in folder.iterdir()]
+        ({'global_step': 3}, ['last.ckpt'])
+
+    """
+
+    def save_checkpoint(self, checkpoint: dict[str, Any], path: _PATH, storage_options: Any | None = None) -> None:
+        """Save ``checkpoint`` to ``path`` atomically.
+
+        Args:
+            checkpoint: the state Lightning dumps (model, optimizers, loops, callbacks).
+            path: the target file; its folder is made if missing.
+            storage_options: not supported (as in ``TorchCheckpointIO``).
+
+        Raises:
+            TypeError: if ``storage_options`` is given.
+            OSError: if the checkpoint cannot be written (its ``errno`` kept, e.g. ``ENOSPC``); the message names the
+                file, and the file under that name is unchanged.
+
+        """
+        if storage_options is not None:
+            raise TypeError(
+                f"storage_options is not supported by {type(self).__name__}.save_checkpoint, got {storage_options!r}."
+            )
+        if not _is_local_file_protocol(path):
+            super().save_checkpoint(checkpoint, path)
+            return
+        dest = Path(os.fspath(path).removeprefix("file://"))
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = _create_beside(dest)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                torch.save(checkpoint, f)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, dest)
+        except OSError as err:
+            tmp.unlink(missing_ok=True)
+            reason = err.strerror or str(err)
+            message = f"could not save the checkpoint {str(dest)!r} ({reason}); the file under that name is unchanged"
+            raise OSError(err.errno, message) from err
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+        _fsync_folder(dest.parent)

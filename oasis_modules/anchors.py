@@ -1,0 +1,264 @@
+r"""Occlusion-aware anchors: find the LiDAR points that see through foreground objects.
+
+A LiDAR mounted away from the camera centre (on KITTI 27 cm behind it, 8 cm above and 6 cm to its right) measures
+background surfaces that the camera cannot see: near the edge of a foreground object, the projected point lands on
+the foreground while its depth is the background's. As a hard Dirichlet value of the Poisson prior such a point
+spreads a wrong depth over the foreground. :func:`trusted_anchors` marks the anchors to keep, from the sparse map
+and the camera-LiDAR geometry (a KITTI-like default, or the calibration when it is known).
+
+The test (``docs/anchors.md`` has the derivation and the measurements): for an anchor :math:`q` at pixel
+:math:`p_q` with depth :math:`z_q`, and a nearer anchor :math:`n` (depth :math:`z_n < z_q`) in the
+``window`` x ``window`` neighbourhood, the ray from the LiDAR centre :math:`b` (camera frame, metres) to :math:`q`
+crosses depth :math:`z_n` at the camera pixel :math:`r`, and
+
+.. math::
+
+    p_q - r = -f \, \frac{z_q - z_n}{(z_q - b_z)\, z_n} \, \bigl(b_{xy} - b_z\, m_q\bigr),
+    \qquad m_q = K^{-1} p_q \text{ (normalised coordinates)},
+
+is the parallax between the two depths seen from the LiDAR. When it is at least ``min_parallax`` pixels, the
+LiDAR can have seen :math:`q` past the edge of the surface :math:`n` lies on while the camera sees that surface at
+:math:`p_q`: :math:`q` is not trusted. The threshold grows with depth (it is one on the inverse-depth difference,
+:math:`1/z_n - 1/z_q`), so the ground plane's smooth depth change between neighbouring beams at 40 m (0.3 px)
+passes while a point 30 m deep next to one 10 m deep (4 px) does not. A sensor at the camera centre
+(``lidar_offset=None``) has no parallax: every valid anchor is trusted.
+
+The mask is a selection (no gradient flows through it), computed from shifted copies of the map: batched, on the
+input's device, with no host synchronisation (it fits the ``sync_free`` path and CUDA graphs).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+from oasis_modules._checks import check_depth_map, positive_float
+from oasis_modules.poisson import _anchors
+
+__all__ = ["KITTI_LIDAR_OFFSET", "TrustedAnchors", "lidar_offset_from_extrinsics", "trusted_anchors"]
+
+KITTI_LIDAR_OFFSET = (0.06, -0.08, -0.27)
+"""The Velodyne's centre in the rectified frame of KITTI's left colour camera (x right, y down, z forward, metres):
+27 cm behind, 8 cm above and 6 cm to the right of it (``calib_velo_to_cam.txt`` and ``P_rect_02`` of the
+2011_09_26 calibration: -0.272, -0.076, +0.058)."""
+
+_DEFAULT_FOCAL = 0.6
+"""Without ``intrinsics``: the focal length as a fraction of the larger image side (KITTI: 721.5 px for 1216 px,
+0.593; an 80 degree horizontal field of view)."""
+
+
+def lidar_offset_from_extrinsics(lidar_to_camera: torch.Tensor) -> torch.Tensor:
+    """The LiDAR centre in the camera frame, from a ``(..., 4, 4)`` (or ``(..., 3, 4)``) LiDAR-to-camera transform.
+
+    It is the translation column: ``X_cam = R X_lidar + t`` maps the LiDAR origin to ``t``.
+
+    Args:
+        lidar_to_camera: the transform, e.g. the first value of :func:`oasis_modules.data.kitti_lidar_to_camera`.
+
+    Returns:
+        ``(..., 3)`` metres.
+
+    Raises:
+        ValueError: if the last two dimensions are not ``(4, 4)`` or ``(3, 4)``.
+
+    Examples:
+        >>> T = torch.eye(4)
+        >>> T[:3, 3] = torch.tensor([0.06, -0.08, -0.27])
+        >>> lidar_offset_from_extrinsics(T).tolist() == T[:3, 3].tolist()
+        True
+
+    """
+    t = torch.as_tensor(lidar_to_camera)
+    if t.ndim < 2 or tuple(t.shape[-2:]) not in ((4, 4), (3, 4)):
+        raise ValueError(f"lidar_to_camera must have shape (..., 4, 4) or (..., 3, 4), got {tuple(t.shape)}.")
+    return t[..., :3, 3]
+
+
+def _offsets(value: object, batch: int, like: torch.Tensor) -> tuple:
+    """``lidar_offset`` as 3 Python floats, or 3 ``(B, 1, 1, 1)`` tensors on ``like``'s device for a tensor.
+
+    Python numbers stay numbers, so that a call makes no host-to-device copy (nothing to synchronise or to break a
+    CUDA-graph capture); a tensor should already live on the device of ``sparse``.
+    """
+    if isinstance(value, torch.Tensor):
+        t = value
+        if not (t.shape == (3,) or (t.ndim == 2 and t.shape[-1] == 3 and t.shape[0] in (1, batch))):
+            raise ValueError(f"lidar_offset must have shape (3,) or ({batch}, 3), got {tuple(t.shape)}.")
+        t = t.to(like.device, like.dtype).view(-1, 3, 1, 1)
+        return tuple(t[:, i : i + 1] for i in range(3))
+    if isinstance(value, Sequence) and not isinstance(value, str):
+        if len(value) != 3:
+            raise ValueError(f"lidar_offset must have shape (3,) or ({batch}, 3), got ({len(value)},).")
+        return tuple(float(v) for v in value)
+    raise TypeError(f"lidar_offset must be None, 3 numbers or a (B, 3) tensor, got {type(value).__name__}.")
+
+
+def _camera(intrinsics: torch.Tensor | None, batch: int, h: int, w: int, like: torch.Tensor) -> tuple:
+    """fx, fy, cx, cy: ``(B, 1, 1, 1)`` tensors from ``intrinsics``, else Python floats.
+
+    The default camera: a centred principal point and a focal length of ``_DEFAULT_FOCAL`` x max(H, W).
+    """
+    if intrinsics is None:
+        f = _DEFAULT_FOCAL * max(h, w)
+        return f, f, (w - 1) / 2, (h - 1) / 2
+    if not isinstance(intrinsics, torch.Tensor):
+        raise TypeError(f"intrinsics must be a (B, 3, 3) or (3, 3) tensor, got {type(intrinsics).__name__}.")
+    k = intrinsics[None] if intrinsics.ndim == 2 else intrinsics
+    if k.ndim != 3 or tuple(k.shape[-2:]) != (3, 3) or k.shape[0] not in (1, batch):
+        raise ValueError(f"intrinsics must have shape (3, 3) or ({batch}, 3, 3), got {tuple(intrinsics.shape)}.")
+    k = k.to(like.device, like.dtype)
+    return tuple(k[:, i, j].view(-1, 1, 1, 1) for i, j in ((0, 0), (1, 1), (0, 2), (1, 2)))
+
+
+def trusted_anchors(
+    sparse: torch.Tensor,
+    *,
+    window: int = 5,
+    min_parallax: float = 1.0,
+    lidar_offset: Sequence[float] | torch.Tensor | None = KITTI_LIDAR_OFFSET,
+    intrinsics: torch.Tensor | None = None,
+) -> torch.Tensor:
+    r"""Mark the anchors of a sparse depth map that no nearer neighbour shows to be seen through a foreground edge.
+
+    An anchor is dropped when a nearer anchor in its ``window`` x ``window`` neighbourhood is so much nearer that
+    the parallax between the two depths, seen from the LiDAR, is at least ``min_parallax`` pixels (the formula is in
+    the module's docstring and ``docs/anchors.md``): the LiDAR may then have looked past the nearer surface's edge.
+    Missing pixels (0, negative, NaN, inf) are never anchors. The defaults are KITTI's: its LiDAR offset, a 5x5
+    window (inside one beam gap, about 5 px at 721 px focal length: a wider window reaches the next beam, where the
+    ground plane alone is several metres nearer) and a one-pixel band; they were chosen from that geometry and
+    checked, not searched, on the real frames (``docs/anchors.md``).
+
+    Args:
+        sparse: ``(B, 1, H, W)`` sparse depth in metres, 0 = missing.
+        window: odd neighbourhood size in pixels, at least 3.
+        min_parallax: the smallest see-through band, in pixels, that drops an anchor.
+        lidar_offset: the LiDAR centre in the camera frame (x right, y down, z forward), metres: 3 numbers or a
+            ``(B, 3)`` tensor (:func:`lidar_offset_from_extrinsics` reads it off a calibration). ``None``: the
+            depth comes from the camera's own viewpoint (samples of a registered depth map, stereo), nothing is
+            dropped.
+        intrinsics: optional ``(B, 3, 3)`` or ``(3, 3)`` camera matrix of ``sparse``'s pixel grid; default a
+            principal point at the image centre and a focal length of 0.6 x max(H, W) pixels.
+
+    Returns:
+        ``(B, 1, H, W)`` bool: the anchors to trust (a subset of the valid pixels of ``sparse``).
+
+    Raises:
+        TypeError: if ``sparse`` is not a floating tensor, or ``lidar_offset`` / ``intrinsics`` have the wrong type.
+        ValueError: if a shape is wrong, ``window`` is not an odd integer >= 3, or ``min_parallax`` is not
+            positive.
+
+    Shape:
+        - sparse: :math:`(B, 1, H, W)`
+        - output: :math:`(B, 1, H, W)`, bool
+
+    Examples:
+        >>> sparse = torch.zeros(1, 1, 9, 9)
+        >>> sparse[..., ::2, ::2] = 10.0  # a plate 10 m away
+        >>> sparse[..., 4, 5] = 30.0  # a return from the wall 30 m behind it, projected onto the plate
+        >>> K = torch.tensor([[721.5, 0.0, 4.0], [0.0, 721.5, 4.0], [0.0, 0.0, 1.0]])  # KITTI's focal length
+        >>> keep = trusted_anchors(sparse, intrinsics=K)
+        >>> bool(keep[..., 4, 5]), int(keep.sum()), int((sparse > 0).sum())
+        (False, 25, 26)
+
+    """
+    check_depth_map(sparse, "sparse", min_size=1)
+    if isinstance(window, bool) or not isinstance(window, int) or window < 3 or window % 2 == 0:
+        raise ValueError(f"window must be an odd integer >= 3, got {window!r}.")
+    min_parallax = positive_float(min_parallax, "min_parallax")
+    valid = _anchors(sparse, None)
+    if lidar_offset is None:
+        return valid
+    b, _, h, w = sparse.shape
+    with torch.no_grad():
+        z = torch.where(valid, sparse.detach(), torch.zeros_like(sparse))
+        dtype = torch.promote_types(z.dtype, torch.float32)
+        z = z.to(dtype)
+        bx, by, bz = _offsets(lidar_offset, b, z)
+        fx, fy, cx, cy = _camera(intrinsics, b, h, w, z)
+        u = torch.arange(w, device=z.device, dtype=dtype).view(1, 1, 1, w)
+        v = torch.arange(h, device=z.device, dtype=dtype).view(1, 1, h, 1)
+        # f (b_xy - b_z m_q) per pixel, in pixels x metres: the parallax direction and its scale
+        gx = fx * bx - bz * (u - cx)  # = fx (b_x - b_z m_x)
+        gy = fy * by - bz * (v - cy)
+        scale = torch.sqrt(gx * gx + gy * gy)
+        denominator_shift = -bz  # (z_q - b_z) below
+        one = torch.ones_like(z)
+        zq = torch.where(valid, z, one)
+        radius = window // 2
+        padded = torch.nn.functional.pad(z, (radius, radius, radius, radius))
+        drop = torch.zeros_like(valid)
+        for dy in range(window):
+            for dx in range(window):
+                if dy == radius and dx == radius:
+                    continue
+                zn = padded[..., dy : dy + h, dx : dx + w]
+                nearer = valid & (zn > 0) & (zn < zq)
+                zn = torch.where(nearer, zn, one)
+                parallax = scale * (zq - zn) / ((zq + denominator_shift).clamp_min(1e-6) * zn)
+                drop |= nearer & (parallax >= min_parallax)
+    return valid & ~drop
+
+
+class TrustedAnchors(nn.Module):
+    r"""The occlusion test of :func:`trusted_anchors` as a module that stores its geometry.
+
+    Args:
+        window: odd neighbourhood size in pixels.
+        min_parallax: the smallest see-through band, in pixels, that drops an anchor.
+        lidar_offset: the LiDAR centre in the camera frame in metres (3 numbers), ``None`` for a sensor at the
+            camera centre (nothing dropped).
+        intrinsics: optional ``(3, 3)`` camera matrix (a buffer); ``forward`` can also take one per call.
+
+    Shape:
+        - sparse: :math:`(B, 1, H, W)`
+        - output: :math:`(B, 1, H, W)`, bool
+
+    Examples:
+        >>> sparse = torch.zeros(1, 1, 9, 9)
+        >>> sparse[..., ::2, ::2] = 10.0
+        >>> sparse[..., 4, 5] = 30.0
+        >>> K = torch.tensor([[721.5, 0.0, 4.0], [0.0, 721.5, 4.0], [0.0, 0.0, 1.0]])
+        >>> TrustedAnchors(intrinsics=K)(sparse).sum().item()
+        25
+
+    """
+
+    def __init__(
+        self,
+        window: int = 5,
+        min_parallax: float = 1.0,
+        lidar_offset: Sequence[float] | None = KITTI_LIDAR_OFFSET,
+        intrinsics: torch.Tensor | None = None,
+    ) -> None:
+        super().__init__()
+        probe = torch.zeros(1, 1, 1, 1)
+        trusted_anchors(probe, window=window, min_parallax=min_parallax, lidar_offset=lidar_offset)
+        self.window = int(window)
+        self.min_parallax = float(min_parallax)
+        self.lidar_offset = None if lidar_offset is None else tuple(float(v) for v in lidar_offset)
+        k = None if intrinsics is None else torch.as_tensor(intrinsics).float()
+        self.register_buffer("intrinsics", k, persistent=False)  # configuration (saved in the model spec)
+
+    def forward(
+        self, sparse: torch.Tensor, intrinsics: torch.Tensor | None = None, lidar_offset: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """The mask of trusted anchors; ``intrinsics`` / ``lidar_offset`` given here override the stored ones."""
+        return trusted_anchors(
+            sparse,
+            window=self.window,
+            min_parallax=self.min_parallax,
+            lidar_offset=self.lidar_offset if lidar_offset is None else lidar_offset,
+            intrinsics=self.intrinsics if intrinsics is None else intrinsics,
+        )
+
+    def extra_repr(self) -> str:
+        k = None if self.intrinsics is None else "(3, 3)"
+        return (
+            f"window={self.window}, min_parallax={self.min_parallax:g}, lidar_offset={self.lidar_offset}, "
+            f"intrinsics={k}"
+        )
+
+    def __repr__(self) -> str:
+        return f"{self.__class__.__name__}({self.extra_repr()})"

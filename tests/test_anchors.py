@@ -1,0 +1,378 @@
+"""Tests of oasis_modules/anchors.py: the see-through test against a numpy transcription, synthetic scenes with known
+answers, edge cases, the options of the prior, the alignment, the model, the datasets and the CLI."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from oasis_modules import (
+    KITTI_LIDAR_OFFSET,
+    OASISDC,
+    PoissonPrior,
+    TrustedAnchors,
+    align_scale_shift,
+    lidar_offset_from_extrinsics,
+    trusted_anchors,
+)
+from tests._host_reads import HOST_READS, OpNames
+
+F_KITTI = 721.5377
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def _k(f: float, cx: float, cy: float) -> torch.Tensor:
+    return torch.tensor([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
+
+
+def _reference(sparse: np.ndarray, K: np.ndarray, b, window: int, min_parallax: float) -> np.ndarray:
+    """The rule of the docstring, pixel by pixel: drop q if a nearer n in the window has |p_q - r| >= min_parallax."""
+    h, w = sparse.shape
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    valid = np.isfinite(sparse) & (sparse > 0)
+    keep = valid.copy()
+    rad = window // 2
+    for y in range(h):
+        for x in range(w):
+            if not valid[y, x]:
+                continue
+            zq = float(sparse[y, x])
+            mx, my = (x - cx) / fx, (y - cy) / fy
+            for yy in range(max(0, y - rad), min(h, y + rad + 1)):
+                for xx in range(max(0, x - rad), min(w, x + rad + 1)):
+                    if not valid[yy, xx] or sparse[yy, xx] >= zq:
+                        continue
+                    zn = float(sparse[yy, xx])
+                    k = (zq - zn) / ((zq - b[2]) * zn)
+                    px, py = fx * k * (b[0] - b[2] * mx), fy * k * (b[1] - b[2] * my)
+                    if math.hypot(px, py) >= min_parallax:
+                        keep[y, x] = False
+    return keep
+
+
+def _random_sparse(seed: int, h: int = 14, w: int = 18, density: float = 0.35) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    depth = 3.0 + 40.0 * torch.rand(1, 1, h, w, generator=g)
+    keep = torch.rand(1, 1, h, w, generator=g) < density
+    return torch.where(keep, depth, torch.zeros_like(depth))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize(("window", "min_parallax"), [(5, 1.0), (3, 0.5), (7, 2.0)])
+def test_matches_numpy_transcription(seed, window, min_parallax):
+    sparse = _random_sparse(seed)
+    K = _k(F_KITTI, 8.0, 6.5)
+    b = (0.05, -0.1, -0.3)
+    got = trusted_anchors(sparse, window=window, min_parallax=min_parallax, lidar_offset=b, intrinsics=K)
+    want = _reference(sparse[0, 0].double().numpy(), K.double().numpy(), b, window, min_parallax)
+    assert got.dtype == torch.bool and got.shape == sparse.shape
+    np.testing.assert_array_equal(got[0, 0].numpy(), want)
+    assert int((sparse > 0).sum() - got.sum()) > 0  # the case is not trivial: something was dropped
+
+
+def test_default_geometry_is_a_centred_kitti_camera():
+    sparse = _random_sparse(3, 20, 30)
+    f = 0.6 * 30
+    K = _k(f, 14.5, 9.5)
+    np.testing.assert_array_equal(
+        trusted_anchors(sparse).numpy(), trusted_anchors(sparse, intrinsics=K, lidar_offset=KITTI_LIDAR_OFFSET).numpy()
+    )
+
+
+def _plate_scene(offset, h=60, w=80, f=F_KITTI, plate=(20, 40, 30, 50), z_plate=10.0, z_wall=30.0):
+    """LiDAR rays from ``offset`` at a plate (z_plate, rows/cols ``plate`` in the camera) in front of a wall.
+
+    Returns the projected sparse map (nearest return per pixel) and the camera's true depth.
+    """
+    cx, cy = (w - 1) / 2, (h - 1) / 2
+    b = torch.tensor(offset, dtype=torch.float64)
+    r0, r1, c0, c1 = plate
+    # the plate in metres at z_plate: the camera sees it on rows r0..r1-1, cols c0..c1-1
+    y0, y1 = (r0 - 0.5 - cy) * z_plate / f, (r1 - 0.5 - cy) * z_plate / f
+    x0, x1 = (c0 - 0.5 - cx) * z_plate / f, (c1 - 0.5 - cx) * z_plate / f
+    # LiDAR directions: a KITTI-like fan, a beam every 3 rows and a return every 1.5 columns (in camera pixels)
+    v, u = torch.meshgrid(torch.arange(-5.0, h + 5, 3.0), torch.arange(-5.0, w + 5, 1.5), indexing="ij")
+    d = torch.stack([(u - cx) / f, (v - cy) / f, torch.ones_like(u)], -1).double()
+    t_plate = (z_plate - b[2]) / d[..., 2]
+    hit = b + t_plate[..., None] * d
+    on_plate = (hit[..., 0] >= x0) & (hit[..., 0] < x1) & (hit[..., 1] >= y0) & (hit[..., 1] < y1)
+    t_wall = (z_wall - b[2]) / d[..., 2]
+    pts = torch.where(on_plate[..., None], hit, b + t_wall[..., None] * d).reshape(-1, 3)
+    px = torch.round(f * pts[:, 0] / pts[:, 2] + cx).long()
+    py = torch.round(f * pts[:, 1] / pts[:, 2] + cy).long()
+    inside = (px >= 0) & (px < w) & (py >= 0) & (py < h)
+    z = torch.full((h, w), float("inf"), dtype=torch.float64).flatten()
+    z.scatter_reduce_(0, py[inside] * w + px[inside], pts[inside, 2], reduce="amin")
+    z = torch.where(torch.isinf(z), torch.zeros_like(z), z).view(h, w)
+    truth = torch.full((h, w), z_wall, dtype=torch.float64)
+    truth[r0:r1, c0:c1] = z_plate
+    return z[None, None].float(), truth[None, None].float(), _k(f, cx, cy)
+
+
+def test_plate_in_front_of_a_wall():
+    sparse, truth, K = _plate_scene(KITTI_LIDAR_OFFSET)
+    valid = sparse > 0
+    see_through = valid & (sparse - truth > 1.0)
+    assert int(see_through.sum()) >= 5  # the geometry makes some
+    keep = trusted_anchors(sparse, intrinsics=K)
+    assert not bool((see_through & keep).any()), "every see-through return must be dropped"
+    correct = valid & ((sparse - truth).abs() < 0.1)
+    assert bool((correct & keep).sum() >= 0.97 * correct.sum())
+    plate = valid & (truth == 10.0) & ~see_through
+    assert bool(keep[plate].all()), "a nearer point is never dropped for a farther one"
+
+
+def test_plate_seen_from_the_camera_centre_drops_nothing():
+    sparse, truth, K = _plate_scene((0.0, 0.0, 0.0))
+    valid = sparse > 0
+    assert not bool((valid & ((sparse - truth).abs() > 0.1)).any())
+    assert torch.equal(trusted_anchors(sparse, intrinsics=K, lidar_offset=None), valid)
+
+
+def test_simulated_street_parallax():
+    from oasis_modules.synthetic import simulate_lidar, street_scene
+
+    scene = street_scene(seed=0, height=176, width=608)
+    offset = (0.0, -0.08, -0.27)  # the simulator's sensor
+    sparse = simulate_lidar(scene, offset=offset, seed=0)
+    valid, gt = sparse > 0, scene.depth
+    bad = valid & (gt > 0) & (sparse - gt > 1.0)
+    keep = trusted_anchors(sparse, intrinsics=scene.intrinsics, lidar_offset=offset)
+    assert int((bad & ~keep).sum()) >= 0.5 * int(bad.sum()) > 0
+    assert int((valid & ~bad & ~keep).sum()) <= 0.02 * int(valid.sum())
+    centred = simulate_lidar(scene, offset=(0.0, 0.0, 0.0), seed=0)
+    assert torch.equal(trusted_anchors(centred, lidar_offset=None), centred > 0)
+
+
+def test_one_plane_nothing_dropped():
+    h, w, f, cy = 120, 200, F_KITTI, 10.0
+    v = torch.arange(h, dtype=torch.float32).view(h, 1).expand(h, w)
+    ground = f * 1.65 / (v - cy).clamp_min(1.0)  # KITTI's road seen from 1.65 m, every second row sampled
+    sparse = torch.zeros(1, 1, h, w)
+    sparse[..., 12::2, ::2] = ground[12::2, ::2]
+    assert torch.equal(trusted_anchors(sparse, intrinsics=_k(f, 100.0, cy)), sparse > 0)
+    flat = torch.zeros(1, 1, h, w)
+    flat[..., ::3, ::2] = 7.0
+    assert torch.equal(trusted_anchors(flat), flat > 0)
+
+
+def test_border_single_point_and_missing_values():
+    K = _k(F_KITTI, 4.0, 4.0)
+    one = torch.zeros(1, 1, 9, 9)
+    one[..., 0, 0] = 30.0
+    assert torch.equal(trusted_anchors(one, intrinsics=K), one > 0)
+    corner = one.clone()
+    corner[..., 1, 1] = 10.0
+    keep = trusted_anchors(corner, intrinsics=K)
+    assert not bool(keep[..., 0, 0]) and bool(keep[..., 1, 1])
+    corner[..., 8, 8], corner[..., 7, 8] = 40.0, 12.0  # the opposite corner
+    assert not bool(trusted_anchors(corner, intrinsics=K)[..., 8, 8])
+    bad = torch.zeros(1, 1, 9, 9)
+    bad[..., 4, 4] = 30.0
+    bad[..., 4, 5], bad[..., 3, 4], bad[..., 5, 4], bad[..., 4, 3] = float("nan"), float("inf"), -5.0, float("-inf")
+    keep = trusted_anchors(bad, intrinsics=K)
+    assert keep.sum() == 1 and bool(keep[..., 4, 4]), "NaN / inf / negative are missing, never anchors or occluders"
+
+
+def test_batch_per_sample_geometry_and_counts():
+    a, b = _random_sparse(5, 16, 20, 0.5), _random_sparse(6, 16, 20, 0.1)
+    Ks = torch.stack([_k(700.0, 9.5, 7.5), _k(300.0, 8.0, 6.0)])
+    offs = torch.tensor([[0.06, -0.08, -0.27], [0.0, -0.2, 0.1]])
+    both = trusted_anchors(torch.cat([a, b]), intrinsics=Ks, lidar_offset=offs)
+    one = [trusted_anchors(x, intrinsics=k, lidar_offset=o) for x, k, o in zip((a, b), Ks, offs, strict=True)]
+    assert torch.equal(both, torch.cat(one))
+    assert both[0].sum() != both[1].sum()
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.float16])
+def test_dtypes_and_non_contiguous(dtype):
+    sparse = _random_sparse(7, 14, 18)
+    want = trusted_anchors(sparse)
+    got = trusted_anchors(sparse.to(dtype))
+    if dtype == torch.float16:  # rounding of the depths can move a pair across the threshold
+        assert (got != want).float().mean() < 0.02
+    else:
+        assert torch.equal(got, want)
+    wide = torch.zeros(1, 1, 14, 36)
+    wide[..., ::2] = sparse
+    assert torch.equal(trusted_anchors(wide[..., ::2]), trusted_anchors(wide[..., ::2].contiguous()))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+def test_cuda_matches_cpu():
+    sparse = _random_sparse(8, 30, 40)
+    assert torch.equal(trusted_anchors(sparse.cuda()).cpu(), trusted_anchors(sparse))
+
+
+def test_no_host_reads_and_no_gradient():
+    sparse = _random_sparse(9).requires_grad_()
+    with OpNames() as names:
+        keep = trusted_anchors(sparse, intrinsics=_k(700.0, 8.0, 6.0))
+    assert not names.ops & HOST_READS
+    assert not keep.requires_grad
+
+
+def test_errors_name_the_argument():
+    s = _random_sparse(0)
+    with pytest.raises(ValueError, match="window must be an odd integer >= 3, got 4"):
+        trusted_anchors(s, window=4)
+    with pytest.raises(ValueError, match="window must be an odd integer >= 3, got 1"):
+        trusted_anchors(s, window=1)
+    with pytest.raises(ValueError, match="min_parallax"):
+        trusted_anchors(s, min_parallax=0.0)
+    with pytest.raises(ValueError, match=r"lidar_offset must have shape \(3,\) or \(1, 3\), got \(2,\)"):
+        trusted_anchors(s, lidar_offset=(0.0, 1.0))
+    with pytest.raises(TypeError, match="lidar_offset must be None, 3 numbers"):
+        trusted_anchors(s, lidar_offset="kitti")
+    with pytest.raises(ValueError, match=r"intrinsics must have shape \(3, 3\) or \(1, 3, 3\), got \(2, 3\)"):
+        trusted_anchors(s, intrinsics=torch.zeros(2, 3))
+    with pytest.raises(ValueError, match="sparse"):
+        trusted_anchors(torch.zeros(1, 2, 5, 5))
+    with pytest.raises(ValueError, match=r"lidar_to_camera must have shape"):
+        lidar_offset_from_extrinsics(torch.eye(3))
+
+
+def test_module_repr_and_extrinsics():
+    T = torch.eye(4)
+    T[:3, 3] = torch.tensor([0.058, -0.076, -0.272])
+    off = lidar_offset_from_extrinsics(T)
+    module = TrustedAnchors(lidar_offset=off.tolist())
+    assert "window=5" in repr(module) and "min_parallax=1" in repr(module)
+    s = _random_sparse(1)
+    assert torch.equal(module(s), trusted_anchors(s, lidar_offset=off))
+    with pytest.raises(ValueError, match="window"):
+        TrustedAnchors(window=6)
+
+
+K_SCENE = _k(F_KITTI, 15.5, 11.5)
+
+
+def _scene(seed=0, h=24, w=32):
+    g = torch.Generator().manual_seed(seed)
+    depth = 5.0 + 20.0 * torch.rand(1, 1, h, w, generator=g)
+    depth[..., 8:16, 10:20] = 4.0
+    sparse = torch.zeros_like(depth)
+    sparse[..., ::2, ::2] = depth[..., ::2, ::2]
+    sparse[..., 9, 11] = 40.0  # a see-through return on the near box
+    return depth, sparse
+
+
+def test_prior_alignment_and_model_options():
+    depth, sparse = _scene()
+    relative = 1.0 / depth
+    f = TrustedAnchors(intrinsics=K_SCENE)
+    keep = f(sparse)
+    assert not bool(keep[..., 9, 11])
+    filtered = torch.where(keep, sparse, torch.zeros_like(sparse))
+    torch.testing.assert_close(PoissonPrior(d_max=80.0, anchor_filter=f)(relative, sparse),
+                               PoissonPrior(d_max=80.0)(relative, filtered))  # fmt: skip
+    got = align_scale_shift(relative, sparse, anchor_filter=f)[0]
+    torch.testing.assert_close(got, align_scale_shift(relative, filtered)[0])
+    mask = sparse > 10.0
+    got = align_scale_shift(relative, sparse, mask, anchor_filter=f)[0]
+    torch.testing.assert_close(got, align_scale_shift(relative, sparse, mask & keep)[0])
+    torch.manual_seed(0)
+    plain = OASISDC(d_max=80.0)
+    model = OASISDC(d_max=80.0, anchor_filter=f)
+    model.load_state_dict(plain.state_dict())
+    image = torch.rand(1, 3, *depth.shape[-2:])
+    torch.testing.assert_close(model(image, sparse, relative).depth, plain(image, filtered, relative).depth)
+    assert "anchor_filter=TrustedAnchors" in repr(model) and "anchor_filter=" in repr(PoissonPrior(anchor_filter=f))
+    sparse = sparse.clone().requires_grad_()
+    model(image, sparse, relative).depth.sum().backward()
+    assert sparse.grad[..., 9, 11] == 0 and sparse.grad[keep].abs().sum() > 0
+    with pytest.raises(TypeError, match="anchor_filter must be a TrustedAnchors"):
+        PoissonPrior(anchor_filter=lambda s: s > 0)
+    with pytest.raises(TypeError, match="anchor_filter must be a TrustedAnchors"):
+        OASISDC(anchor_filter=True)
+
+
+def test_checkpoint_spec_round_trip():
+    from lightning_app.module import build_model, model_spec_of
+
+    model = OASISDC(d_max=80.0, anchor_filter=TrustedAnchors(window=3, min_parallax=2.0, lidar_offset=(0, -0.1, 0)))
+    spec = model_spec_of(model)
+    rebuilt = build_model(spec)
+    assert repr(rebuilt.anchor_filter) == repr(model.anchor_filter)
+    del spec["anchor_filter"]  # a checkpoint from before the option
+    assert build_model(spec).anchor_filter is None
+
+
+def _folder(tmp_path: Path) -> Path:
+    import cv2
+
+    depth, sparse = _scene(1, 24, 32)
+    for sub in ("rgb", "sparse", "gt"):
+        (tmp_path / sub).mkdir()
+    cv2.imwrite(str(tmp_path / "rgb" / "a.png"), np.zeros((24, 32, 3), np.uint8))
+    cv2.imwrite(str(tmp_path / "sparse" / "a.png"), (sparse[0, 0].numpy() * 256).astype(np.uint16))
+    cv2.imwrite(str(tmp_path / "gt" / "a.png"), (depth[0, 0].numpy() * 256).astype(np.uint16))
+    return tmp_path
+
+
+def test_dataset_pipeline(tmp_path):
+    from oasis_modules.data import DepthFolder
+
+    root = _folder(tmp_path)
+    K = K_SCENE.numpy()
+    plain = DepthFolder(root, intrinsics=K)[0]
+    sample = DepthFolder(root, intrinsics=K, anchor_filter=True)[0]
+    assert int(sample["untrusted"]) == int((plain["sparse"] > 0).sum() - (sample["sparse"] > 0).sum()) >= 1
+    assert sample["sparse"][0, 9, 11] == 0 and plain["sparse"][0, 9, 11] > 0
+    assert "anchor_filter=TrustedAnchors" in repr(DepthFolder(root, anchor_filter={"window": 3}))
+    with pytest.raises(TypeError, match="anchor_filter must be None, a bool"):
+        DepthFolder(root, anchor_filter="yes")
+
+
+def test_cli_complete_option(tmp_path, capsys):
+    from lightning_app.complete import complete_main
+
+    root = _folder(tmp_path)
+    rel = tmp_path / "rel.npy"
+    np.save(rel, (1.0 / _scene(1)[0][0, 0]).numpy())
+    args = ["--image", str(root / "rgb/a.png"), "--sparse", str(root / "sparse/a.png"), "--relative", str(rel)]
+    assert complete_main([*args, "--out", str(tmp_path / "o.png"), "--anchor-filter", "on"]) == 0
+    assert "dropped as seen through foreground edges" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        complete_main([*args, "--out", str(tmp_path / "p.png"), "--lidar-offset", "0", "0", "0"])
+    assert "--lidar-offset needs --anchor-filter on" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not (SHARED / "kitti_dc").is_dir(), reason="needs ../shared/data/kitti_dc")
+def test_real_kitti_frames_prior_improves():
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from real_samples import real_tasks
+
+    for task in real_tasks(sets=("kitti_dc",)):
+        s, gt, rel = task["sparse"], task["gt"], task["relative"]
+        K = _k(F_KITTI, 596.5593, 149.854)
+        keep = trusted_anchors(s, intrinsics=K)
+        prior = PoissonPrior(d_max=80.0)
+        m = gt > 0
+
+        def rmse(sparse, prior=prior, rel=rel, gt=gt, m=m):
+            return float((prior(rel, sparse).clamp(0, 80) - gt)[m].pow(2).mean().sqrt())
+
+        dropped = int((s > 0).sum() - keep.sum())
+        assert 0.002 * int((s > 0).sum()) < dropped < 0.03 * int((s > 0).sum())
+        assert rmse(torch.where(keep, s, torch.zeros_like(s))) < 0.96 * rmse(s)
+
+
+def test_lightning_module_option_reaches_the_checkpoint(tmp_path):
+    from lightning_app.module import OASISLitModule
+
+    module = OASISLitModule(d_max=80.0, anchor_filter=True)
+    assert isinstance(module.model.anchor_filter, TrustedAnchors)
+    assert module.hparams["model_spec"]["anchor_filter"]["window"] == 5
+    restored = OASISLitModule(model_spec=module.hparams["model_spec"])
+    assert repr(restored.model.anchor_filter) == repr(module.model.anchor_filter)
+    depth, sparse = _scene()
+    batch = {"image": torch.rand(2, 3, 24, 32), "sparse": sparse.repeat(2, 1, 1, 1), "gt": depth.repeat(2, 1, 1, 1),
+             "relative": (1.0 / depth).repeat(2, 1, 1, 1), "key": ["a", "b"]}  # fmt: skip
+    assert torch.isfinite(module.training_step(batch, 0))

@@ -1,0 +1,361 @@
+"""Issue 13, the weights: non-finite tensors, pickles with code, archives that inflate, checkpoints saved atomically.
+
+Each test reproduces one case of the issue: (5) NaN / inf / bit-flipped weights, (11) the message for a refused
+pickle, (12) archives whose declared sizes are far larger than any Depth Anything V2 checkpoint, (9) a checkpoint
+save that fails half-way (a full disk).
+"""
+
+import errno
+import json
+import os
+import pickle
+import re
+import struct
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+import safetensors.torch
+import torch
+from _mde_helpers import random_model
+
+from lightning_app.checkpoint_io import AtomicCheckpointIO
+from lightning_app.cli import main
+from oasis_modules.mde import CheckpointError, convert_checkpoint, load_depth_anything_v2, read_state_dict, reading
+
+TINY = "--data.dataset_args={kind: street, height: 48, width: 160, size: 12}"
+QUIET = ["--trainer.enable_progress_bar=false", "--trainer.enable_model_summary=false", "--trainer.logger=false"]
+
+
+@pytest.fixture(scope="module")
+def vits_sd():
+    return random_model("vits", seed=5).state_dict()
+
+
+def _save(sd, path):
+    if path.suffix == ".safetensors":
+        safetensors.torch.save_file(sd, path)
+    else:
+        torch.save(sd, path)
+    return path
+
+
+# (5) non-finite and bit-flipped weights ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("suffix", [".pth", ".safetensors"])
+def test_nan_and_inf_weights_are_refused_naming_the_keys_the_count_and_the_file(vits_sd, tmp_path, suffix):
+    sd = dict(vits_sd)
+    bad = ["pretrained.cls_token", "pretrained.blocks.0.attn.qkv.weight", "pretrained.blocks.3.ls1.gamma"]
+    bad += ["depth_head.projects.0.bias", "depth_head.scratch.output_conv2.2.bias"]
+    for i, k in enumerate(bad):
+        sd[k] = sd[k].clone()
+        sd[k].view(-1)[0] = float("nan") if i % 2 == 0 else float("inf")
+    path = _save(sd, tmp_path / f"depth_anything_v2_vits{suffix}")
+    for read in (load_depth_anything_v2, read_state_dict):
+        with pytest.raises(CheckpointError) as info:
+            read(path)
+        message = str(info.value)
+        assert repr(str(path)) in message
+        assert f"5 of {len(sd)} tensors hold values that are not finite" in message
+        named = [i for i, k in enumerate(bad) if f"{k} (" in message]  # the first few, in the order of the file
+        assert len(named) == 3 and message.endswith("; and 2 more.")
+        for i in named:
+            assert f"{bad[i]} ({sd[bad[i]].numel()} values: 1 {'NaN' if i % 2 == 0 else 'inf'})" in message
+    with pytest.raises(CheckpointError, match="not finite"):
+        convert_checkpoint(path, tmp_path / "out.safetensors")
+    assert not (tmp_path / "out.safetensors").exists()
+
+
+def _corrupt(path, tensor, edit):
+    """Edit the 4 bytes of the first value of the float32 ``tensor`` where it lies in the file (stored as is)."""
+    data = bytearray(path.read_bytes())
+    raw = tensor.contiguous().numpy().tobytes()
+    at = data.find(raw)
+    assert at > 0 and data.find(raw, at + 1) < 0
+    data[at : at + 4] = edit(bytearray(data[at : at + 4]))
+    path.write_bytes(bytes(data))
+
+
+def _flip_top_exponent_bit(value):
+    value[3] ^= 0x40  # little endian: byte 3 holds the sign and the top 7 exponent bits
+    return value
+
+
+def _flip_to_nan(value):
+    value[3] |= 0x7F  # every exponent bit set, and a mantissa bit: NaN
+    value[2] |= 0xC0
+    return value
+
+
+@pytest.mark.parametrize("suffix", [".pth", ".safetensors"])
+def test_a_bit_flip_in_the_tensor_data_is_refused(vits_sd, tmp_path, suffix):
+    key = "pretrained.blocks.2.norm1.bias"
+    path = _save(vits_sd, tmp_path / f"flipped{suffix}")
+    _corrupt(path, vits_sd[key], _flip_top_exponent_bit)  # |x| * 2**128: about 1e36, finite
+    expected = rf"1 of {len(vits_sd)} tensors hold .*: {key} \(384 values: 1 beyond ±1e\+10\)"
+    with pytest.raises(CheckpointError, match=expected):
+        load_depth_anything_v2(path)
+    path = _save(vits_sd, tmp_path / f"nan{suffix}")
+    _corrupt(path, vits_sd[key], _flip_to_nan)
+    with pytest.raises(CheckpointError, match=rf"{key} \(384 values: 1 NaN\)"):
+        load_depth_anything_v2(path)
+
+
+def test_finite_weights_of_any_dtype_and_integer_or_empty_tensors_load(vits_sd, tmp_path):
+    half = {k: v.half() for k, v in vits_sd.items()}
+    torch.save(half, tmp_path / "half.pth")
+    assert load_depth_anything_v2(tmp_path / "half.pth").encoder == "vits"
+    extra = {"w": torch.randn(3), "step": torch.tensor(2**62), "empty": torch.zeros(0), "flag": torch.ones(2).bool()}
+    torch.save(extra, tmp_path / "extra.pth")
+    assert read_state_dict(tmp_path / "extra.pth").keys() == extra.keys()
+
+
+# (11) pickles with code: say what was refused, never advise weights_only=False ---------------------------------------
+
+
+class _Call:
+    """Unpickling this calls ``func(*args)``: the shape of a malicious checkpoint."""
+
+    def __init__(self, func, *args):
+        self.func, self.args = func, args
+
+    def __reduce__(self):
+        return (self.func, self.args)
+
+
+def _payloads(marker):
+    touch = f"__import__('pathlib').Path({str(marker)!r}).touch()"
+    return {
+        "os.system": _Call(os.system, f"touch {marker}"),
+        "builtins.eval": _Call(eval, touch),
+        "subprocess.Popen": _Call(subprocess.Popen, [sys.executable, "-c", touch]),
+    }
+
+
+def _write(path, payload, layout):
+    if layout == "zip":  # the zip layout of torch.save, the payload beside real tensors
+        torch.save({"model": {"w": torch.zeros(2)}, "hook": payload}, path)
+    elif layout == "legacy":  # the pre-1.6 layout of torch.save (a sequence of pickles)
+        torch.save({"model": {"w": torch.zeros(2)}, "hook": payload}, path, _use_new_zipfile_serialization=False)
+    else:  # a bare pickle named .pth, of the protocol torch.save uses (2) or of a newer one (framed, 4)
+        path.write_bytes(pickle.dumps({"hook": payload}, protocol=2 if layout == "pickle2" else 4))
+    return path
+
+
+@pytest.mark.parametrize("layout", ["zip", "legacy", "pickle2", "pickle4"])
+@pytest.mark.parametrize("target", ["os.system", "builtins.eval", "subprocess.Popen"])
+def test_a_pickle_with_code_is_refused_with_what_it_asked_for_and_nothing_runs(tmp_path, layout, target):
+    proof = tmp_path / "proof"
+    result = pickle.loads(pickle.dumps(_payloads(proof)[target], protocol=2))  # an unsafe load runs it
+    if isinstance(result, subprocess.Popen):
+        result.wait(timeout=60)
+    assert proof.exists()
+    marker = tmp_path / "pwned"
+    path = _write(tmp_path / f"evil_{layout}.pth", _payloads(marker)[target], layout)
+    for read in (load_depth_anything_v2, read_state_dict):
+        with pytest.raises(CheckpointError) as info:
+            read(path)
+        message = str(info.value)
+        assert message.startswith(f"{str(path)!r} was refused: ")
+        assert f"wants to call {target}, which can run any code" in message
+        assert "Nothing in it was run" in message
+        assert "weights_only" not in message and "trust" not in message  # no advice to load it unsafely
+    assert not marker.exists()
+
+
+def test_an_unknown_object_in_a_pickle_is_named_and_not_called_code(tmp_path):
+    import argparse
+
+    torch.save({"w": torch.zeros(1), "hparams": argparse.Namespace(lr=1.0)}, tmp_path / "train.ckpt")
+    with pytest.raises(CheckpointError) as info:
+        read_state_dict(tmp_path / "train.ckpt")
+    message = str(info.value)
+    assert "asks for argparse.Namespace, which is not a tensor or a plain container" in message
+    assert "Nothing in it was run" in message and "weights_only" not in message
+
+
+def test_a_broken_file_is_called_broken_without_the_unsafe_advice(tmp_path):
+    (tmp_path / "t.pth").write_bytes(b"not a checkpoint")
+    (tmp_path / "p.pth").write_bytes(pickle.dumps([1, 2], protocol=4))
+    for name in ("t.pth", "p.pth"):
+        with pytest.raises(CheckpointError, match="could not be read as a PyTorch checkpoint") as info:
+            read_state_dict(tmp_path / name)
+        assert "weights_only" not in str(info.value) and "trust" not in str(info.value)
+
+
+# (12) archives that declare far more than any Depth Anything V2 checkpoint ------------------------------------------
+
+
+def _refuse_torch_load(monkeypatch):
+    def fail(*args, **kwargs):
+        raise AssertionError("torch.load was reached: the archive was inflated")
+
+    monkeypatch.setattr(torch, "load", fail)
+
+
+def _declare(path, entry, size):
+    """Rewrite the sizes a zip declares for ``entry`` (central directory and local header), leaving the data."""
+    data = bytearray(path.read_bytes())
+    name = entry.encode()
+    for signature, size_at, name_at in ((b"PK\x01\x02", 24, 46), (b"PK\x03\x04", 22, 30)):
+        at = data.find(signature)
+        while at >= 0:
+            if data[at + name_at : at + name_at + len(name)] == name:
+                data[at + size_at : at + size_at + 4] = struct.pack("<I", size)
+            at = data.find(signature, at + 1)
+    path.write_bytes(bytes(data))
+
+
+def _deflated_copy(src, dst):
+    with zipfile.ZipFile(src) as z, zipfile.ZipFile(dst, "w", zipfile.ZIP_DEFLATED) as out:
+        for info in z.infolist():
+            out.writestr(info.filename, z.read(info.filename))
+    return dst
+
+
+def test_a_zip_whose_directory_declares_gigabytes_is_refused_before_it_is_inflated(tmp_path, monkeypatch):
+    torch.save({"w": torch.zeros(4096)}, tmp_path / "small.pth")
+    path = _deflated_copy(tmp_path / "small.pth", tmp_path / "bomb.pth")
+    assert read_state_dict(path)["w"].shape == (4096,)  # a deflated archive of sane size still loads
+    entry = next(i.filename for i in zipfile.ZipFile(path).infolist() if i.filename.endswith("/data/0"))
+    _declare(path, entry, 3 << 30)
+    assert zipfile.ZipFile(path).getinfo(entry).file_size == 3 << 30 and path.stat().st_size < 4096
+    _refuse_torch_load(monkeypatch)
+    with pytest.raises(CheckpointError) as info:
+        read_state_dict(path)
+    message = str(info.value)
+    declared = sum(i.file_size for i in zipfile.ZipFile(path).infolist())
+    assert repr(str(path)) in message
+    assert f"compressed entries would inflate to {declared:,} bytes from {path.stat().st_size:,}" in message
+    assert f"{reading.MAX_INFLATED_BYTES:,}" in message
+
+
+def test_a_checkpoint_larger_than_the_bound_is_refused_with_both_sizes(vits_sd, tmp_path, monkeypatch):
+    small = {"pretrained.cls_token": vits_sd["pretrained.cls_token"]}
+    monkeypatch.setattr(reading, "MAX_CHECKPOINT_BYTES", 1000)
+    paths = [_save(small, tmp_path / "a.pth"), _save(small, tmp_path / "a.safetensors")]
+    torch.save(small, tmp_path / "legacy.pth", _use_new_zipfile_serialization=False)
+    paths.append(tmp_path / "legacy.pth")
+    _refuse_torch_load(monkeypatch)
+    for path in paths:
+        with pytest.raises(
+            CheckpointError, match=r"(declares|holds) [\d,]+ bytes of data, more than the 1,000 bytes"
+        ) as info:
+            read_state_dict(path)
+        assert repr(str(path)) in str(info.value)
+
+
+def test_a_stored_zip_entry_that_declares_more_than_it_holds_is_refused(tmp_path, monkeypatch):
+    path = tmp_path / "w.pth"
+    torch.save({"w": torch.zeros(16)}, path)
+    entry = next(i.filename for i in zipfile.ZipFile(path).infolist() if i.filename.endswith("/data/0"))
+    _declare(path, entry, 1 << 31)
+    _refuse_torch_load(monkeypatch)
+    with pytest.raises(CheckpointError, match=rf"entry {entry!r} declares {1 << 31:,} bytes but stores 64"):
+        read_state_dict(path)
+
+
+def _safetensors_header(path):
+    data = path.read_bytes()
+    n = struct.unpack("<Q", data[:8])[0]
+    return json.loads(data[8 : 8 + n]), data[8 + n :]
+
+
+def _with_header(path, header, body):
+    blob = json.dumps(header).encode()
+    path.write_bytes(struct.pack("<Q", len(blob)) + blob + body)
+    return path
+
+
+def test_safetensors_whose_header_disagrees_with_the_file_size_is_refused(tmp_path):
+    path = _save({"a": torch.zeros(256), "b": torch.ones(8)}, tmp_path / "w.safetensors")
+    header, body = _safetensors_header(path)
+    truncated = _with_header(tmp_path / "cut.safetensors", header, body[:-100])
+    with pytest.raises(
+        CheckpointError, match=f"declares {len(body):,} bytes of tensor data .* holds {len(body) - 100:,}"
+    ):
+        read_state_dict(truncated)
+    header["a"]["shape"] = [1 << 40]  # a shape far larger than the bytes given for it
+    lying = _with_header(tmp_path / "lying.safetensors", header, body)
+    with pytest.raises(CheckpointError, match=rf"tensor 'a' .*shape \[{1 << 40}\].* {(1 << 40) * 4:,} bytes.* 1,024"):
+        read_state_dict(lying)
+    huge = tmp_path / "huge.safetensors"
+    huge.write_bytes(struct.pack("<Q", 1 << 40) + b"{}")
+    with pytest.raises(CheckpointError, match=f"header of {1 << 40:,} bytes, but the file has {huge.stat().st_size}"):
+        read_state_dict(huge)
+
+
+# (9) checkpoints are saved atomically --------------------------------------------------------------------------------
+
+
+def _half_then_full_disk(obj, f, *args, **kwargs):
+    half = b"PK\x03\x04 half a checkpoint"
+    if isinstance(f, (str, os.PathLike)):
+        Path(f).write_bytes(half)
+    else:
+        f.write(half)
+    raise OSError(errno.ENOSPC, "No space left on device")
+
+
+def test_a_save_that_fails_keeps_the_previous_checkpoint_and_leaves_no_temporary(tmp_path, monkeypatch):
+    io = AtomicCheckpointIO()
+    last = tmp_path / "checkpoints" / "last.ckpt"
+    io.save_checkpoint({"global_step": 1, "w": torch.arange(4.0)}, last)  # the folder is made
+    good = last.read_bytes()
+    monkeypatch.setattr(torch, "save", _half_then_full_disk)
+    for target in (last, last.with_name("step=2.ckpt")):
+        with pytest.raises(
+            OSError, match=re.escape(f"could not save the checkpoint {str(target)!r} (No space")
+        ) as info:
+            io.save_checkpoint({"global_step": 2, "w": torch.zeros(4)}, target)
+        assert info.value.errno == errno.ENOSPC
+    assert sorted(p.name for p in last.parent.iterdir()) == ["last.ckpt"]  # no temporary, no half step=2.ckpt
+
+    def interrupted(obj, f, *args, **kwargs):
+        f.write(b"PK\x03\x04 part")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(torch, "save", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        io.save_checkpoint({"global_step": 3}, last)
+    assert sorted(p.name for p in last.parent.iterdir()) == ["last.ckpt"]
+    assert last.read_bytes() == good
+    monkeypatch.undo()
+    assert torch.load(last, weights_only=True)["global_step"] == 1
+    with pytest.raises(TypeError, match="storage_options"):
+        io.save_checkpoint({}, last, storage_options={"a": 1})
+
+
+def test_a_save_replaces_the_file_in_place_with_the_usual_permissions(tmp_path):
+    io = AtomicCheckpointIO()
+    path = tmp_path / "last.ckpt"
+    io.save_checkpoint({"global_step": 1}, path)
+    io.save_checkpoint({"global_step": 2}, path)
+    assert torch.load(path, weights_only=True)["global_step"] == 2
+    umask = os.umask(0)
+    os.umask(umask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask
+    assert [p.name for p in tmp_path.iterdir()] == ["last.ckpt"]
+
+
+def test_a_real_fit_saves_through_the_atomic_plugin_and_its_checkpoint_loads(tmp_path, monkeypatch):
+    saved = []
+    original = AtomicCheckpointIO.save_checkpoint
+
+    def spy(self, checkpoint, path, storage_options=None):
+        saved.append(Path(path).name)
+        return original(self, checkpoint, path, storage_options)
+
+    monkeypatch.setattr(AtomicCheckpointIO, "save_checkpoint", spy)
+    out = tmp_path / "fit"
+    code = main(["fit", "--config", "synthetic_street_1shot", TINY, "--trainer.max_steps=2",
+                 "--data.steps_per_epoch=1", f"--trainer.default_root_dir={out}",
+                 f"--data.subset_dir={tmp_path / 'subsets'}", *QUIET])  # fmt: skip
+    assert code == 0
+    assert "last.ckpt" in saved and "step=2.ckpt" in saved
+    last = next(out.rglob("last.ckpt"))
+    assert torch.load(last, map_location="cpu", weights_only=False)["global_step"] == 2
+    assert not [p for p in out.rglob("*") if p.name.endswith(".tmp")]
