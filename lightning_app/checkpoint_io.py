@@ -49,6 +49,17 @@ def _fsync_folder(folder: Path) -> None:
         os.close(fd)
 
 
+def _os_error_in(err: BaseException) -> OSError | None:
+    """``err`` itself if it is an ``OSError``, else the first one in its chain of causes and contexts."""
+    seen: set[int] = set()
+    while err is not None and id(err) not in seen:
+        if isinstance(err, OSError):
+            return err
+        seen.add(id(err))
+        err = err.__cause__ or err.__context__
+    return None
+
+
 class AtomicCheckpointIO(TorchCheckpointIO):
     """:class:`~lightning.pytorch.plugins.io.TorchCheckpointIO` that saves local checkpoints atomically.
 
@@ -97,12 +108,13 @@ class AtomicCheckpointIO(TorchCheckpointIO):
                 f.flush()
                 os.fsync(f.fileno())
             os.replace(tmp, dest)
-        except OSError as err:
+        except BaseException as err:
             tmp.unlink(missing_ok=True)
-            reason = err.strerror or str(err)
+            # a full disk inside torch.save surfaces as torch's RuntimeError, with the OSError as its context
+            cause = _os_error_in(err)
+            if cause is None:
+                raise
+            reason = cause.strerror or str(cause)
             message = f"could not save the checkpoint {str(dest)!r} ({reason}); the file under that name is unchanged"
-            raise OSError(err.errno, message) from err
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
+            raise OSError(cause.errno, message) from err
         _fsync_folder(dest.parent)

@@ -359,3 +359,32 @@ def test_a_real_fit_saves_through_the_atomic_plugin_and_its_checkpoint_loads(tmp
     last = next(out.rglob("last.ckpt"))
     assert torch.load(last, map_location="cpu", weights_only=False)["global_step"] == 2
     assert not [p for p in out.rglob("*") if p.name.endswith(".tmp")]
+
+
+@pytest.fixture
+def tiny_tmpfs(tmp_path):
+    """A real 256 KiB tmpfs (needs root and a kernel that allows the mount; skipped otherwise)."""
+    import shutil
+    import subprocess
+
+    mount = tmp_path / "tmpfs"
+    mount.mkdir()
+    if os.geteuid() != 0 or shutil.which("mount") is None:
+        pytest.skip("mounting a tmpfs needs root")
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mount)], capture_output=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.decode().strip()}")
+    yield mount
+    subprocess.run(["umount", str(mount)], capture_output=True)
+
+
+def test_a_full_disk_keeps_the_previous_checkpoint(tiny_tmpfs):
+    io = AtomicCheckpointIO()
+    last = tiny_tmpfs / "last.ckpt"
+    io.save_checkpoint({"global_step": 1, "w": torch.arange(1000.0)}, last)  # 4 KB: fits
+    good = last.read_bytes()
+    with pytest.raises(OSError) as info:  # 400 KB: the real disk is full half-way
+        io.save_checkpoint({"global_step": 2, "w": torch.zeros(100_000)}, last)
+    assert info.value.errno == errno.ENOSPC and str(last) in str(info.value)
+    assert sorted(p.name for p in tiny_tmpfs.iterdir()) == ["last.ckpt"] and last.read_bytes() == good
+    assert torch.load(last, weights_only=True)["global_step"] == 1
