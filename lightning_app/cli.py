@@ -75,6 +75,15 @@ def _one_line(err: BaseException) -> str:
     return text if len(text) <= 600 else text[:597] + "..."
 
 
+def _overview() -> str:
+    """``oasis-dc --help``: one line per command."""
+    width = max(map(len, _COMMANDS))
+    lines = ["usage: oasis-dc <command> [options]   (oasis-dc <command> --help: its options; --version; --debug)", "",
+             "Few-shot depth completion with OASIS-DC. Commands:"]  # fmt: skip
+    lines += [f"  {name:<{width}}  {text}" for name, (_, text) in _COMMANDS.items()]
+    return "\n".join(lines)
+
+
 def _one_line_usage_errors(command: str) -> None:
     """Make every argparse parser of this process report a bad option in one line (not the usage block)."""
 
@@ -94,25 +103,35 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
     argv = [a for a in argv if a != "--debug"]
-    parser = argparse.ArgumentParser(prog="oasis-dc", description="Few-shot depth completion with OASIS-DC.")
-    parser.add_argument(
-        "command", choices=sorted(_COMMANDS), help="; ".join(f"{k}: {v[1]}" for k, v in _COMMANDS.items())
-    )
     if not argv or argv[0] in ("-h", "--help"):
-        parser.print_help()
+        print(_overview())
         return 0 if argv else 2
-    args, rest = parser.parse_known_args(argv[:1])
+    if argv[0] == "--version":
+        from oasis_modules import __version__
+
+        print(f"oasis-dc {__version__}")
+        return 0
+    if argv[0] not in _COMMANDS:
+        import difflib
+
+        close = difflib.get_close_matches(argv[0], list(_COMMANDS), n=1)
+        hint = f"did you mean `oasis-dc {close[0]}`? " if close else ""
+        print(f"oasis-dc: error: unknown command {argv[0]!r}; {hint}`oasis-dc --help` lists the commands, "
+              "`oasis-dc <command> --help` their options (e.g. `oasis-dc fit --help`)", file=sys.stderr)  # fmt: skip
+        return 2
+
+    command, rest = argv[0], argv[1:]
     # large CPU temporaries reuse freed memory instead of page-faulting in new memory (OASIS_DC_MALLOC=default: off)
     from oasis_modules.allocator import _apply_from_environment
 
     _apply_from_environment()
-    _one_line_usage_errors(args.command)
+    _one_line_usage_errors(command)
     if debug:
-        return _COMMANDS[args.command][0](argv[1:] + rest)
+        return _COMMANDS[command][0](rest)
     try:
-        return _COMMANDS[args.command][0](argv[1:] + rest)
+        return _COMMANDS[command][0](rest)
     except _USER_ERRORS as err:
-        print(f"oasis-dc {args.command}: error: {_one_line(err)} (--debug shows the traceback)", file=sys.stderr)
+        print(f"oasis-dc {command}: error: {_one_line(err)} (--debug shows the traceback)", file=sys.stderr)
         return 2
 
 

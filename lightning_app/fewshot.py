@@ -74,8 +74,12 @@ def summarize(rows: list[dict[str, str]]) -> str:
                 cells.append("-")
                 continue
             mean = sum(vals) / len(vals)
-            std = math.sqrt(sum((v - mean) ** 2 for v in vals) / (len(vals) - 1)) if len(vals) > 1 else 0.0
-            cells.append(f"{mean:.1f} ± {std:.1f}" if "mm" in key else f"{mean:.2f} ± {std:.2f}")
+            digits = 1 if "mm" in key else 2
+            if len(vals) == 1:  # one seed has no spread: say so rather than print a standard deviation of 0
+                cells.append(f"{mean:.{digits}f} ± n/a")
+                continue
+            std = math.sqrt(sum((v - mean) ** 2 for v in vals) / (len(vals) - 1))
+            cells.append(f"{mean:.{digits}f} ± {std:.{digits}f}")
         lines.append(f"| {_LABELS[regime]} | {len(mine)} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -105,7 +109,7 @@ def _run_one(config: Path, regime: str, seed: int, out: Path, overrides: list[st
     ckpt = cli.trainer.checkpoint_callback
     chosen = (ckpt.best_model_path or ckpt.last_model_path) if ckpt is not None else ""
     results = cli.trainer.test(cli.model, cli.datamodule, ckpt_path=chosen or None, verbose=False)
-    row = {"regime": regime, "seed": str(seed), "checkpoint": chosen}
+    row = {"regime": regime, "seed": str(seed), "overrides": " ".join(overrides), "checkpoint": chosen}
     for key, value in (results[0] if results else {}).items():
         row[key] = f"{float(value):.6g}"
     return row
@@ -129,10 +133,17 @@ def fewshot_main(argv: list[str]) -> int:
     out.mkdir(parents=True, exist_ok=True)
     csv_path, md_path = out / "results.csv", out / "results.md"
     rows = _read_rows(csv_path)
+    key = " ".join(overrides)
+    other = sorted({r.get("overrides", "") for r in rows} - {key})
+    if other:  # a table mixes runs of one setting only: the resume is keyed on the overrides too
+        parser.error(
+            f"{csv_path} holds runs made with other overrides ({other[0]!r}, this run: {key!r}); "
+            "pass another --out for these settings"
+        )
     for regime in regimes:
         for seed in args.seeds:
             if any(r["regime"] == regime and r["seed"] == str(seed) for r in rows):
-                print(f"[fewshot] {regime} seed {seed}: done already, skipped")
+                print(f"[fewshot] {regime} seed {seed}: done already (same overrides), skipped")
                 continue
             print(f"[fewshot] {regime} seed {seed}: {configs[regime]}")
             rows.append(_run_one(configs[regime], regime, seed, out, overrides))

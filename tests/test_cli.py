@@ -22,4 +22,17 @@ def test_help_and_unknown_command(capsys):
     assert main(["--help"]) == 0
     assert "demo" in capsys.readouterr().out
     proc = subprocess.run([sys.executable, "-m", "lightning_app.cli", "nope"], capture_output=True, text=True)
-    assert proc.returncode == 2 and "invalid choice" in proc.stderr
+    assert proc.returncode == 2 and "unknown command" in proc.stderr
+
+
+def test_version_overview_and_typo_tip(capsys):
+    from lightning_app.cli import _COMMANDS, main
+    from oasis_modules import __version__
+
+    assert main(["--version"]) == 0 and capsys.readouterr().out.strip() == f"oasis-dc {__version__}"
+    assert main(["--help"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert all(any(line.strip().startswith(name + " ") for line in out) for name in _COMMANDS)  # one line each
+    assert main(["fitt"]) == 2
+    err = capsys.readouterr().err
+    assert "did you mean `oasis-dc fit`?" in err and "oasis-dc fit --help" in err and len(err.splitlines()) == 1

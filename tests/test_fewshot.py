@@ -160,3 +160,24 @@ def test_on_a_kitti_tree(tmp_path):
     write_kitti_tree(tmp_path / "kitti", split="val", drives={"2011_09_26_drive_0003_sync": 2})
     with pytest.raises(ValueError, match="training split only"):
         fewshot_subset(KITTIDepthCompletion(root, "val"), 1, seed=0)
+
+
+def test_fewshot_table_says_n_a_for_one_seed_and_resume_is_keyed_on_overrides(tmp_path, monkeypatch, capsys):
+    import lightning_app.fewshot as fewshot
+
+    one = [{"regime": "1shot", "seed": "1", "test/rmse_mm": "1500", "overrides": ""}]
+    assert "± n/a" in fewshot.summarize(one) and "± 0.0" not in fewshot.summarize(one)
+    calls = []
+
+    def fake_run(config, regime, seed, out, overrides):
+        calls.append((regime, seed, tuple(overrides)))
+        return {"regime": regime, "seed": str(seed), "overrides": " ".join(overrides), "test/rmse_mm": "1000"}
+
+    monkeypatch.setattr(fewshot, "_run_one", fake_run)
+    monkeypatch.setattr(fewshot, "_config_for", lambda prefix, regime: Path("x.yaml"))
+    args = ["--config", "synthetic_street", "--seeds", "1", "--shots", "1", "--out", str(tmp_path)]
+    assert fewshot.fewshot_main(args) == 0 and len(calls) == 1
+    assert fewshot.fewshot_main(args) == 0 and len(calls) == 1  # resumed: same overrides, nothing to run
+    with pytest.raises(SystemExit):
+        fewshot.fewshot_main([*args, "--model.lr=0.1"])  # other overrides would silently keep the old rows
+    assert "holds runs made with other overrides" in capsys.readouterr().err

@@ -26,8 +26,10 @@ _H5_LAYOUT = "the preprocessed NYUv2 .h5 layout: <root>/{train,val}/<scene>/<fra
 def _h5py():
     try:
         import h5py
-    except ImportError:  # pragma: no cover - h5py is a dependency
-        raise ImportError("reading NYUv2 (.h5 / v7.3 .mat) needs h5py: pip install h5py") from None
+    except ImportError:  # pragma: no cover - h5py is in the "nyu" extra
+        raise ImportError(
+            "reading NYUv2 (.h5 frames, v7.3 .mat) needs h5py, in the 'nyu' extra: pip install 'oasis-dc[nyu]'"
+        ) from None
     return h5py
 
 
@@ -95,7 +97,9 @@ def read_nyu_splits(path: str | os.PathLike, count: int = 1449) -> dict[str, np.
         try:
             from scipy.io import loadmat
         except ImportError:  # pragma: no cover - scipy is a dev dependency
-            raise ImportError(f"reading {str(p)!r} (a MATLAB v5 file) needs scipy: pip install scipy") from None
+            raise ImportError(
+                f"reading {str(p)!r} (a MATLAB v5 file) needs scipy, in the 'nyu' extra: pip install 'oasis-dc[nyu]'"
+            ) from None
         try:
             mat = loadmat(p)
         except Exception as err:  # noqa: BLE001 - scipy raises ValueError, OSError, MatReadError...: name the file

@@ -7,7 +7,16 @@ from typing import NamedTuple
 
 import torch
 from kornia.core.exceptions import DeviceError, ShapeError, TypeCheckError
-from kornia.feature.dedode.transformer.dinov2 import vit_base, vit_giant2, vit_large, vit_small
+
+try:  # kornia's DINOv2 (DeDoDe's copy): an internal-looking path, pinned in pyproject.toml (tested with 0.9.2)
+    from kornia.feature.dedode.transformer.dinov2 import vit_base, vit_giant2, vit_large, vit_small
+except ImportError as _err:  # pragma: no cover - a kornia release that moved it
+    import kornia as _kornia
+
+    raise ImportError(
+        f"oasis-dc builds Depth Anything V2 on kornia.feature.dedode.transformer.dinov2, which this kornia "
+        f"({_kornia.__version__}) does not have; install the range pyproject.toml pins: pip install 'kornia>=0.8,<0.10'"
+    ) from _err
 from kornia.geometry.transform import resize
 from torch import nn
 
