@@ -75,6 +75,21 @@ def _one_line(err: BaseException) -> str:
     return text if len(text) <= 600 else text[:597] + "..."
 
 
+def _choose_threads() -> None:
+    """One torch thread unless ``OMP_NUM_THREADS`` says otherwise.
+
+    The model's kernels are small (a 0.2M-parameter network on crops): on a 2-core machine two threads gained little
+    when idle and were 16x slower when anything else ran (OpenMP threads spin-wait for each other: the 1-shot phase
+    of the demo took 894 s with two threads, 56 s with one, on a loaded machine). Set ``OMP_NUM_THREADS`` to use more.
+    """
+    import os
+
+    if "OMP_NUM_THREADS" not in os.environ:
+        import torch
+
+        torch.set_num_threads(1)
+
+
 def _overview() -> str:
     """``oasis-dc --help``: one line per command."""
     width = max(map(len, _COMMANDS))
@@ -125,6 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     from oasis_modules.allocator import _apply_from_environment
 
     _apply_from_environment()
+    _choose_threads()
     _one_line_usage_errors(command)
     if debug:
         return _COMMANDS[command][0](rest)

@@ -1,4 +1,9 @@
-"""``oasis-dc complete``: complete one frame, training-free (the Poisson prior) or with a fitted checkpoint."""
+"""``oasis-dc complete``: complete one frame, training-free (the Poisson prior) or with a fitted checkpoint.
+
+Without monocular weights or a precomputed map, ``--method laplace|nearest|morphological`` completes the frame with a
+classical fill (:mod:`oasis_modules.baselines`), training-free; the default, ``--method prior``, needs a map
+(``--relative`` or ``--weights``).
+"""
 
 from __future__ import annotations
 
@@ -11,7 +16,11 @@ import torch
 
 from lightning_app.writer import colorize_depth, write_depth_png, write_png_atomic
 
-__all__ = ["complete_frame", "complete_main"]
+__all__ = ["METHODS", "complete_frame", "complete_main"]
+
+METHODS = ("prior", "laplace", "nearest", "morphological")
+"""The training-free methods of ``complete``: the Poisson prior (which reads a monocular map) and three classical
+fills of :mod:`oasis_modules.baselines` (which read none)."""
 
 
 def _read_image(path: Path) -> torch.Tensor:
@@ -69,7 +78,7 @@ def _anchor_filter(p: argparse.ArgumentParser, args: argparse.Namespace):
 def complete_frame(
     image: torch.Tensor,
     sparse: torch.Tensor,
-    relative: torch.Tensor,
+    relative: torch.Tensor | None,
     *,
     space: str = "disparity",
     d_max: float = 80.0,
@@ -77,18 +86,59 @@ def complete_frame(
     device: str | torch.device = "cpu",
     cuda_graph: bool = True,
     anchor_filter=None,
+    method: str = "prior",
 ) -> torch.Tensor:
-    """Dense depth ``(1, 1, H, W)`` of one frame: OASIS-DC from ``checkpoint``, or the Poisson prior without one.
+    """Dense depth ``(1, 1, H, W)`` of one frame: OASIS-DC from ``checkpoint``, or a training-free ``method``.
 
     With a checkpoint on a CUDA ``device`` and ``cuda_graph=True`` the model runs through
     :class:`~oasis_modules.runner.FrameRunner` (its sync-free forward replayed as one CUDA graph; worth it when
     several frames of one size follow, and equal to the eager result to the solver tolerance); otherwise eagerly.
     The result is on the CPU. ``anchor_filter`` (a :class:`~oasis_modules.TrustedAnchors`) drops the sparse points
-    seen through foreground edges; ``None`` keeps the checkpoint's setting (none for the training-free prior), and
+    seen through foreground edges; ``None`` keeps the checkpoint's setting (none for the training-free methods), and
     ``False`` turns a checkpoint's filter off.
+
+    Args:
+        image: ``(1, 3, H, W)`` RGB in ``[0, 1]``.
+        sparse: ``(1, 1, H, W)`` metres, 0 = missing.
+        relative: ``(1, 1, H, W)`` monocular map in ``space``; ``None`` for a classical ``method``.
+        space: ``"disparity"`` or ``"depth"``.
+        d_max: largest depth in metres; the training-free results are clamped to ``[0, d_max]``.
+        checkpoint: a fitted OASIS-DC checkpoint; ``None`` for the training-free ``method``.
+        device: where to run.
+        cuda_graph: with a checkpoint on CUDA, replay the model as one CUDA graph.
+        anchor_filter: see above.
+        method: without a checkpoint, one of :data:`METHODS`: ``"prior"`` (the Poisson prior, which needs
+            ``relative``), or the map-free fills ``"laplace"``, ``"nearest"`` and ``"morphological"``
+            (:func:`~oasis_modules.baselines.laplace_fill`, :func:`~oasis_modules.baselines.nearest_fill`,
+            :func:`~oasis_modules.baselines.morphological_fill`; they ignore ``image`` and ``relative``).
+
+    Raises:
+        ValueError: for an unknown ``method``, a classical ``method`` with a ``checkpoint``, no ``relative`` where it
+            is needed, a checkpoint whose prior aligns in another ``space``, or a frame the method refuses.
+
     """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}.")
+    if method != "prior" and checkpoint is not None:
+        raise ValueError(f"method {method!r} is a classical fill; a checkpoint runs OASIS-DC (method 'prior').")
+    if relative is None and method == "prior":
+        raise ValueError("the Poisson prior and OASIS-DC need a relative map; the classical fills do not.")
     device = torch.device(device)
-    image, sparse, relative = (t.to(device) for t in (image, sparse, relative))
+    image, sparse = image.to(device), sparse.to(device)
+    if method != "prior":
+        from oasis_modules.baselines import laplace_fill, morphological_fill, nearest_fill
+
+        with torch.no_grad():
+            if anchor_filter:
+                sparse = torch.where(anchor_filter(sparse), sparse, torch.zeros_like(sparse))
+            if method == "laplace":
+                out = laplace_fill(sparse)
+            elif method == "nearest":
+                out = nearest_fill(sparse)
+            else:
+                out = morphological_fill(sparse, d_max=max(100.0, d_max))
+            return out.clamp(0, d_max).cpu()
+    relative = relative.to(device)
     if checkpoint is None:
         from oasis_modules import PoissonPrior
 
@@ -115,14 +165,21 @@ def complete_frame(
 
 def complete_main(argv: list[str]) -> int:
     """Parse the options of ``oasis-dc complete`` and write the completed depth map."""
-    p = argparse.ArgumentParser(prog="oasis-dc complete", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="oasis-dc complete", description=__doc__.splitlines()[0].replace("``", ""))
     p.add_argument("--image", required=True, type=Path, help="RGB image")
     p.add_argument("--sparse", required=True, type=Path, help="sparse depth: 16-bit PNG (see --depth-scale) or .npy")
-    src = p.add_mutually_exclusive_group(required=True)
+    p.add_argument(
+        "--method",
+        choices=METHODS,
+        default="prior",
+        help="without --checkpoint: the Poisson prior (default; needs --relative or --weights), or a classical fill "
+        "that needs no monocular map: laplace (harmonic), nearest (neighbour), morphological (IP-Basic style)",
+    )
+    src = p.add_mutually_exclusive_group()  # required for --method prior, checked after parsing
     src.add_argument("--relative", type=Path, help="a precomputed monocular map (.npy, .pfm, 16-bit .png)")
     src.add_argument("--weights", type=Path, help="a local Depth Anything V2 checkpoint to compute the map with")
     p.add_argument("--space", choices=("disparity", "depth"), default=None, help="the map's space (default: its own)")
-    p.add_argument("--checkpoint", default=None, help="a fitted OASIS-DC checkpoint (omit: training-free prior)")
+    p.add_argument("--checkpoint", default=None, help="a fitted OASIS-DC checkpoint (omit: training-free --method)")
     p.add_argument("--depth-scale", type=float, default=256.0, help="PNG value per metre (KITTI 256, NYU 1000)")
     p.add_argument(
         "--png-scale",
@@ -142,6 +199,19 @@ def complete_main(argv: list[str]) -> int:
     )
     _anchor_options(p)
     args = p.parse_args(argv)
+    has_map = args.relative is not None or args.weights is not None
+    if args.method == "prior" and not has_map:
+        what = "OASIS-DC (--checkpoint)" if args.checkpoint else "--method prior (the default)"
+        p.error(
+            f"{what} needs a monocular map: pass --relative FILE or --weights FILE, or use a map-free fill "
+            "(--method laplace, nearest or morphological)"
+        )
+    if args.method != "prior":
+        if args.checkpoint is not None:
+            p.error(f"--checkpoint runs OASIS-DC, which reads a monocular map; drop --method {args.method}")
+        if has_map:
+            given = "--relative" if args.relative is not None else "--weights"
+            p.error(f"--method {args.method} reads no monocular map: drop {given} (or use --method prior)")
     scales = (("--depth-scale", args.depth_scale), ("--d-max", args.d_max), ("--png-scale", args.png_scale))
     for option, value in scales:
         if value is not None and not (math.isfinite(value) and value > 0):
@@ -160,13 +230,14 @@ def complete_main(argv: list[str]) -> int:
     sparse = _read_sparse(args.sparse, args.depth_scale)
     if image.shape[-2:] != sparse.shape[-2:]:
         p.error(f"the image is {tuple(image.shape[-2:])} but the sparse map is {tuple(sparse.shape[-2:])} (H, W)")
+    relative, space = None, args.space or "disparity"
     if args.relative is not None:
         from oasis_modules.mde import read_map
 
         relative = read_map(args.relative, png_scale=args.png_scale)
         relative = torch.from_numpy(np.ascontiguousarray(relative)).float()[None, None]
         space = args.space or "disparity"
-    else:
+    elif args.weights is not None:
         from oasis_modules.mde import load_depth_anything_v2
 
         model = load_depth_anything_v2(args.weights)
@@ -175,7 +246,7 @@ def complete_main(argv: list[str]) -> int:
         relative, space = pred.value, pred.space
         if args.space is not None and args.space != space:
             p.error(f"--space {args.space} contradicts the model's output, which is {space}")
-    if relative.shape[-2:] != image.shape[-2:]:
+    if relative is not None and relative.shape[-2:] != image.shape[-2:]:
         p.error(f"the relative map is {tuple(relative.shape[-2:])} but the image is {tuple(image.shape[-2:])} (H, W)")
     depth = complete_frame(
         image,
@@ -187,11 +258,15 @@ def complete_main(argv: list[str]) -> int:
         device=device,
         cuda_graph=args.cuda_graph,
         anchor_filter=anchor_filter,
+        method=args.method,
     )
     write_depth_png(args.out, depth[0, 0])
     preview = args.out.with_name(args.out.stem + "_preview.png")
     write_png_atomic(preview, colorize_depth(depth[0, 0], args.d_max))
+    fills = {"laplace": "Laplace", "nearest": "nearest-neighbour", "morphological": "morphological"}
     mode = "OASIS-DC checkpoint" if args.checkpoint else "training-free Poisson prior"
+    if args.method != "prior":
+        mode = f"training-free {fills[args.method]} fill, no monocular map"
     points = f"{int((sparse > 0).sum())} sparse points"
     if anchor_filter:
         dropped = int(((sparse > 0) & ~anchor_filter(sparse)).sum())

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import lightning.pytorch as pl
 from torch.utils.data import DataLoader, Dataset, RandomSampler, Subset
@@ -32,6 +32,24 @@ _DEFAULT_SPLITS = {
     "nyu": {"train": "train", "val": "test", "test": "test", "predict": "test"},
     "synthetic": {"train": "train", "val": "val", "test": "test", "predict": "test"},
 }
+
+
+def _check_dataset_args(cls: type, args: dict[str, Any]) -> None:
+    """Refuse keys that ``cls`` does not take, naming the closest one (``hieght``: did you mean ``height``?)."""
+    import difflib
+    import inspect
+
+    params = inspect.signature(cls.__init__).parameters
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return
+    known = [n for n in params if n not in ("self", "root", "split")]
+    for key in args:
+        if key not in known:
+            close = difflib.get_close_matches(key, known, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise ValueError(
+                f"dataset_args has {key!r}, which {cls.__name__} does not take{hint}; it takes {sorted(known)}."
+            )
 
 
 class DepthCompletionDataModule(pl.LightningDataModule):
@@ -67,7 +85,7 @@ class DepthCompletionDataModule(pl.LightningDataModule):
 
     def __init__(
         self,
-        dataset: str = "synthetic",
+        dataset: Literal["synthetic", "kitti", "nyu", "folder"] = "synthetic",
         root: str | None = None,
         dataset_args: dict[str, Any] | None = None,
         relative: str | None = None,
@@ -96,6 +114,7 @@ class DepthCompletionDataModule(pl.LightningDataModule):
         self.dataset_name = dataset
         self.root = root
         self.dataset_args = dict(dataset_args or {})
+        _check_dataset_args(DATASETS[dataset], self.dataset_args)  # a typo fails here, before any Trainer starts
         self.relative = relative
         self.relative_space = relative_space
         self.shots, self.one_sequence, self.sequence = shots, one_sequence, sequence

@@ -5,6 +5,12 @@ The methods: nearest-neighbour fill, Laplace (harmonic) interpolation, a morphol
 sparse points, the Poisson prior, and any fitted OASIS-DC models. Errors are the KITTI devkit's (per image over its
 valid ground truth, then averaged over images), in metres here; run times are per frame, medians, on the CPU unless
 the models were moved elsewhere.
+
+Without a relative map (no ``relative/`` folder, no ``--relative``, ``--weights`` or ``--surrogate``) only the three
+classical fills are scored, training-free and without monocular weights; the table header says so. Any folder layout
+is read (``--rgb-dir``, ``--sparse-dir``, ``--gt-dir``), optionally cropped as KITTI (``--kitti-crop``); the NYUv2
+protocol draws the sparse input from the ground truth (``--sample-points 500 --seed 0``), so that no sparse folder
+is needed; ``--frames N`` adds a table of the first N frames' errors.
 """
 
 from __future__ import annotations
@@ -13,6 +19,7 @@ import argparse
 import json
 import statistics
 import time
+import zlib
 from collections.abc import Callable
 from pathlib import Path
 
@@ -24,15 +31,37 @@ from oasis_modules.alignment import MIN_DEPTH
 from oasis_modules.baselines import laplace_fill, morphological_fill, nearest_fill
 from oasis_modules.metrics import KITTIMetrics, valid_depth_mask
 
-__all__ = ["CLASSICAL_METHODS", "evaluate_dataset", "evaluate_main", "format_table", "method_table"]
+__all__ = [
+    "CLASSICAL_METHODS",
+    "evaluate_dataset",
+    "evaluate_main",
+    "format_per_frame",
+    "format_table",
+    "method_table",
+]
 
 Method = Callable[[dict], torch.Tensor]
 
 CLASSICAL_METHODS = ("nearest-neighbour fill", "Laplace interpolation", "morphological fill (IP-Basic style)")
 
 
-def method_table(d_max: float, space: str = "disparity", models: dict | None = None) -> dict[str, Method]:
-    """The methods, in table order; each maps a batch of one frame to ``(1, 1, H, W)`` depth in metres."""
+def method_table(
+    d_max: float, space: str = "disparity", models: dict | None = None, *, with_map: bool = True
+) -> dict[str, Method]:
+    """The methods, in table order; each maps a batch of one frame to ``(1, 1, H, W)`` depth in metres.
+
+    Args:
+        d_max: largest depth in metres.
+        space: the relative maps' space, ``"disparity"`` or ``"depth"``.
+        models: fitted models by row name, called as ``model(image, sparse, relative)``.
+        with_map: ``False`` keeps only the :data:`CLASSICAL_METHODS`, which read no relative map.
+
+    Raises:
+        ValueError: for ``models`` with ``with_map=False`` (a model reads the map).
+
+    """
+    if not with_map and models:
+        raise ValueError("the OASIS-DC models read a relative map: they need with_map=True.")
     prior = PoissonPrior(space=space, d_max=d_max)
 
     def aligned(b):
@@ -45,6 +74,8 @@ def method_table(d_max: float, space: str = "disparity", models: dict | None = N
         "aligned monocular map": aligned,
         "Poisson prior (training-free)": lambda b: prior(b["relative"], b["sparse"]).clamp(0, d_max),
     }
+    if not with_map:
+        return {name: methods[name] for name in CLASSICAL_METHODS}
     for name, model in (models or {}).items():
         methods[name] = lambda b, m=model: m(b["image"], b["sparse"], b["relative"]).depth
     return methods
@@ -57,6 +88,7 @@ def evaluate_dataset(
     *,
     on_error: str = "stop",
     skipped: list | None = None,
+    per_frame: list | None = None,
 ) -> dict[str, dict]:
     """Run every method on every frame (up to ``limit``); per method: RMSE, MAE (m, per-image mean), time (s).
 
@@ -64,16 +96,37 @@ def evaluate_dataset(
     frame that a method refuses (a ``ValueError``: too few sparse points, a constant or non-finite map) stops the run
     with an error naming the frame and the method (``on_error="stop"``), or, with ``on_error="skip"``, is left out
     for every method (so that all rows score the same frames) and its key and reason are appended to ``skipped``.
+    Every frame needs ground truth, and a relative map unless all the methods are :data:`CLASSICAL_METHODS`.
+
+    Args:
+        dataset: frames as :class:`~oasis_modules.data.DepthCompletionDataset` samples (``image``, ``sparse``,
+            ``gt``, ``relative``, ``key``).
+        methods: rows by name, see :func:`method_table`.
+        limit: score at most this many frames; ``None`` for all.
+        on_error: ``"stop"`` or ``"skip"``, see above.
+        skipped: a list that receives ``(key, reason)`` of each skipped frame.
+        per_frame: a list that receives, for each scored frame, ``{"key", "points", "rmse_m", "mae_m"}`` (the last
+            two by method; ``points`` is the number of valid sparse points).
+
+    Returns:
+        Per method: ``rmse_m``, ``mae_m``, ``seconds_per_frame`` (median) and ``frames``.
+
+    Raises:
+        ValueError: on a bad ``on_error``, a frame without ground truth (or without a map a method needs), or a
+            frame a method refuses with ``on_error="stop"``.
+
     """
     if on_error not in ("stop", "skip"):
         raise ValueError(f"on_error must be 'stop' or 'skip', got {on_error!r}.")
     n = len(dataset) if limit is None else min(limit, len(dataset))
     scores = {name: KITTIMetrics(clamp_pred=MIN_DEPTH) for name in methods}
     times: dict[str, list[float]] = {name: [] for name in methods}
+    needs_map = any(name not in CLASSICAL_METHODS for name in methods)
     for i in range(n):
         item = dataset[i]
-        if "relative" not in item or "gt" not in item:
-            raise ValueError(f"frame {item.get('key', i)!r} needs both a relative map and ground truth to be scored.")
+        if "gt" not in item or (needs_map and "relative" not in item):
+            what = "both a relative map and ground truth" if needs_map else "ground truth"
+            raise ValueError(f"frame {item.get('key', i)!r} needs {what} to be scored.")
         batch = {k: (v.unsqueeze(0) if isinstance(v, torch.Tensor) else v) for k, v in item.items()}
         if not bool(valid_depth_mask(batch["gt"]).any()):
             continue
@@ -96,6 +149,8 @@ def evaluate_dataset(
         for name, pred in preds.items():
             times[name].append(spent[name])
             scores[name].update(pred, batch["gt"])
+        if per_frame is not None:
+            per_frame.append(_frame_errors(item.get("key", i), batch, preds))
     out = {}
     for name, metric in scores.items():
         if not times[name]:
@@ -110,27 +165,91 @@ def evaluate_dataset(
     return out
 
 
+def _frame_errors(key, batch: dict, preds: dict[str, torch.Tensor]) -> dict:
+    """One frame's RMSE and MAE (m) by method, as :class:`~oasis_modules.metrics.KITTIMetrics` scores them."""
+    rmse, mae = {}, {}
+    for name, pred in preds.items():
+        metric = KITTIMetrics(clamp_pred=MIN_DEPTH)
+        metric.update(pred, batch["gt"])
+        result = metric.compute()
+        rmse[name], mae[name] = float(result["rmse_mm"]) / 1000.0, float(result["mae_mm"]) / 1000.0
+    sparse = batch["sparse"]
+    points = int(((sparse > 0) & torch.isfinite(sparse)).sum())
+    return {"key": str(key), "points": points, "rmse_m": rmse, "mae_m": mae}
+
+
 def format_table(results: dict[str, dict], reference: str = "Poisson prior (training-free)") -> str:
-    """A Markdown table of the results, with each method's RMSE relative to ``reference``."""
+    """A Markdown table of the results, with each method's RMSE relative to ``reference``.
+
+    Without a ``reference`` row (e.g. only the classical fills were scored) the ratio column is left out.
+    """
     ref = results.get(reference, {}).get("rmse_m")
+    has_ref = reference in results
+    ratio_head, ratio_rule = (" RMSE / prior |", " ---: |") if has_ref else ("", "")
     lines = [
-        "| method | RMSE [m] | MAE [m] | RMSE / prior | time per frame [ms] |",
-        "| --- | ---: | ---: | ---: | ---: |",
+        f"| method | RMSE [m] | MAE [m] |{ratio_head} time per frame [ms] |",
+        f"| --- | ---: | ---: |{ratio_rule} ---: |",
     ]
     for name, r in results.items():
-        ratio = f"{r['rmse_m'] / ref:.2f}" if ref else "-"
-        lines.append(
-            f"| {name} | {r['rmse_m']:.3f} | {r['mae_m']:.3f} | {ratio} | {1e3 * r['seconds_per_frame']:.0f} |"
-        )
+        ratio = (f" {r['rmse_m'] / ref:.2f} |" if ref else " - |") if has_ref else ""
+        lines.append(f"| {name} | {r['rmse_m']:.3f} | {r['mae_m']:.3f} |{ratio} {1e3 * r['seconds_per_frame']:.0f} |")
     return "\n".join(lines) + "\n"
 
 
+def format_per_frame(per_frame: list[dict], rows: int) -> str:
+    """A Markdown table of the first ``rows`` frames of ``per_frame`` (see :func:`evaluate_dataset`): RMSE by method.
+
+    Returns ``""`` for ``rows <= 0`` or no frame.
+    """
+    if rows <= 0 or not per_frame:
+        return ""
+    names = list(per_frame[0]["rmse_m"])
+    shown = per_frame[:rows]
+    lines = [
+        f"Per frame: RMSE [m], the first {len(shown)} of {len(per_frame)} scored frame(s)",
+        "",
+        "| frame | sparse points | " + " | ".join(names) + " |",
+        "| --- | ---: | " + " | ".join("---:" for _ in names) + " |",
+    ]
+    for row in shown:
+        values = " | ".join(f"{row['rmse_m'][n]:.3f}" for n in names)
+        lines.append(f"| {row['key']} | {row['points']} | {values} |")
+    return "\n".join(lines) + "\n"
+
+
+def _report(
+    results: dict[str, dict],
+    header: str = "",
+    reference: str = "Poisson prior (training-free)",
+    *,
+    per_frame: list[dict] | None = None,
+    frames: int = 0,
+) -> str:
+    """The text of ``table.md``: ``header``, :func:`format_table` and, with ``per_frame``, :func:`format_per_frame`."""
+    text = header + format_table(results, reference)
+    if per_frame is not None and frames > 0:
+        text += "\n" + format_per_frame(per_frame, frames)
+    return text
+
+
 def write_results(
-    out: Path, results: dict[str, dict], header: str = "", reference: str = "Poisson prior (training-free)"
+    out: Path,
+    results: dict[str, dict],
+    header: str = "",
+    reference: str = "Poisson prior (training-free)",
+    *,
+    per_frame: list[dict] | None = None,
+    frames: int = 0,
 ) -> tuple[Path, Path]:
-    """``table.md`` and ``results.json`` in ``out``, atomically."""
+    """``table.md`` and ``results.json`` in ``out``, atomically.
+
+    With ``per_frame`` (see :func:`evaluate_dataset`) ``table.md`` ends with the first ``frames`` of them
+    (:func:`format_per_frame`) and ``per_frame.json`` holds them all.
+    """
     out.mkdir(parents=True, exist_ok=True)
-    table = header + format_table(results, reference)
+    table = _report(results, header, reference, per_frame=per_frame, frames=frames)
+    if per_frame is not None and frames > 0:
+        atomic_write(out / "per_frame.json", lambda f: f.write(json.dumps(per_frame, indent=2).encode()))
     md = atomic_write(out / "table.md", lambda f: f.write(table.encode()))
     js = atomic_write(out / "results.json", lambda f: f.write(json.dumps(results, indent=2).encode()))
     return md, js
@@ -165,14 +284,89 @@ def _label_oracle(methods: dict[str, Method]) -> dict[str, Method]:
     return {(n if n in CLASSICAL_METHODS else f"{n} [oracle structure]"): fn for n, fn in methods.items()}
 
 
+def _frame_seed(seed: int, key: str) -> int:
+    """The seed of the points drawn for the frame ``key``: a function of ``seed`` and the key only."""
+    import numpy as np
+
+    return int(np.random.SeedSequence([seed, zlib.crc32(key.encode())]).generate_state(1)[0])
+
+
+def _sampled(dataset, points: int, seed: int):
+    """``dataset`` with ``sparse`` replaced by ``points`` valid ground-truth pixels drawn at random (NYUv2 protocol).
+
+    The draw is :func:`~oasis_modules.synthetic.uniform_samples` on the frame's (cropped) ground truth, seeded by
+    ``seed`` and the frame's key (so a frame keeps its points when others are added or ``--limit`` changes). A frame
+    with fewer valid pixels keeps them all.
+    """
+    from oasis_modules.synthetic import uniform_samples
+
+    class _WithSamples(torch.utils.data.Dataset):
+        def __len__(self):
+            return len(dataset)
+
+        def __getitem__(self, i):
+            item = dict(dataset[i])
+            seed_i = _frame_seed(seed, str(item.get("key", i)))
+            item["sparse"] = uniform_samples(item["gt"][None], points, seed_i)[0]
+            return item
+
+    return _WithSamples()
+
+
+def _unmatched_gt(ds) -> list[str]:
+    """The ground-truth frames of a :class:`~oasis_modules.data.DepthFolder` without a sparse map (not scored)."""
+    from oasis_modules.data.folder import DEPTH_SUFFIXES
+
+    if ds.gt_dir is None:
+        return []
+    names = {
+        p.relative_to(ds.gt_dir).with_suffix("").as_posix()
+        for p in ds.gt_dir.rglob("*")
+        if p.is_file() and p.suffix.lower() in DEPTH_SUFFIXES
+    }
+    return sorted(names - set(ds.keys))
+
+
 def evaluate_main(argv: list[str]) -> int:
     """Parse the options of ``oasis-dc evaluate`` and print (and write) the table."""
-    p = argparse.ArgumentParser(prog="oasis-dc evaluate", description=__doc__.splitlines()[0])
-    p.add_argument("--data", required=True, type=Path, help="a DepthFolder: rgb/, sparse/, gt/, optional relative/")
+    p = argparse.ArgumentParser(prog="oasis-dc evaluate", description=__doc__.splitlines()[0].replace("``", ""))
+    p.add_argument(
+        "--data", required=True, type=Path, help="a DepthFolder: rgb/, sparse/, gt/, optional relative/ (see --*-dir)"
+    )
+    p.add_argument("--rgb-dir", default="rgb", help="the RGB sub-folder of --data (default rgb; KITTI: image)")
+    p.add_argument(
+        "--sparse-dir",
+        default=None,
+        help="the sparse-depth sub-folder of --data (default sparse; KITTI: velodyne_raw); its files are the frames",
+    )
+    p.add_argument(
+        "--gt-dir", default="gt", help="the ground-truth sub-folder of --data (default gt; KITTI: groundtruth)"
+    )
+    p.add_argument(
+        "--kitti-crop",
+        action="store_true",
+        help="crop every frame to KITTI's bottom-centre 1216x352 (the size of its validation and test sets)",
+    )
+    p.add_argument(
+        "--sample-points",
+        type=int,
+        default=None,
+        metavar="N",
+        help="the NYUv2 protocol: N valid ground-truth pixels drawn at random (after the crop) as the sparse input, "
+        "instead of a sparse folder; the frames are then the files of --gt-dir",
+    )
+    p.add_argument(
+        "--seed", type=int, default=None, help="with --sample-points: the seed of the draw (default 0; per frame key)"
+    )
     p.add_argument("--depth-scale", type=float, default=256.0, help="PNG value per metre of sparse/ (and gt/)")
     p.add_argument("--gt-depth-scale", type=float, default=None, help="the same for gt/ if it differs")
     src = p.add_mutually_exclusive_group()
-    src.add_argument("--relative", type=Path, help="a folder of precomputed relative maps (default: data/relative)")
+    src.add_argument(
+        "--relative",
+        type=Path,
+        help="a folder of precomputed relative maps (default: data/relative; without any map only the classical "
+        "fills are scored)",
+    )
     src.add_argument("--weights", type=Path, help="a local Depth Anything V2 checkpoint to compute the maps with")
     src.add_argument(
         "--surrogate",
@@ -189,9 +383,19 @@ def evaluate_main(argv: list[str]) -> int:
         "the scene's true structure, an upper bound; its rows are labelled [oracle structure])",
     )
     p.add_argument("--space", choices=("disparity", "depth"), default=None, help="the maps' space")
-    p.add_argument("--checkpoint", action="append", default=[], help="a fitted OASIS-DC checkpoint (repeatable)")
+    p.add_argument(
+        "--checkpoint", action="append", default=[], help="a fitted OASIS-DC checkpoint (repeatable; needs maps)"
+    )
     p.add_argument("--d-max", type=float, default=80.0, help="largest depth in metres")
     p.add_argument("--limit", type=int, default=None, help="at most this many frames")
+    p.add_argument(
+        "--frames",
+        type=int,
+        default=0,
+        metavar="N",
+        help="add a per-frame table (RMSE of every method) of the first N scored frames; all of them go to "
+        "per_frame.json (default 0: none)",
+    )
     p.add_argument(
         "--on-error",
         choices=("stop", "skip"),
@@ -204,26 +408,63 @@ def evaluate_main(argv: list[str]) -> int:
 
     _anchor_options(p)
     args = p.parse_args(argv)
+    for option, value in (("--frames", args.frames), ("--limit", args.limit), ("--seed", args.seed)):
+        if value is not None and value < 0:
+            p.error(f"{option} must be 0 or more, got {value}")
     anchor_filter = _anchor_filter(p, args)
+    sampling = args.sample_points is not None
+    if sampling:
+        if args.sample_points < 1:
+            p.error(f"--sample-points must be at least 1, got {args.sample_points}")
+        if args.sparse_dir is not None:
+            p.error("--sample-points draws the sparse input from the ground truth: drop --sparse-dir")
+        if anchor_filter:
+            p.error("--anchor-filter on drops LiDAR points seen through edges; --sample-points draws none")
+        if not (args.data / args.gt_dir).is_dir():
+            p.error(f"--sample-points draws from the ground truth, but {args.data / args.gt_dir} is not a folder")
+    elif args.seed is not None:
+        p.error("--seed seeds the draw of --sample-points N; it needs --sample-points")
     from oasis_modules.data import DepthFolder
+    from oasis_modules.data.crop import KITTI_CROP
 
     relative = args.relative
     if args.weights is not None:
         from oasis_modules.mde import load_depth_anything_v2
 
         relative = load_depth_anything_v2(args.weights)
+    gt_scale = args.gt_depth_scale or args.depth_scale
     ds = DepthFolder(
         args.data,
-        depth_scale=args.depth_scale,
+        depth_scale=gt_scale if sampling else args.depth_scale,
         gt_depth_scale=args.gt_depth_scale,
+        rgb_dir=args.rgb_dir,
+        sparse_dir=args.gt_dir if sampling else (args.sparse_dir or "sparse"),
+        gt_dir=args.gt_dir,
         relative=relative,
         relative_space=args.space if args.weights is None else None,
+        crop_size=KITTI_CROP if args.kitti_crop else None,
+        crop_mode="bottom",
         anchor_filter=anchor_filter or None,
     )
     if not ds.has_gt:
-        p.error(f"{args.data} has no gt/ folder: there is nothing to score against")
+        p.error(f"{args.data} has no {args.gt_dir}/ folder: there is nothing to score against (see --gt-dir)")
+    unmatched, sparse_dir = ([] if sampling else _unmatched_gt(ds)), ds.sparse_dir
+    has_map = ds.relative_source is not None or args.surrogate is not None
+    if args.checkpoint and not has_map:
+        p.error(
+            "--checkpoint needs relative maps (an OASIS-DC model reads one): pass --relative DIR, --weights FILE or "
+            "--surrogate STRENGTH, or put them in DATA/relative"
+        )
     space = ds.relative_space or args.space or "disparity"
     maps = f"relative maps: {space}"
+    if not has_map:
+        maps = (
+            "no relative maps: only the classical fills, which read none, are scored; --relative, --weights or "
+            "--surrogate add the aligned map, the Poisson prior and --checkpoint models"
+        )
+    if sampling:
+        seed = args.seed or 0
+        ds = _sampled(ds, args.sample_points, seed)
     if args.surrogate is not None:
         ds, space = _surrogate(ds, args.surrogate, args.surrogate_source), "disparity"
         maps = f"relative maps: surrogate of strength {args.surrogate:g} made from the sparse input (leak-free)"
@@ -239,19 +480,30 @@ def evaluate_main(argv: list[str]) -> int:
         if anchor_filter is not None:  # the folder already filtered (on) or the user turned it off
             module.model.anchor_filter = None
         models[f"OASIS-DC ({Path(ckpt).name})"] = module.model
-    methods = method_table(args.d_max, space, models)
+    methods = method_table(args.d_max, space, models, with_map=has_map)
     reference = "Poisson prior (training-free)"
     if args.surrogate is not None and args.surrogate_source == "gt":
         methods, reference = _label_oracle(methods), f"{reference} [oracle structure]"
     skipped: list = []
-    results = evaluate_dataset(ds, methods, args.limit, on_error=args.on_error, skipped=skipped)
+    per_frame: list | None = [] if args.frames > 0 else None
+    results = evaluate_dataset(ds, methods, args.limit, on_error=args.on_error, skipped=skipped, per_frame=per_frame)
     if anchor_filter:
         maps += f"; sparse points seen through foreground edges dropped ({anchor_filter!r})"
+    if sampling:
+        maps += f"; sparse input: {args.sample_points} points drawn from the ground truth (seed {seed})"
+    if args.kitti_crop:
+        maps += f"; KITTI crop {KITTI_CROP[1]}x{KITTI_CROP[0]} (bottom centre)"
     header = f"Data: {args.data} ({maps})\n\n"
+    if unmatched:
+        shown = ", ".join(unmatched[:10]) + (", ..." if len(unmatched) > 10 else "")
+        header += f"Not scored: {len(unmatched)} ground-truth frame(s) without a sparse map in {sparse_dir}: {shown}"
+        header += "\n\n"
     if skipped:
         header += f"Skipped {len(skipped)} frame(s) (--on-error skip): " + "; ".join(f"{k}: {r}" for k, r in skipped)
         header += "\n\n"
-    md, js = write_results(args.out, results, header=header, reference=reference)
-    print(header + format_table(results, reference))
-    print(f"wrote {md} and {js}")
+    md, js = write_results(
+        args.out, results, header=header, reference=reference, per_frame=per_frame, frames=args.frames
+    )
+    print(_report(results, header, reference, per_frame=per_frame, frames=args.frames))
+    print(f"wrote {md} and {js}" + (f" and {args.out / 'per_frame.json'}" if per_frame is not None else ""))
     return 0

@@ -143,7 +143,7 @@ def fewshot_main(argv: list[str]) -> int:
     for regime in regimes:
         for seed in args.seeds:
             if any(r["regime"] == regime and r["seed"] == str(seed) for r in rows):
-                print(f"[fewshot] {regime} seed {seed}: done already (same overrides), skipped")
+                print(f"[fewshot] {regime} seed {seed}: done already, skipped (same overrides)")
                 continue
             print(f"[fewshot] {regime} seed {seed}: {configs[regime]}")
             rows.append(_run_one(configs[regime], regime, seed, out, overrides))

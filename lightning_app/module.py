@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections import OrderedDict
+from typing import Literal
 
 import lightning.pytorch as pl
 import torch
@@ -207,14 +208,14 @@ class OASISLitModule(pl.LightningModule):
         loss_normalised: bool = True,
         silog_variance_focus: float = 1.0,
         silog_sqrt: bool = False,
-        schedule: str = "onecycle",
+        schedule: Literal["onecycle", "cosine", "constant"] = "onecycle",
         warmup_fraction: float = 0.1,
         hflip: bool = True,
         prior_cache: int = 512,
         train_crop: tuple[int, int] | None = None,
         train_residual: bool = True,
         anchor_filter: bool = False,
-        bad_frames: str = "skip",
+        bad_frames: Literal["skip", "stop"] = "skip",
         cuda_graph: bool = True,
         model_spec: dict | None = None,
     ) -> None:

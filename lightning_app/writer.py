@@ -76,21 +76,54 @@ def colorize_depth(depth: torch.Tensor | np.ndarray, d_max: float | None = None)
 class DepthPredictionWriter(BasePredictionWriter):
     """Write every predicted frame to ``output_dir/<key>.png`` (16-bit, KITTI scale) and a colour preview.
 
+    ``oasis-dc predict`` adds one by default (``--writer.*`` sets its options) unless ``--trainer.callbacks`` holds
+    a prediction writer already, and prints :meth:`summary` at the end.
+
     Args:
-        output_dir: the output folder; keys with ``/`` make sub-folders.
-        preview: also write ``<key>_preview.png``.
+        output_dir: the output folder; keys with / make sub-folders. None (the default): predictions/ in the run's
+            folder (trainer.default_root_dir), resolved when prediction starts.
+        preview: also write <key>_preview.png beside each map.
         d_max: the preview colour range's far end.
         overwrite: replace existing files; otherwise an existing output raises before anything is written.
 
+    Attributes:
+        written: every file written, previews included, in order.
+        num_maps: the depth maps (previews not counted) of the last prediction run, over all processes.
+
     """
 
-    def __init__(self, output_dir: str, preview: bool = True, d_max: float | None = None, overwrite: bool = False):
+    def __init__(
+        self, output_dir: str | None = None, preview: bool = True, d_max: float | None = None, overwrite: bool = False
+    ):
         super().__init__(write_interval="batch")
-        self.output_dir = Path(output_dir)
+        self._given_dir = None if output_dir is None else Path(output_dir)
+        self.output_dir: Path | None = self._given_dir
         self.preview = preview
         self.d_max = d_max
         self.overwrite = overwrite
         self.written: list[Path] = []
+        self.num_maps = 0
+        self._maps_here = 0
+
+    def setup(self, trainer, pl_module, stage: str) -> None:
+        super().setup(trainer, pl_module, stage)
+        if self._given_dir is None:
+            self.output_dir = Path(trainer.default_root_dir) / "predictions"
+
+    def on_predict_start(self, trainer, pl_module) -> None:
+        self._maps_here = 0
+
+    def on_predict_end(self, trainer, pl_module) -> None:
+        if trainer.world_size > 1:  # every process writes its share of the frames: count them all
+            count = torch.tensor(self._maps_here, device=pl_module.device, dtype=torch.int64)
+            self.num_maps = int(trainer.strategy.reduce(count, reduce_op="sum"))
+        else:
+            self.num_maps = self._maps_here
+
+    def summary(self) -> str:
+        """One line: how many depth maps the last run wrote, and where."""
+        what = f"{self.num_maps} depth map(s) (16-bit PNG, value = round(256 x metres))"
+        return f"wrote {what}{' and their previews' if self.preview else ''} to {self.output_dir}"
 
     def _target(self, key: str) -> Path:
         rel = Path(key)
@@ -99,12 +132,18 @@ class DepthPredictionWriter(BasePredictionWriter):
         return self.output_dir / f"{key}.png"
 
     def write_on_batch_end(self, trainer, pl_module, prediction, batch_indices, batch, batch_idx, dataloader_idx):
+        if self.output_dir is None:  # used outside a Trainer's setup
+            raise ValueError("DepthPredictionWriter has no output_dir: pass one, or let a Trainer set it up.")
         keys = prediction.get("key") or [f"{batch_idx:06d}_{i}" for i in range(prediction["depth"].shape[0])]
         for i, key in enumerate(keys):
             target = self._target(str(key))
             if target.exists() and not self.overwrite:
-                raise FileExistsError(f"{target} exists; pass overwrite=True to replace it.")
+                raise FileExistsError(
+                    f"{target} exists; pass overwrite=True to replace it (oasis-dc predict: --writer.overwrite=true), "
+                    "or another output_dir (--writer.output_dir)."
+                )
             self.written.append(write_depth_png(target, prediction["depth"][i]))
+            self._maps_here += 1
             if self.preview:
                 png = target.with_name(target.stem + "_preview.png")
                 self.written.append(write_png_atomic(png, colorize_depth(prediction["depth"][i], self.d_max)))

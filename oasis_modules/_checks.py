@@ -97,12 +97,15 @@ def check_positive(value: float | None, name: str, allow_none: bool = True) -> N
 
 
 def compute_dtype(*tensors: torch.Tensor) -> tuple[torch.dtype, torch.dtype]:
-    """The dtype to return (the promoted input dtype) and the one to compute in (at least float32)."""
-    out = tensors[0].dtype
-    for t in tensors[1:]:
+    """The dtype to return and the one to compute in: the promoted input dtype, at least float32, for both.
+
+    The package's one output-dtype policy: depth maps come out in at least float32 (bf16 holds 80 m to 0.3 m), from
+    the prior, the alignment, the head and the refiner alike; float64 inputs stay float64.
+    """
+    out = torch.float32
+    for t in tensors:
         out = torch.promote_types(out, t.dtype)
-    work = torch.float64 if out == torch.float64 else torch.float32
-    return out, work
+    return out, out
 
 
 def positive_float(value: object, name: str) -> float:

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import torch
 
-from oasis_modules._checks import check_depth_map
+from oasis_modules._checks import check_depth_map, compute_dtype
 from oasis_modules._multigrid import MultigridHierarchy
 from oasis_modules._pcg import pcg_solve
 from oasis_modules.poisson import _check_every, _neighbour_sum, anchor_mask
@@ -34,7 +34,7 @@ def nearest_fill(sparse: torch.Tensor) -> torch.Tensor:
         sparse: ``(B, 1, H, W)`` metres, 0 / negative / non-finite = missing.
 
     Returns:
-        ``(B, 1, H, W)`` dense depth, on the input's device and dtype.
+        ``(B, 1, H, W)`` dense depth, on the input's device, in its dtype (at least float32).
 
     Raises:
         ValueError: if a sample has no valid pixel.
@@ -59,7 +59,7 @@ def nearest_fill(sparse: torch.Tensor) -> torch.Tensor:
         # labels number the zero pixels in scan order, which is the order np.nonzero returns them in
         lut = np.concatenate([[0.0], values[b, 0][ys, xs]]).astype(np.float32)
         out[b, 0] = lut[labels]
-    return torch.from_numpy(out).to(device=sparse.device, dtype=sparse.dtype)
+    return torch.from_numpy(out).to(device=sparse.device, dtype=compute_dtype(sparse)[0])
 
 
 def laplace_fill(sparse: torch.Tensor, *, tol: float = 1e-6, max_iter: int = 500) -> torch.Tensor:
@@ -96,7 +96,7 @@ def laplace_fill(sparse: torch.Tensor, *, tol: float = 1e-6, max_iter: int = 500
     with torch.no_grad():
         hierarchy = MultigridHierarchy(unknown[:, 0], work, free_border=True)
         res = pcg_solve(hierarchy, rhs[:, 0], tol, max_iter, _check_every(sparse.device))
-    return torch.where(anchors, s, res.x.unsqueeze(1)).to(sparse.dtype)
+    return torch.where(anchors, s, res.x.unsqueeze(1)).to(compute_dtype(sparse)[0])
 
 
 def morphological_fill(sparse: torch.Tensor, d_max: float = 100.0, extend_top: bool = True) -> torch.Tensor:
@@ -151,4 +151,4 @@ def morphological_fill(sparse: torch.Tensor, d_max: float = 100.0, extend_top: b
         d[valid] = d_max - d[valid]
         d[~valid] = 0.0
         out[b, 0] = d
-    return torch.from_numpy(out).to(device=sparse.device, dtype=sparse.dtype)
+    return torch.from_numpy(out).to(device=sparse.device, dtype=compute_dtype(sparse)[0])

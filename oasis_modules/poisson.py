@@ -239,7 +239,8 @@ def poisson_prior(
     ``tol`` within ``max_iter`` iterations.
 
     Returns:
-        ``P`` ``(B, 1, H, W)`` in the promoted dtype of ``guide`` and ``sparse`` (computed in float32 at least), and
+        ``P`` ``(B, 1, H, W)`` in the promoted dtype of ``guide`` and ``sparse``, at least float32 (the package's
+        output-dtype policy), and
         with ``return_info=True`` the :class:`PoissonInfo` too.
 
     Raises:

@@ -2,13 +2,21 @@
 
 from __future__ import annotations
 
+import warnings
+
 import torch
 from torch import nn
 
 from oasis_modules._checks import check_positive
-from oasis_modules.alignment import _SPACES, align_scale_shift
+from oasis_modules.alignment import _FAR_FACTOR, _SPACES, MIN_DEPTH, align_scale_shift
 from oasis_modules.anchors import TrustedAnchors
-from oasis_modules.poisson import DEFAULT_MAX_ITER, DEFAULT_SYNC_FREE_ITER, _check_solver_options, poisson_prior
+from oasis_modules.poisson import (
+    DEFAULT_MAX_ITER,
+    DEFAULT_SYNC_FREE_ITER,
+    _anchors,
+    _check_solver_options,
+    poisson_prior,
+)
 
 __all__ = ["PoissonPrior"]
 
@@ -36,6 +44,11 @@ class PoissonPrior(nn.Module):
         anchor_filter: an optional :class:`~oasis_modules.TrustedAnchors`: only the anchors it trusts enter the
             alignment and the Poisson constraints (LiDAR points seen through foreground edges are dropped, our
             addition: the paper keeps every point). ``None`` (default, as the paper): every valid point is an anchor.
+        few_anchors: a sample with fewer than 2 anchors (a random crop above the top LiDAR beam) cannot be aligned:
+            ``"error"`` (default) raises for the batch, naming the sample; ``"batch"`` aligns it with the median
+            scale and shift of the other samples of the batch and warns (a ``RuntimeWarning`` naming it; an error
+            still if no sample has 2 anchors). Its Poisson solve keeps whatever anchor it has. Not in the
+            ``sync_free`` path, which has no host read to find such samples (there they come out NaN).
 
     Shape:
         - relative: :math:`(B, 1, H, W)`
@@ -63,8 +76,11 @@ class PoissonPrior(nn.Module):
         max_iter: int | None = None,
         sync_free: bool = False,
         anchor_filter: TrustedAnchors | None = None,
+        few_anchors: str = "error",
     ) -> None:
         super().__init__()
+        if few_anchors not in ("error", "batch"):
+            raise ValueError(f"few_anchors must be 'error' or 'batch', got {few_anchors!r}.")
         if anchor_filter is not None and not isinstance(anchor_filter, TrustedAnchors):
             raise TypeError(f"anchor_filter must be a TrustedAnchors or None, got {type(anchor_filter).__name__}.")
         if space not in _SPACES:
@@ -78,6 +94,7 @@ class PoissonPrior(nn.Module):
         self.max_iter = max_iter
         self.sync_free = bool(sync_free)
         self.anchor_filter = anchor_filter
+        self.few_anchors = few_anchors
 
     def forward(
         self,
@@ -90,9 +107,7 @@ class PoissonPrior(nn.Module):
         if self.anchor_filter is not None:
             trusted = self.anchor_filter(sparse)
             mask = trusted if mask is None else mask & trusted
-        aligned, _, _ = align_scale_shift(
-            relative, sparse, mask, space=self.space, robust=self.robust, d_max=self.d_max, sync_free=self.sync_free
-        )
+        aligned = self._align(relative, sparse, mask)
         prior = poisson_prior(
             aligned, sparse, mask, tol=self.tol, max_iter=self.max_iter, sync_free=self.sync_free, d_max=self.d_max
         )
@@ -100,12 +115,46 @@ class PoissonPrior(nn.Module):
             prior = prior.clamp(0.0, self.d_max)
         return (prior, aligned) if return_aligned else prior
 
+    def _align(self, relative: torch.Tensor, sparse: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        kwargs = {"space": self.space, "robust": self.robust, "d_max": self.d_max, "sync_free": self.sync_free}
+        if self.few_anchors == "error" or self.sync_free:
+            return align_scale_shift(relative, sparse, mask, **kwargs)[0]
+        counts = _anchors(sparse, mask, self.d_max).flatten(1).sum(1)
+        few = counts < 2
+        if not bool(few.any()) or bool(few.all()):  # all fine, or nothing to borrow from: the usual path (or error)
+            return align_scale_shift(relative, sparse, mask, **kwargs)[0]
+        good = ~few
+        aligned_good, scale, shift = align_scale_shift(
+            relative[good], sparse[good], None if mask is None else mask[good], **kwargs
+        )
+        a, b = scale.median(), shift.median()  # the other samples' fit, for the samples without one
+        rel = relative[few].to(aligned_good.dtype)
+        far = self.d_max if self.d_max is not None else float(_FAR_FACTOR * sparse[good].nan_to_num(0.0).amax())
+        fitted = a * rel + b
+        if self.space == "disparity":
+            borrowed = 1.0 / torch.maximum(fitted, torch.full_like(fitted, 1.0 / far))
+        else:
+            borrowed = torch.minimum(fitted, torch.full_like(fitted, far))
+        warnings.warn(
+            f"PoissonPrior: sample(s) {few.nonzero().flatten().tolist()} have fewer than 2 anchors "
+            f"({counts[few].tolist()}): aligned with the median scale and shift of the other samples "
+            "(few_anchors='batch').",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        out = aligned_good.new_empty((relative.shape[0], *aligned_good.shape[1:]))
+        out[good] = aligned_good
+        out[few] = borrowed.clamp_min(MIN_DEPTH)
+        return out
+
     def extra_repr(self) -> str:
         default = DEFAULT_SYNC_FREE_ITER if self.sync_free else DEFAULT_MAX_ITER
         max_iter = self.max_iter if self.max_iter is not None else f"None ({default})"
         return (
             f"space={self.space!r}, robust={self.robust}, d_max={self.d_max}, tol={self.tol:g}, max_iter={max_iter}, "
-            f"sync_free={self.sync_free}" + (f", anchor_filter={self.anchor_filter!r}" if self.anchor_filter else "")
+            f"sync_free={self.sync_free}"
+            + (f", anchor_filter={self.anchor_filter!r}" if self.anchor_filter else "")
+            + (f", few_anchors={self.few_anchors!r}" if self.few_anchors != "error" else "")
         )
 
     def __repr__(self) -> str:

@@ -324,11 +324,12 @@ def test_constant_relative_map_has_a_finite_robust_gradient():
 
 
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32])
-def test_low_precision_inputs_return_their_dtype(dtype):
+def test_low_precision_inputs_return_float32(dtype):
+    # the package's output-dtype policy (issue 14): at least float32, as the head and the refiner
     depth, mask = _scene(b=1)
     sparse = torch.where(mask, depth, torch.zeros_like(depth))
     metric, scale, shift = align_scale_shift((1 / depth).to(dtype), sparse.to(dtype))
-    assert metric.dtype == scale.dtype == shift.dtype == dtype
+    assert metric.dtype == scale.dtype == shift.dtype == torch.float32
     assert ((metric.double() - depth).abs() / depth).max() < 0.05
 
 

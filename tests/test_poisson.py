@@ -202,7 +202,7 @@ def test_dtypes_and_devices(device, dtype):
     guide, sparse, mask = _case("lidar64", h=32, w=48)
     g, s = guide.to(device, dtype), sparse.to(device, dtype)
     out, info = poisson_prior(g, s, tol=1e-12 if dtype == torch.float64 else 1e-6, return_info=True)
-    assert out.dtype == dtype and out.device.type == device
+    assert out.dtype == torch.promote_types(dtype, torch.float32) and out.device.type == device
     assert info.iterations.device.type == device
     exact = poisson_prior_scipy(g.double(), s.double())
     err = np.abs(out.double().cpu().numpy() - exact).max()

@@ -82,3 +82,23 @@ def test_bad_configuration():
         PoissonPrior(tol=2.0)
     with pytest.raises(ValueError, match="max_iter must be a positive integer"):
         PoissonPrior(max_iter=-3)
+
+
+def test_few_anchors_batch_fallback():
+    g = torch.Generator().manual_seed(0)
+    depth = 2.0 + 8.0 * torch.rand(3, 1, 20, 24, generator=g)
+    sparse = torch.zeros_like(depth)
+    sparse[..., ::3, ::3] = depth[..., ::3, ::3]
+    sparse[1] = 0.0
+    sparse[1, 0, 5, 5] = depth[1, 0, 5, 5]  # one point: a crop above the top beam
+    relative = 0.5 / depth + 0.1  # one affine map for the whole batch: the borrowed fit is the right one
+    with pytest.raises(ValueError, match=r"sample\(s\) \[1\] have \[1\]"):
+        PoissonPrior(d_max=20.0)(relative, sparse)
+    with pytest.warns(RuntimeWarning, match=r"sample\(s\) \[1\] have fewer than 2 anchors"):
+        prior, aligned = PoissonPrior(d_max=20.0, few_anchors="batch")(relative, sparse, return_aligned=True)
+    torch.testing.assert_close(aligned[1], depth[1], rtol=1e-3, atol=1e-3)
+    assert prior[1, 0, 5, 5] == sparse[1, 0, 5, 5]  # its one anchor still holds
+    ref = PoissonPrior(d_max=20.0)(relative[[0, 2]], sparse[[0, 2]])
+    torch.testing.assert_close(prior[[0, 2]], ref)
+    with pytest.raises(ValueError, match="few_anchors must be 'error' or 'batch'"):
+        PoissonPrior(few_anchors="skip")

@@ -285,3 +285,17 @@ def test_dataset_names_a_non_finite_relative_map(tmp_path):
     np.save(tmp_path / "relative" / "a.npy", rel)
     with pytest.raises(ValueError, match=r"the relative map of 'a' \(.*a\.npy'\) holds 1 NaN or infinite"):
         DepthFolder(tmp_path, relative_space="disparity")[0]
+
+
+def test_typed_options_fail_at_parse_time(capsys):
+    from lightning_app.cli import main
+    from lightning_app.datamodule import DepthCompletionDataModule
+
+    with pytest.raises(ValueError, match=r"dataset_args has 'hieght'.*did you mean 'height'\?"):
+        DepthCompletionDataModule("synthetic", dataset_args={"hieght": 32})
+    # the CLI: a bad schedule is refused by the parser, before any Trainer starts
+    with pytest.raises(SystemExit) as exit_info:
+        main(["fit", "--config", "synthetic_street_1shot", "--model.schedule=cosin", "--print_config"])
+    assert exit_info.value.code != 0
+    err = capsys.readouterr().err
+    assert "schedule" in err and "cosin" in err

@@ -32,6 +32,13 @@ trainer:
   gradient_clip_val: 1.0            # clip the gradient norm: one bad batch cannot wreck the tiny model
   log_every_n_steps: 10
   default_root_dir: outputs/kitti_100shot
+  # fit logs its metrics as CSV beside the checkpoints: <default_root_dir>/lightning_logs/version_N/metrics.csv (the
+  # logger's save_dir follows default_root_dir; validate/test/predict log only with --trainer.logger on their command
+  # line). TensorBoard instead (pip install tensorboard): --trainer.logger=lightning.pytorch.loggers.TensorBoardLogger
+  logger:
+    class_path: lightning.pytorch.loggers.CSVLogger
+    init_args:
+      name: lightning_logs
   check_val_every_n_epoch: 2
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint

@@ -256,7 +256,15 @@ def convert_checkpoint(
     if kind is not None and kind not in KINDS:
         raise ValueError(f"kind must be one of {KINDS} or None, got {kind!r}.")
     sd, hints = _read(src_p, sha256)
-    if kind is None:  # record what the file says of itself, if anything
+    if kind is None and hints.kind is not None and not hints.strong:
+        # a guess from the file name is not a fact about the weights: say it, do not record it
+        warnings.warn(
+            f"{str(src_p)!r}: the name suggests a {hints.kind} model ({hints.source}), but nothing in the file says "
+            f"so; the kind is not recorded: pass kind={hints.kind!r} (convert-weights --kind {hints.kind}) if right.",
+            UserWarning,
+            stacklevel=2,
+        )
+    elif kind is None:  # record what the file says of itself (its metadata or config), if anything
         kind = hints.kind
         if kind == "metric" and max_depth is None:
             max_depth = hints.max_depth
