@@ -376,3 +376,29 @@ def test_lightning_module_option_reaches_the_checkpoint(tmp_path):
     batch = {"image": torch.rand(2, 3, 24, 32), "sparse": sparse.repeat(2, 1, 1, 1), "gt": depth.repeat(2, 1, 1, 1),
              "relative": (1.0 / depth).repeat(2, 1, 1, 1), "key": ["a", "b"]}  # fmt: skip
     assert torch.isfinite(module.training_step(batch, 0))
+
+
+def test_kitti_dataset_uses_each_drive_lidar_offset(tmp_path):
+    import cv2
+    from test_data_kitti import write_calib, write_kitti_tree
+
+    from oasis_modules.data import KITTIDepthCompletion
+
+    drive = "2011_09_26_drive_0001_sync"
+    root = write_kitti_tree(tmp_path, drives={drive: 1}, cameras=("image_02",), size=(24, 62), calib=False)
+    sparse = np.zeros((24, 62), np.uint16)
+    sparse[::2, ::2] = 10 * 256  # a plate 10 m away
+    sparse[12, 31] = 30 * 256  # a return from 30 m, projected onto it
+    path = root / "data_depth_velodyne" / "train" / drive / "proj_depth" / "velodyne_raw" / "image_02"
+    cv2.imwrite(str(next(path.glob("*.png"))), sparse)
+    K = np.array([[721.5, 0.0, 30.5], [0.0, 721.5, 11.5], [0.0, 0.0, 1.0]])
+
+    def untrusted(offset):
+        velo = np.eye(4)
+        velo[:3, 3] = offset
+        write_calib(root / drive[:10], K, velo)
+        ds = KITTIDepthCompletion(root, "train", cameras=("image_02",), crop_size=None, anchor_filter=True)
+        return int(ds[0]["untrusted"])
+
+    assert untrusted((0.06, -0.08, -0.27)) == 1  # KITTI's geometry, from this drive's calibration
+    assert untrusted((0.0, 0.0, 0.0)) == 0  # a calibration that puts the LiDAR at the camera centre: no parallax

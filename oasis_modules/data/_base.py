@@ -33,6 +33,7 @@ class Frame:
     path: Path  # the image file (or container), for error messages
     sparse_path: Path | None = None
     gt_path: Path | None = None
+    lidar_offset: np.ndarray | None = None  # (3,) metres, the LiDAR centre in the camera frame, when calibrated
 
 
 def _resize(a: np.ndarray, size: tuple[int, int], dense: bool) -> np.ndarray:
@@ -82,7 +83,9 @@ class DepthCompletionDataset(Dataset):
         anchor_filter: drop the sparse points seen through foreground edges (:func:`~oasis_modules.trusted_anchors`,
             with the sample's ``K`` when it is known): ``None`` / ``False`` (default) keeps every point, ``True``
             uses :class:`~oasis_modules.TrustedAnchors` with KITTI's geometry, a dict gives its arguments, or a
-            :class:`~oasis_modules.TrustedAnchors`. The dropped points are 0 in ``sample["sparse"]``; their number
+            :class:`~oasis_modules.TrustedAnchors`. A dataset that knows the LiDAR's calibration (KITTI with the
+            raw data's ``calib_velo_to_cam.txt``) uses that frame's LiDAR offset instead of the filter's own. The
+            dropped points are 0 in ``sample["sparse"]``; their number
             is ``sample["untrusted"]``.
 
     """
@@ -188,7 +191,8 @@ class DepthCompletionDataset(Dataset):
         if self.anchor_filter is not None:
             k = sample.get("K")
             sparse_t = sample["sparse"][None]
-            keep = self.anchor_filter(sparse_t, intrinsics=None if k is None else k[None])
+            offset = None if frame.lidar_offset is None else torch.from_numpy(frame.lidar_offset).float()
+            keep = self.anchor_filter(sparse_t, intrinsics=None if k is None else k[None], lidar_offset=offset)
             sample["untrusted"] = torch.tensor(int(((sparse_t > 0) & ~keep).sum()))
             sample["sparse"] = torch.where(keep, sparse_t, torch.zeros_like(sparse_t))[0]
         sample["key"] = frame.key

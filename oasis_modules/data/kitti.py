@@ -333,7 +333,14 @@ class KITTIDepthCompletion(DepthCompletionDataset):
         if lines and sparse.shape == image.shape[:2]:  # a size mismatch is reported by the base class
             sparse = subsample_lidar_lines(torch.from_numpy(sparse), torch.from_numpy(K), self.lidar_lines, T).numpy()
         K = K if self.has_intrinsics else None
-        return Frame(image, sparse, gt, K, it.key, it.name, it.image, it.sparse, it.gt)
+        offset = None
+        if self.anchor_filter is not None:  # the drive's own LiDAR centre in the camera frame, when calibrated
+            if T is None and it.date is not None and (self.raw_root / it.date / "calib_cam_to_cam.txt").is_file():
+                cam, velo = self._calibration(it.date)
+                if velo is not None:
+                    T, _ = kitti_lidar_to_camera(cam, velo, it.cam)
+            offset = None if T is None else np.asarray(T, dtype=np.float64)[:3, 3]
+        return Frame(image, sparse, gt, K, it.key, it.name, it.image, it.sparse, it.gt, lidar_offset=offset)
 
     def _describe(self) -> list[str]:
         parts = [f"root={str(self.root)!r}", f"split={self.split!r}"]
