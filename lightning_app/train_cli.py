@@ -205,8 +205,29 @@ def _with_resolved_configs(argv: list[str]) -> list[str]:
     return out
 
 
+def _one_line_parser_errors(command: str) -> None:
+    """Make jsonargparse report a bad option in one line (not the usage block of every option) in this process."""
+    import jsonargparse
+
+    original = jsonargparse.ArgumentParser.error
+    if getattr(original, "_oasis_one_line", False):
+        return
+
+    def error(self, message: str, ex: Exception | None = None):
+        if not self.exit_on_error:  # a parser that raises (jsonargparse's own nested parsing): unchanged
+            return original(self, message, ex)
+        text = " ".join(str(message).split())
+        sys.stderr.write(f"oasis-dc {command}: error: {text} (oasis-dc {command} --help lists the options)\n")
+        self.exit(2)
+
+    error._oasis_one_line = True  # type: ignore[attr-defined]
+    jsonargparse.ArgumentParser.error = error  # type: ignore[method-assign]
+
+
 def lightning_main(argv: list[str]) -> int:
     """Run ``LightningCLI`` on ``argv`` (a subcommand first: fit, validate, test or predict)."""
+    if argv and argv[0] in ("fit", "validate", "test", "predict"):
+        _one_line_parser_errors(argv[0])
     with warnings.catch_warnings():
         # we pass the parsed sys.argv on as ``args`` on purpose (after resolving bundled config names)
         warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended")
