@@ -9,7 +9,12 @@ used), then
 3. scores every method on the held-out frames (nearest-neighbour, Laplace, morphological fill, the aligned monocular
    map, the training-free Poisson prior, OASIS-DC 1-shot and 10-shot),
 4. writes the table (``table.md``, ``results.json``) and a figure (``figure.png``: RGB, sparse input, monocular map,
-   prior, final depth, error) to the output folder, which it names at the end.
+   ground truth, prior, OASIS-DC 1-shot and 10-shot with their RMSE on the frame, the 10-shot error; colour bars in
+   metres, grey where there is no value) to the output folder, which it names at the end.
+
+With ``--seeds`` it repeats steps 2 and 3 for every seed (each seed generates its own scenes, draws its own subsets
+and initialises its own models, as ``--seed`` does) and reports the mean and the sample standard deviation over the
+seeds. It prints one line per phase as it goes, with the time elapsed.
 
 Everything here is a simulation: the numbers show that the machinery works, not how it does on real data.
 """
@@ -17,6 +22,8 @@ Everything here is a simulation: the numbers show that the machinery works, not 
 from __future__ import annotations
 
 import argparse
+import json
+import statistics
 import time
 from pathlib import Path
 
@@ -26,97 +33,271 @@ import torch
 
 __all__ = ["main"]
 
+_PRIOR = "Poisson prior (training-free)"
+_ERROR_MAX_M = 5.0
+
+
+class _Progress:
+    """Numbered phase lines with the time since the start, flushed at once (``make demo | tee log`` shows them)."""
+
+    def __init__(self, phases: int):
+        self.phases, self.done, self.t0 = phases, 0, time.perf_counter()
+
+    def phase(self, text: str) -> None:
+        self.done += 1
+        self.line(f"[{self.done}/{self.phases} {self.elapsed():.0f} s] {text}")
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.t0
+
+    @staticmethod
+    def line(text: str = "") -> None:
+        print(text, flush=True)
+
+
+def one_shot_note() -> str:
+    """The sentence under the table on why OASIS-DC 1-shot can trail the training-free prior."""
+    from lightning_app.recipe import recipe_trains_residual
+
+    if recipe_trains_residual(1):
+        return (
+            "With one labelled frame OASIS-DC 1-shot can trail the prior: the refiner and the residual layer can "
+            "overfit that frame's edges."
+        )
+    return (
+        "With one labelled frame OASIS-DC 1-shot can trail the prior: the refiner can overfit that frame's edges, "
+        "and the residual layer is not trained at 1 shot (RECIPE_TRAIN_RESIDUAL in lightning_app/recipe.py), so "
+        "any gain over the prior there comes from the refiner alone."
+    )
+
+
+def _spread_table(runs: list[dict[str, dict]], reference: str = _PRIOR) -> tuple[str, dict[str, dict]]:
+    """The Markdown table of several seeds' results (``mean ± std``) and the per-method summary for results.json."""
+
+    def mean_std(values: list[float]) -> tuple[float, float]:
+        return statistics.fmean(values), statistics.stdev(values)
+
+    summary, lines = {}, []
+    lines.append("| method | RMSE [m] | MAE [m] | RMSE / prior | time per frame [ms] |")
+    lines.append("| --- | ---: | ---: | ---: | ---: |")
+    for name in runs[0]:
+        rows = [run[name] for run in runs]
+        rmse, mae = [r["rmse_m"] for r in rows], [r["mae_m"] for r in rows]
+        ratios = [
+            run[name]["rmse_m"] / run[reference]["rmse_m"] for run in runs if run.get(reference, {}).get("rmse_m")
+        ]
+        (rm, rs), (mm, ms) = mean_std(rmse), mean_std(mae)
+        seconds = statistics.median(r["seconds_per_frame"] for r in rows)
+        ratio = f"{statistics.fmean(ratios):.2f} ± {statistics.stdev(ratios):.2f}" if len(ratios) > 1 else "-"
+        lines.append(f"| {name} | {rm:.3f} ± {rs:.3f} | {mm:.3f} ± {ms:.3f} | {ratio} | {1e3 * seconds:.0f} |")
+        summary[name] = {
+            "rmse_m": rm,
+            "mae_m": mm,
+            "seconds_per_frame": seconds,
+            "frames": sum(r["frames"] for r in rows),
+            "rmse_m_std": rs,
+            "mae_m_std": ms,
+            "rmse_m_per_seed": rmse,
+            "mae_m_per_seed": mae,
+        }
+    return "\n".join(lines) + "\n", summary
+
 
 def _panel(array: np.ndarray, title: str) -> np.ndarray:
+    """``array`` with ``title`` on a black box at its top left, the font shrunk to fit the width."""
     out = array.copy()
-    cv2.rectangle(out, (0, 0), (8 + 9 * len(title), 20), (0, 0, 0), -1)
-    cv2.putText(out, title, (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+    scale = 0.45
+    while scale > 0.3 and cv2.getTextSize(title, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0] > out.shape[1] - 8:
+        scale -= 0.05
+    (tw, th), _ = cv2.getTextSize(title, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    cv2.rectangle(out, (0, 0), (min(tw + 8, out.shape[1] - 1), th + 8), (0, 0, 0), -1)
+    cv2.putText(out, title, (4, th + 4), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
     return out
 
 
-def _figure(item: dict, prior: torch.Tensor, final: torch.Tensor, d_max: float) -> np.ndarray:
-    from lightning_app.writer import colorize_depth
+def _error_map(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """``|pred - gt|`` through inferno from 0 (black) to ``_ERROR_MAX_M`` m, grey where there is no ground truth."""
+    from lightning_app.writer import _MISSING_BGR
 
+    valid = np.isfinite(gt) & (gt > 0)
+    err = np.where(valid, np.abs(pred - gt), 0.0)
+    color = cv2.applyColorMap(np.clip(err / _ERROR_MAX_M * 255, 0, 255).astype(np.uint8), cv2.COLORMAP_INFERNO)
+    color[~valid] = _MISSING_BGR
+    return color
+
+
+def _figure(
+    item: dict, preds: dict[str, torch.Tensor], rmse: dict[str, float], d_max: float
+) -> tuple[np.ndarray, list[str]]:
+    """The demo figure (panels two by two, colour bars under the columns) and its panel titles, in reading order.
+
+    Args:
+        item: the held-out frame (``image``, ``sparse``, ``relative``, ``gt``).
+        preds: ``(1, 1, H, W)`` depth by method: the prior, OASIS-DC 1-shot and 10-shot rows of the table.
+        rmse: the RMSE in metres of each of ``preds`` on this frame, over its valid ground truth (missing: n/a).
+        d_max: the far end of the depth colours.
+
+    """
+    from lightning_app.writer import _colorbar_strip, _depth_strip, colorize_depth
+
+    gt = item["gt"][0].numpy()
+    valid = np.isfinite(gt) & (gt > 0)
+    d_min = float(gt[valid].min()) if valid.any() else 1.0
+    depth_colours = {"d_max": d_max, "d_min": d_min, "colorbar": False}
     rgb = (item["image"].permute(1, 2, 0).numpy()[:, :, ::-1] * 255).round().astype(np.uint8)
-    sparse = colorize_depth(item["sparse"][0], d_max)
-    sparse = cv2.dilate(sparse, np.ones((2, 2), np.uint8))
+    sparse = cv2.dilate(item["sparse"][0].numpy(), np.ones((2, 2), np.uint8))  # the points, 2 px wide
     rel = item["relative"][0].numpy()
     rel_c = cv2.applyColorMap((255 * (rel - rel.min()) / max(np.ptp(rel), 1e-9)).astype(np.uint8), cv2.COLORMAP_TURBO)
-    gt = item["gt"][0].numpy()
-    err = np.abs(final[0, 0].numpy() - gt) * (gt > 0)
-    err_c = cv2.applyColorMap(np.clip(err / 5.0 * 255, 0, 255).astype(np.uint8), cv2.COLORMAP_INFERNO)
-    err_c[gt <= 0] = 0
+    names = [_PRIOR, "OASIS-DC 1-shot", "OASIS-DC 10-shot"]
     panels = [
-        _panel(rgb, "RGB"),
-        _panel(sparse, "sparse LiDAR (simulated)"),
-        _panel(rel_c, "monocular map (simulated)"),
-        _panel(colorize_depth(prior[0, 0], d_max), "Poisson prior"),
-        _panel(colorize_depth(final[0, 0], d_max), "OASIS-DC 10-shot"),
-        _panel(err_c, "|error| 0-5 m"),
+        (rgb, "RGB"),
+        (colorize_depth(sparse, **depth_colours), "sparse LiDAR (simulated)"),
+        (rel_c, "monocular map (simulated, relative: no unit)"),
+        (colorize_depth(gt, **depth_colours), "ground truth (simulated)"),
     ]
-    return np.concatenate([np.concatenate(panels[i : i + 2], 1) for i in range(0, 6, 2)], 0)
+    short = {_PRIOR: "Poisson prior"}
+    for name in names:
+        title = f"{short.get(name, name)}: RMSE " + (f"{rmse[name]:.3f} m" if name in rmse else "n/a")
+        panels.append((colorize_depth(preds[name][0, 0], **depth_colours), title))
+    err = _error_map(preds[names[-1]][0, 0].numpy(), gt)
+    panels.append((err, f"|error| of OASIS-DC 10-shot, 0-{_ERROR_MAX_M:.0f} m"))
+    width = rgb.shape[1]
+    depth_bar = _depth_strip(
+        width, d_min, d_max, " (sparse, ground truth, prior, OASIS-DC)", "no value / no ground truth"
+    )
+    error_ticks = [(k / _ERROR_MAX_M, f"{k}") for k in range(int(_ERROR_MAX_M) + 1)]
+    error_bar = _colorbar_strip(
+        width,
+        cv2.COLORMAP_INFERNO,
+        error_ticks,
+        [f"|error| [m] of OASIS-DC 10-shot, clipped at {_ERROR_MAX_M:.0f}", "|error| [m]"],
+        missing="no ground truth",
+    )
+    tiles = [_panel(array, title) for array, title in panels]
+    rows = [np.concatenate(tiles[i : i + 2], 1) for i in range(0, len(tiles), 2)]
+    rows.append(np.concatenate([depth_bar, error_bar], 1))
+    return np.concatenate(rows, 0), [title for _, title in panels]
+
+
+def _finetune_and_score(seed: int, args, settings: dict, progress: _Progress) -> tuple[dict, dict, list]:
+    """One seed's fine-tuning and scoring: ``(results, methods, per_frame)``, see ``evaluate_dataset``."""
+    from lightning_app.evaluate import evaluate_dataset, method_table
+    from lightning_app.recipe import finetune
+    from oasis_modules.synthetic import SyntheticDepthCompletion
+
+    h, w = settings["size"]
+    train_args = {"kind": "street", "height": h, "width": w, "size": settings["n_train"], "seed": seed}
+    test_set = SyntheticDepthCompletion("street", "test", settings["n_test"], height=h, width=w, seed=seed)
+    where = args.out / "work" / (f"seed{seed}" if len(settings["seeds"]) > 1 else "")
+    models = {}
+    for shots in (1, 10):
+        steps = settings["steps"][shots]
+        progress.phase(f"seed {seed}: fine-tuning OASIS-DC on {shots} frame(s), {steps} steps ...")
+        model, seconds = finetune(shots, train_args, seed, where / f"{shots}shot", steps=steps, crop=settings["crop"])
+        models[f"OASIS-DC {shots}-shot"] = model
+        progress.line(f"    fine-tuned OASIS-DC on {shots} frame(s): {steps} steps in {seconds:.0f} s")
+    methods = method_table(settings["d_max"], "disparity", models)
+    progress.phase(f"seed {seed}: scoring {len(methods)} methods on {len(test_set)} held-out frames ...")
+    per_frame: list[dict] = []
+    results = evaluate_dataset(test_set, methods, per_frame=per_frame)
+    return results, methods, per_frame
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run the demo; returns the process exit code."""
-    parser = argparse.ArgumentParser(prog="oasis-dc demo", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="oasis-dc demo", description=__doc__.splitlines()[0].replace("``", ""))
     parser.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder")
-    parser.add_argument("--seed", type=int, default=0)
+    seeding = parser.add_mutually_exclusive_group()
+    seeding.add_argument(
+        "--seed", type=int, default=None, help="seeds the scenes, the subsets and the training (default 0)"
+    )
+    seeding.add_argument(
+        "--seeds",
+        type=int,
+        nargs="+",
+        default=None,
+        help="several seeds, one whole run each (its own scenes): the table gives mean ± std over them "
+        "(the time grows with their number)",
+    )
     parser.add_argument("--fast", action="store_true", help="small scenes and short training, for CI (about 1 min)")
     args = parser.parse_args(argv)
-    from lightning_app.evaluate import evaluate_dataset, format_table, method_table, write_results
-    from lightning_app.recipe import finetune, recipe_steps
-    from lightning_app.writer import write_png_atomic
+    from lightning_app.recipe import recipe_steps
+    from lightning_app.writer import atomic_write, write_png_atomic
     from oasis_modules import PoissonPrior, poisson_prior
     from oasis_modules.synthetic import SyntheticDepthCompletion
 
-    t_start = time.perf_counter()
+    seeds = list(dict.fromkeys(args.seeds)) if args.seeds else [0 if args.seed is None else args.seed]
     if args.fast:
         size, steps, crop, n_train, n_test = (48, 160), {1: 10, 10: 20}, (32, 64), 12, 2
     else:
         size, steps, crop, n_train, n_test = (176, 608), {1: recipe_steps(1), 10: recipe_steps(10)}, (96, 192), 20, 6
+    settings = {"size": size, "steps": steps, "crop": crop, "n_train": n_train, "n_test": n_test, "d_max": 80.0}
+    settings["seeds"] = seeds
     h, w = size
-    d_max = 80.0
-    train_args = {"kind": "street", "height": h, "width": w, "size": n_train, "seed": args.seed}
-    test_set = SyntheticDepthCompletion("street", "test", n_test, height=h, width=w, seed=args.seed)
-    print(f"oasis-dc demo: generated street scenes {h}x{w}: {n_train} training, {n_test} held-out frames (simulated)")
+    d_max = settings["d_max"]
+    progress = _Progress(1 + 3 * len(seeds) + 1)
+    which = f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {', '.join(map(str, seeds))}"
+    progress.line(
+        f"oasis-dc demo: generated street scenes {h}x{w}: {n_train} training, {n_test} held-out frames (simulated), "
+        f"{which}; {progress.phases} phases"
+    )
 
+    test_set = SyntheticDepthCompletion("street", "test", n_test, height=h, width=w, seed=seeds[0])
     item = test_set[0]
     batch = {k: v.unsqueeze(0) for k, v in item.items() if isinstance(v, torch.Tensor)}
     prior_module = PoissonPrior(space="disparity", d_max=d_max)
     t0 = time.perf_counter()
-    prior, aligned = prior_module(batch["relative"], batch["sparse"], return_aligned=True)
+    _, aligned = prior_module(batch["relative"], batch["sparse"], return_aligned=True)
     t_prior = time.perf_counter() - t0
-    _, info = poisson_prior(aligned, batch["sparse"], return_info=True)
-    print(f"1. Poisson prior on a {h}x{w} frame: {1e3 * t_prior:.0f} ms, {int(info.iterations[0])} CG iterations")
+    fast, info = poisson_prior(aligned, batch["sparse"], return_info=True)  # the same solve, before the d_max clamp
+    progress.phase(f"Poisson prior on a {h}x{w} frame: {1e3 * t_prior:.0f} ms, {int(info.iterations[0])} CG iterations")
     try:
         from oasis_modules.reference import poisson_prior_scipy
 
         exact = torch.from_numpy(poisson_prior_scipy(aligned, batch["sparse"])).float()
-        print(f"   fast solver vs exact SciPy solve: max |diff| = {1e3 * (prior - exact).abs().max().item():.3f} mm")
+        diff = 1e3 * (fast - exact).abs().max().item()
+        progress.line(f"    fast solver vs exact SciPy solve: max |diff| = {diff:.3f} mm")
     except ImportError:  # scipy is a dev extra
-        print("   (SciPy not installed: exact-solve check skipped)")
+        progress.line("    (SciPy not installed: exact-solve check skipped)")
 
-    models = {}
-    for shots in (1, 10):
-        workdir = args.out / "work" / f"{shots}shot"
-        model, seconds = finetune(shots, train_args, args.seed, workdir, steps=steps[shots], crop=crop)
-        models[f"OASIS-DC {shots}-shot"] = model
-        print(f"2. fine-tuned OASIS-DC on {shots} frame(s): {steps[shots]} steps in {seconds:.0f} s")
+    runs, first = [], None
+    for seed in seeds:
+        results, methods, per_frame = _finetune_and_score(seed, args, settings, progress)
+        runs.append(results)
+        first = first or (methods, per_frame)
+    note = one_shot_note()
+    frames = f"{n_test} held-out generated street frames ({h}x{w})"
+    if len(seeds) == 1:
+        from lightning_app.evaluate import format_table
 
-    results = evaluate_dataset(test_set, method_table(d_max, "disparity", models))
-    header = (
-        f"oasis-dc demo: {n_test} held-out generated street frames ({h}x{w}), simulated LiDAR and monocular map; "
-        "errors per image over valid ground truth, averaged. A simulation, not a benchmark on real data.\n\n"
+        table, summary = format_table(runs[0]), runs[0]
+        spread = f"seed {seeds[0]}, one seed: no spread (--seeds gives mean ± std)"
+    else:
+        table, summary = _spread_table(runs)
+        summary = {name: {**row, "seeds": seeds} for name, row in summary.items()}
+        spread = f"mean ± sample std over seeds {', '.join(map(str, seeds))}, each with its own scenes"
+    text = (
+        f"oasis-dc demo: {frames}, simulated LiDAR and monocular map; errors per image over valid ground truth, "
+        f"averaged; {spread}. A simulation, not a benchmark on real data.\n\n{table}\n{note}\n"
     )
-    md, js = write_results(args.out, results, header)
-    print("3. held-out errors:\n")
-    print(format_table(results))
+
+    progress.phase("writing the table and the figure ...")
+    args.out.mkdir(parents=True, exist_ok=True)
+    md = atomic_write(args.out / "table.md", lambda f: f.write(text.encode()))
+    js = atomic_write(args.out / "results.json", lambda f: f.write(json.dumps(summary, indent=2).encode()))
+    methods, per_frame = first  # the figure shows the first seed's first held-out frame, the one of phase 1
+    names = (_PRIOR, "OASIS-DC 1-shot", "OASIS-DC 10-shot")
     with torch.no_grad():
-        final = models["OASIS-DC 10-shot"](batch["image"], batch["sparse"], batch["relative"]).depth
-    fig = write_png_atomic(args.out / "figure.png", _figure(item, prior, final, d_max))
-    print(f"4. wrote {md}, {js} and {fig}")
-    print(f"done in {time.perf_counter() - t_start:.0f} s; outputs in {args.out.resolve()}")
+        preds = {name: methods[name](batch) for name in names}
+    rmse = next((row["rmse_m"] for row in per_frame if row["key"] == str(item["key"])), {})  # {}: frame not scored
+    image, titles = _figure(item, preds, rmse, d_max)
+    fig = write_png_atomic(args.out / "figure.png", image)
+    progress.line(f"\nheld-out errors, {spread}:\n")
+    progress.line(table)
+    progress.line(note + "\n")
+    progress.line(f"wrote {md}, {js} and {fig}")
+    progress.line(f"    figure, frame {item['key']} of seed {seeds[0]}: " + " | ".join(titles))
+    progress.line(f"done in {progress.elapsed():.0f} s; outputs in {args.out.resolve()}")
     return 0
 
 

@@ -14,7 +14,7 @@ def test_demo_fast_runs_end_to_end(capsys, tmp_path):
                    "Poisson prior (training-free)", "OASIS-DC 1-shot", "OASIS-DC 10-shot"):  # fmt: skip
         assert method in out and method in (tmp_path / "table.md").read_text()
     figure = cv2.imread(str(tmp_path / "figure.png"))
-    assert figure.shape == (3 * 48, 2 * 160, 3)
+    assert figure.shape[1:] == (2 * 160, 3) and figure.shape[0] > 4 * 48  # 4 rows of panels and colour bars
     assert (tmp_path / "results.json").exists()
 
 

@@ -1,0 +1,108 @@
+import builtins
+import contextlib
+import io
+import json
+import re
+
+import cv2
+import numpy as np
+import pytest
+
+from lightning_app import demo
+from lightning_app.writer import _MISSING_BGR, colorize_depth
+from oasis_modules.synthetic import SyntheticDepthCompletion
+
+H, W = 48, 160  # the --fast scenes
+
+
+@pytest.fixture(scope="module")
+def fast_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    flushes = []
+
+    def spy(*args, **kwargs):
+        flushes.append(kwargs.get("flush", False))
+        builtins.print(*args, **kwargs)
+
+    buffer = io.StringIO()
+    with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(buffer):
+        mp.setattr(demo, "print", spy, raising=False)
+        assert demo.main(["--fast", "--out", str(out)]) == 0
+    return out, buffer.getvalue(), flushes
+
+
+def _depth_map():
+    depth = np.tile(np.linspace(5.0, 80.0, W, dtype=np.float32), (H, 1))
+    depth[:10] = 0.0  # no value: above the top beam
+    depth[20, 20] = np.nan
+    return depth
+
+
+def test_colorize_depth_stacks_a_colour_bar_in_metres_under_the_map():
+    depth = _depth_map()
+    preview = colorize_depth(depth, 80.0)
+    assert preview.dtype == np.uint8 and preview.shape[1] == W and preview.shape[0] > H + 20
+    assert np.array_equal(preview[:H], colorize_depth(depth, 80.0, colorbar=False))
+    assert colorize_depth(depth, 80.0, colorbar=False).shape == (H, W, 3)
+    legend = preview[H:]
+    bar_row = max(legend, key=lambda row: len(np.unique(row, axis=0)))  # the colour bar: a row of many colours
+    assert len(np.unique(bar_row, axis=0)) > 50
+    turbo = cv2.applyColorMap(np.arange(256, dtype=np.uint8)[None], cv2.COLORMAP_TURBO)[0]
+    assert (bar_row[10] == turbo[-20:]).all(axis=1).any()  # near (red, turbo's top) at the left end
+
+
+def test_missing_pixels_are_neutral_grey_not_black():
+    preview = colorize_depth(_depth_map(), 80.0, colorbar=False)
+    assert tuple(preview[0, 0]) == _MISSING_BGR != (0, 0, 0) and tuple(preview[20, 20]) == _MISSING_BGR
+    for colormap in (cv2.COLORMAP_TURBO, cv2.COLORMAP_INFERNO):  # the depth and the error colours never give it
+        lut = cv2.applyColorMap(np.arange(256, dtype=np.uint8)[None], colormap)[0].astype(int)
+        assert np.abs(lut - np.array(_MISSING_BGR)).max(axis=1).min() > 20
+    assert tuple(colorize_depth(np.full((4, 4), 80.0), 80.0, colorbar=False)[0, 0]) != _MISSING_BGR
+
+
+def test_demo_figure_has_a_ground_truth_panel_rmse_titles_and_colour_bars(fast_run):
+    out, text, _ = fast_run
+    figure = cv2.imread(str(out / "figure.png"))
+    assert figure.shape[1] == 2 * W and figure.shape[0] > 4 * H  # 4 rows of 2 panels, then the colour bars
+    titles = text.split("figure, frame")[1].splitlines()[0].split(" | ")
+    assert len(titles) == 8 and "ground truth (simulated)" in titles
+    gt = SyntheticDepthCompletion("street", "test", 2, height=H, width=W, seed=0)[0]["gt"][0].numpy()
+    grey = (figure == _MISSING_BGR).all(axis=2)
+    below_title = np.arange(H)[:, None] >= 24  # the titles' anti-aliased text has greys too
+    gt_grey, prior_grey = grey[H : 2 * H, W : 2 * W], grey[2 * H : 3 * H, :W]  # row 2 right, row 3 left
+    assert np.array_equal(gt_grey & below_title, (gt <= 0) & below_title) and (gt_grey & (gt <= 0)).sum() > 100
+    assert not (prior_grey & below_title).any()  # the prior is dense
+    for name in ("Poisson prior", "OASIS-DC 1-shot", "OASIS-DC 10-shot"):
+        assert re.search(rf"{name}: RMSE \d+\.\d{{3}} m", text), name
+
+
+def test_demo_prints_numbered_phase_lines_and_flushes_them(fast_run):
+    _, text, flushes = fast_run
+    phases = re.findall(r"^\[(\d+)/(\d+) \d+ s\] ", text, flags=re.M)
+    assert len(phases) == 5 and phases[-1] == ("5", "5")
+    assert "fine-tuning OASIS-DC on 1 frame(s)" in text and "scoring 7 methods" in text
+    assert flushes and all(flushes)
+    diff = re.search(r"fast solver vs exact SciPy solve: max \|diff\| = ([\d.]+) mm", text)  # the same system
+    assert diff and float(diff.group(1)) < 1.0
+
+
+def test_demo_table_says_why_one_shot_can_trail_the_prior(fast_run):
+    out, text, _ = fast_run
+    table = (out / "table.md").read_text()
+    assert demo.one_shot_note() in table and demo.one_shot_note() in text
+    assert "1-shot can trail the prior" in table and "RECIPE_TRAIN_RESIDUAL" in table
+    assert "no spread" in table and "±" not in table.split("\n\n")[1]
+
+
+def test_demo_seeds_give_mean_and_std(tmp_path, capsys):
+    assert demo.main(["--fast", "--seeds", "0", "1", "--out", str(tmp_path)]) == 0
+    assert "[8/8 " in capsys.readouterr().out  # 1 + 3 per seed + 1 phases
+    table = (tmp_path / "table.md").read_text()
+    assert re.search(r"\| OASIS-DC 10-shot \| \d+\.\d{3} ± \d+\.\d{3} \|", table)
+    assert "sample std over seeds 0, 1" in table
+    row = json.loads((tmp_path / "results.json").read_text())["OASIS-DC 1-shot"]
+    assert row["seeds"] == [0, 1] and len(row["rmse_m_per_seed"]) == 2
+    assert row["rmse_m"] == pytest.approx(np.mean(row["rmse_m_per_seed"]))
+    assert row["rmse_m_std"] == pytest.approx(np.std(row["rmse_m_per_seed"], ddof=1))
+    with pytest.raises(SystemExit):
+        demo.main(["--fast", "--seed", "0", "--seeds", "1", "2", "--out", str(tmp_path)])
