@@ -117,10 +117,17 @@ def _run_one(config: Path, regime: str, seed: int, out: Path, overrides: list[st
 
 def fewshot_main(argv: list[str]) -> int:
     """Parse the ``fewshot`` options and run the protocol; further ``--section.key=value`` go to every run."""
-    parser = argparse.ArgumentParser(prog="oasis-dc fewshot", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="oasis-dc fewshot",
+        description=__doc__.splitlines()[0].replace("``", ""),
+        epilog="Further options in the form --section.key=value (--trainer.max_steps=100, --data.root=/data/kitti, "
+        "--model.lr=0.001, ...) pass through to every run's `oasis-dc fit`; `oasis-dc fit --help` lists them.",
+    )
     parser.add_argument("--config", required=True, help="config family prefix, e.g. kitti or path/to/mine")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5])
-    parser.add_argument("--shots", nargs="+", default=["1", "10", "100"], choices=sorted(REGIMES))
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5], help="subset seeds (default 1-5)")
+    parser.add_argument(
+        "--shots", nargs="+", default=["1", "10", "100"], choices=sorted(REGIMES), help="regimes (default 1 10 100)"
+    )
     parser.add_argument("--sequence", action="store_true", help="also run the one-sequence regime")
     parser.add_argument("--out", default="outputs/fewshot", help="output folder (runs, subsets, results)")
     args, overrides = parser.parse_known_args(argv)
