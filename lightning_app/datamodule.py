@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypedDict, Union
 
 import lightning.pytorch as pl
 from torch.utils.data import DataLoader, Dataset, RandomSampler, Subset
@@ -32,6 +32,61 @@ _DEFAULT_SPLITS = {
     "nyu": {"train": "train", "val": "test", "test": "test", "predict": "test"},
     "synthetic": {"train": "train", "val": "val", "test": "test", "predict": "test"},
 }
+
+
+class SyntheticArgs(TypedDict, total=False):
+    """``dataset_args`` of ``dataset: synthetic`` (:class:`~oasis_modules.synthetic.SyntheticDepthCompletion`)."""
+
+    kind: Literal["street", "indoor"]
+    size: int
+    height: int | None
+    width: int | None
+    beams: int | None
+    azimuth_step: float | None
+    num_samples: int
+    strength: float
+    seed: int
+    cache: int
+    gt_coverage: str | None
+
+
+class KITTIArgs(TypedDict, total=False):
+    """``dataset_args`` of ``dataset: kitti`` (:class:`~oasis_modules.data.KITTIDepthCompletion`)."""
+
+    raw_root: str | None
+    cameras: list[str]
+    crop_size: tuple[int, int] | None
+    lidar_lines: int | None
+    lidar_to_camera: list[list[float]] | None
+    anchor_filter: bool | dict | None
+
+
+class NYUArgs(TypedDict, total=False):
+    """``dataset_args`` of ``dataset: nyu`` (:class:`~oasis_modules.data.NYUv2DepthCompletion`)."""
+
+    num_samples: int
+    seed: int | None
+    center_crop: bool
+    split_file: str | None
+
+
+class FolderArgs(TypedDict, total=False):
+    """``dataset_args`` of ``dataset: folder`` (:class:`~oasis_modules.data.DepthFolder`)."""
+
+    depth_scale: float
+    gt_depth_scale: float | None
+    rgb_dir: str
+    sparse_dir: str
+    gt_dir: str | None
+    intrinsics: str | list[list[float]] | None
+    crop_size: tuple[int, int] | None
+    crop_mode: Literal["bottom", "center"]
+    anchor_filter: bool | dict | None
+
+
+DatasetArgs = Union[SyntheticArgs, KITTIArgs, NYUArgs, FolderArgs]  # noqa: UP007 - jsonargparse reads the Union
+"""What ``dataset_args`` may hold: the CLI refuses a key none of the datasets takes (``hieght``) while it parses,
+before anything is built; the DataModule then checks the keys against the chosen dataset."""
 
 
 def _check_dataset_args(cls: type, args: dict[str, Any]) -> None:
@@ -87,7 +142,7 @@ class DepthCompletionDataModule(pl.LightningDataModule):
         self,
         dataset: Literal["synthetic", "kitti", "nyu", "folder"] = "synthetic",
         root: str | None = None,
-        dataset_args: dict[str, Any] | None = None,
+        dataset_args: DatasetArgs | None = None,
         relative: str | None = None,
         relative_space: str | None = None,
         shots: int | None = None,

@@ -298,4 +298,9 @@ def test_typed_options_fail_at_parse_time(capsys):
         main(["fit", "--config", "synthetic_street_1shot", "--model.schedule=cosin", "--print_config"])
     assert exit_info.value.code != 0
     err = capsys.readouterr().err
-    assert "schedule" in err and "cosin" in err
+    assert "schedule" in err and "cosin" in err and len(err.strip().splitlines()) == 1
+    # a dataset_args key that no dataset takes: refused while parsing (--print_config builds nothing)
+    with pytest.raises(SystemExit):
+        main(["fit", "--config", "synthetic_street_1shot", '--data.dataset_args={"hieght": 3}', "--print_config"])
+    err = capsys.readouterr().err
+    assert "dataset_args" in err and "hieght" in err and len(err.strip().splitlines()) == 1

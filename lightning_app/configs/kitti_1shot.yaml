@@ -34,7 +34,7 @@ trainer:
   default_root_dir: outputs/kitti_1shot
   # fit logs its metrics as CSV beside the checkpoints: <default_root_dir>/lightning_logs/version_N/metrics.csv (the
   # logger's save_dir follows default_root_dir; validate/test/predict log only with --trainer.logger on their command
-  # line). TensorBoard instead (pip install tensorboard): --trainer.logger=lightning.pytorch.loggers.TensorBoardLogger
+  # line). TensorBoard instead (pip install 'oasis-dc[tensorboard]'): --trainer.logger=lightning.pytorch.loggers.TensorBoardLogger
   logger:
     class_path: lightning.pytorch.loggers.CSVLogger
     init_args:
