@@ -402,3 +402,20 @@ def test_kitti_dataset_uses_each_drive_lidar_offset(tmp_path):
 
     assert untrusted((0.06, -0.08, -0.27)) == 1  # KITTI's geometry, from this drive's calibration
     assert untrusted((0.0, 0.0, 0.0)) == 0  # a calibration that puts the LiDAR at the camera centre: no parallax
+
+
+def test_model_with_the_filter_stays_sync_free(monkeypatch):
+    import oasis_modules.alignment as alignment
+    import oasis_modules.poisson as poisson
+
+    depth, sparse = _scene()
+    model = OASISDC(d_max=80.0, sync_free=True, anchor_filter=TrustedAnchors(intrinsics=K_SCENE)).eval()
+    image = torch.rand(1, 3, *depth.shape[-2:])
+    with torch.no_grad():
+        ref = model(image, sparse, 1 / depth).depth
+    monkeypatch.setattr(poisson, "_host_reads_allowed", lambda device: False)  # as inside a captured region
+    monkeypatch.setattr(alignment, "_host_reads_allowed", lambda device: False)
+    with OpNames() as names, torch.no_grad():
+        out = model(image, sparse, 1 / depth).depth
+    assert not names.ops & HOST_READS
+    torch.testing.assert_close(out, ref)
