@@ -153,6 +153,14 @@ def _few_anchors_error(few: list[int], counts: list[int]) -> ValueError:
     return ValueError(f"align_scale_shift needs at least 2 anchors per sample; sample(s) {few} have {counts}.")
 
 
+def _to_metric(fitted: torch.Tensor, far: torch.Tensor | float, space: str) -> torch.Tensor:
+    """Metric depth from the fitted map: ``1 / fitted`` (disparity) or ``fitted`` (depth), in ``[MIN_DEPTH, far]``."""
+    if not isinstance(far, torch.Tensor):
+        far = torch.full_like(fitted, far)
+    metric = 1.0 / torch.maximum(fitted, 1.0 / far) if space == "disparity" else torch.minimum(fitted, far)
+    return metric.clamp_min(MIN_DEPTH)
+
+
 def _range(rel: torch.Tensor, anchors: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Per sample ``(B,)``: the mid-range and half-range of ``rel`` over the anchors, and whether it is constant."""
     r = rel.detach()
@@ -339,12 +347,7 @@ def align_scale_shift(
     scale, shift = _weighted_fit(x, y, _robust_weights(x, y, w0, valid) if robust else w0)
     far = _farthest(s, anchors) * _FAR_FACTOR if d_max is None else rel.new_full((b,), float(d_max))
     far = far.view(b, 1, 1, 1)
-    fitted = scale.view(b, 1, 1, 1) * rel + shift.view(b, 1, 1, 1)
-    if space == "disparity":
-        metric = 1.0 / torch.maximum(fitted, 1.0 / far)
-    else:
-        metric = torch.minimum(fitted, far)
-    metric = metric.clamp_min(MIN_DEPTH)
+    metric = _to_metric(scale.view(b, 1, 1, 1) * rel + shift.view(b, 1, 1, 1), far, space)
     # the fit's scale and shift in the units of the relative map as given
     scale, shift = scale / half, shift - scale * (centre / half)
     return metric.to(out_dtype), scale.to(out_dtype), shift.to(out_dtype)

@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from oasis_modules._checks import check_positive
-from oasis_modules.alignment import _FAR_FACTOR, _SPACES, MIN_DEPTH, align_scale_shift
+from oasis_modules.alignment import _FAR_FACTOR, _SPACES, _to_metric, align_scale_shift
 from oasis_modules.anchors import TrustedAnchors
 from oasis_modules.poisson import (
     DEFAULT_MAX_ITER,
@@ -130,11 +130,7 @@ class PoissonPrior(nn.Module):
         a, b = scale.median(), shift.median()  # the other samples' fit, for the samples without one
         rel = relative[few].to(aligned_good.dtype)
         far = self.d_max if self.d_max is not None else float(_FAR_FACTOR * sparse[good].nan_to_num(0.0).amax())
-        fitted = a * rel + b
-        if self.space == "disparity":
-            borrowed = 1.0 / torch.maximum(fitted, torch.full_like(fitted, 1.0 / far))
-        else:
-            borrowed = torch.minimum(fitted, torch.full_like(fitted, far))
+        borrowed = _to_metric(a * rel + b, far, self.space)  # the alignment's own mapping and bounds
         warnings.warn(
             f"PoissonPrior: sample(s) {few.nonzero().flatten().tolist()} have fewer than 2 anchors "
             f"({counts[few].tolist()}): aligned with the median scale and shift of the other samples "
@@ -144,7 +140,7 @@ class PoissonPrior(nn.Module):
         )
         out = aligned_good.new_empty((relative.shape[0], *aligned_good.shape[1:]))
         out[good] = aligned_good
-        out[few] = borrowed.clamp_min(MIN_DEPTH)
+        out[few] = borrowed
         return out
 
     def extra_repr(self) -> str:
