@@ -7,19 +7,23 @@ On the real samples of ``../shared/data`` only (``benchmarks/real_samples.py``):
 * **KITTI-DC** frames 5 and 82, in the 1216x352 bottom crop and the full 1242x375 frame (real LiDAR, real
   semi-dense ground truth, the leak-free surrogate map of the task): the Poisson prior, the Laplace fill and the
   nearest fill with (a) all points, (b) the filter with its defaults (no calibration), (c) the filter with the
-  calibration (K, KITTI's LiDAR offset) and (d) the oracle filter (every point with a ground truth more than 1 m
-  nearer than it), with the morphological fill (IP-Basic style) on all points as the reference. Besides the errors:
-  how many points were dropped, the share of them with a ground truth value, the share of those the ground truth
-  says were right (within 0.5 m) and how many of the oracle's bad points the filter caught.
+  calibration (K, KITTI's LiDAR offset), (d) the first rule (5x5 window, one vote; with K) and (e) the oracle
+  filter (every point with a ground truth more than 1 m nearer than it), with the morphological fill (IP-Basic
+  style) on all points as the reference. Besides the errors: how many points were dropped, the share of them with
+  a ground truth value, the share of those the ground truth says were right (within 0.5 m) and how many of the
+  oracle's bad points the filter caught.
 * **Exact samples**, where every point is right: KITTI object (LiDAR hold-out), NYUv2 and DIODE at 500 points (the
   tasks as given) and at 4 % of the pixels: what the filter's defaults cost; for NYUv2 / DIODE also the drop count
-  with ``lidar_offset=None`` (a sensor at the camera centre, the right setting there: nothing is dropped).
-* A **sensitivity check** (not a tuning: the defaults come from the geometry) on the KITTI-DC crop and DIODE at 4 %:
-  ``min_parallax`` 0.5 / 1 / 2 px and ``window`` 3 / 5 / 7; one timing line (median of 5, one thread).
+  with ``lidar_offset=None`` (a sensor at the camera centre, the right setting there: nothing is dropped); for KITTI
+  object also the errors over the held-out returns that the filter, run on the whole scan, trusts.
+* **The rules tried** (``RULES``: window, ``min_parallax``, ``min_votes``, and a one-sided rule that counts only the
+  nearer points on the side the geometry allows, ``_one_sided``) on the KITTI-DC crop, NYUv2 and DIODE at 4 % and
+  KITTI object; where the filtered Laplace fill's MAE gap to the morphological fill lies (edges or smooth surfaces);
+  one timing line (median of 5, one thread).
 
 The errors are deterministic (no timing noise): RMSE and MAE in mm over the pixels with a ground truth, per frame.
 
-Run: ``OMP_NUM_THREADS=1 python benchmarks/bench_anchors.py [--json PATH]`` (about a minute on one core).
+Run: ``OMP_NUM_THREADS=1 python benchmarks/bench_anchors.py [--json PATH]`` (about 8 minutes on one core).
 """
 
 from __future__ import annotations
@@ -49,7 +53,18 @@ from oasis_modules.synthetic import surrogate_relative_map, uniform_samples  # n
 F_KITTI = 721.5377
 K_CROP = torch.tensor([[F_KITTI, 0.0, 596.5593], [0.0, F_KITTI, 149.854], [0.0, 0.0, 1.0]])
 K_FULL = torch.tensor([[F_KITTI, 0.0, 609.5593], [0.0, F_KITTI, 172.854], [0.0, 0.0, 1.0]])
-SENSITIVITY = ((5, 0.5), (5, 1.0), (5, 2.0), (3, 1.0), (7, 1.0))
+RULES = (  # window, min_parallax, min_votes, one-sided: the defaults first, then the first rule, then the others tried
+    ((5, 7), 1.0, 2, False),
+    (5, 1.0, 1, False),
+    (5, 1.0, 1, True),
+    (5, 1.0, 2, False),
+    ((5, 7), 1.0, 1, False),
+    ((5, 9), 1.0, 2, False),
+    ((5, 9), 1.0, 3, False),
+    ((5, 7), 0.5, 2, False),
+    ((5, 7), 2.0, 2, False),
+    ((3, 7), 1.0, 2, False),
+)
 PAIR = ("Poisson prior", "Laplace fill")
 
 
@@ -63,6 +78,47 @@ def _score(pred: torch.Tensor, gt: torch.Tensor) -> tuple[float, float]:
     """RMSE and MAE in mm over the pixels with a ground truth."""
     e = (pred.double() - gt.double())[gt > 0]
     return 1e3 * e.pow(2).mean().sqrt().item(), 1e3 * e.abs().mean().item()
+
+
+def _one_sided(sparse: torch.Tensor, window: int, min_parallax: float, intrinsics: torch.Tensor | None) -> torch.Tensor:
+    """The one-vote rule counting only the nearer points n on the side the geometry allows (a rule tried, not kept).
+
+    A see-through return q lies on the foreground within the band from ``p_q`` towards ``r`` (``r - p_q`` points
+    along ``g = f (b_xy - b_z m_q)``), so the foreground reaches ``p_q`` from the other side: n counts only if its
+    offset ``d`` from q has ``d . g <= 0``.
+    """
+    from oasis_modules.anchors import _camera
+
+    b, _, h, w = sparse.shape
+    z = torch.where(sparse > 0, sparse, torch.zeros_like(sparse)).float()
+    bx, by, bz = KITTI_LIDAR_OFFSET
+    fx, fy, cx, cy = _camera(intrinsics, b, h, w, z)
+    gx = fx * bx - bz * (torch.arange(w, dtype=z.dtype).view(1, 1, 1, w) - cx)
+    gy = fy * by - bz * (torch.arange(h, dtype=z.dtype).view(1, 1, h, 1) - cy)
+    scale, r, valid = torch.sqrt(gx * gx + gy * gy), window // 2, z > 0
+    zq, padded = torch.where(valid, z, torch.ones_like(z)), torch.nn.functional.pad(z, (r,) * 4)
+    drop = torch.zeros_like(valid)
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            zn = padded[..., r + dy : r + dy + h, r + dx : r + dx + w]
+            nearer = valid & (zn > 0) & (zn < zq) & (dx * gx + dy * gy <= 0) & ((dx, dy) != (0, 0))
+            zn = torch.where(nearer, zn, torch.ones_like(zn))
+            drop |= nearer & (scale * (zq - zn) / ((zq - bz) * zn) >= min_parallax)
+    return valid & ~drop
+
+
+def _rule(t: dict, window, min_parallax: float, min_votes: int, one_sided: bool) -> torch.Tensor:
+    if one_sided:
+        return _one_sided(t["sparse"], window, min_parallax, t.get("K"))
+    return trusted_anchors(t["sparse"], window=window, min_parallax=min_parallax, min_votes=min_votes,
+                           intrinsics=t.get("K"))  # fmt: skip
+
+
+def _rule_name(window, min_parallax: float, min_votes: int, one_sided: bool) -> str:
+    size = f"{window}x{window}" if isinstance(window, int) else f"{window[0]}x{window[1]}"
+    return f"{size}, {min_parallax:g} px, {min_votes} vote{'s' if min_votes > 1 else ''}" + (
+        ", one-sided" if one_sided else ""
+    )
 
 
 def _keep(s: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
@@ -108,6 +164,7 @@ def kitti_rows(frames: list[dict]) -> list[dict]:
         bad = valid & has_gt & (s - gt > 1.0)
         masks = {"all": valid, "filter (defaults)": trusted_anchors(s),
                  "filter (calibration)": trusted_anchors(s, intrinsics=t["K"], lidar_offset=KITTI_LIDAR_OFFSET),
+                 "first rule (5x5, 1 vote)": trusted_anchors(s, window=5, min_votes=1, intrinsics=t["K"]),
                  "oracle (GT > 1 m nearer)": valid & ~bad}  # fmt: skip
         base = {}
         for kind, keep in masks.items():
@@ -187,6 +244,12 @@ def exact_rows(tasks: list[dict]) -> list[dict]:
         centre = None if t["set"].startswith("kitti") else int(((s > 0) & ~trusted_anchors(s, lidar_offset=None)).sum())
         rows.append({"set": t["set"], "density": t["density"], "frame": t["name"], "points": int((s > 0).sum()),
                      "dropped": int(((s > 0) & ~keep).sum()), "dropped_centre": centre, **_pair(t, keep)})  # fmt: skip
+        if t["set"].startswith("kitti"):  # the scored returns are LiDAR too: score only those the filter trusts
+            scan = torch.where(s > 0, s, t["gt"])  # the whole scan (input and held-out returns are disjoint)
+            trusted_gt = torch.where(trusted_anchors(scan) & (t["gt"] > 0), t["gt"], torch.zeros_like(s))
+            rows[-1]["trusted_scored"] = int((trusted_gt > 0).sum())
+            rows[-1]["held_out"] = int((t["gt"] > 0).sum())
+            rows[-1]["on_trusted"] = _pair(dict(t, gt=trusted_gt), keep)
     return rows
 
 
@@ -212,33 +275,78 @@ def format_exact(rows: list[dict]) -> str:
             means = [f"{statistics.fmean(r[name][k] for r in mine):.4f}" for k in ("rmse_ratio", "mae_ratio")]
             summary.append([*key, name, len(mine), *means, f"{worst[name]['rmse_ratio']:.4f} ({worst['frame']})"])
     head2 = ["set", "density", "method", "frames", "mean RMSE ratio", "mean MAE ratio", "worst RMSE ratio (frame)"]
-    return _table(head, cells, 3) + "\n\n" + _table(head2, summary, 3)
+    kitti = [r for r in rows if "on_trusted" in r]
+    head3 = ["frame", "held-out returns", "of them trusted", *(f"{m} RMSE ratio: all / trusted" for m in PAIR)]
+    cells3 = [
+        [
+            r["frame"],
+            r["held_out"],
+            r["trusted_scored"],
+            *(f"{r[m]['rmse_ratio']:.4f} / {r['on_trusted'][m]['rmse_ratio']:.4f}" for m in PAIR),
+        ]
+        for r in kitti
+    ]
+    means = [
+        f"{statistics.fmean(r[m]['rmse_ratio'] for r in kitti):.4f} / "
+        f"{statistics.fmean(r['on_trusted'][m]['rmse_ratio'] for r in kitti):.4f}"
+        for m in PAIR
+    ]
+    cells3.append(["mean", "", "", *means])  # fmt: skip
+    return "\n\n".join([_table(head, cells, 3), _table(head2, summary, 3),
+                        "KITTI object, scored on all held-out returns / on the held-out returns the filter trusts:",
+                        _table(head3, cells3, 1)])  # fmt: skip
 
 
-def sensitivity_rows(groups: dict[str, list[dict]]) -> list[dict]:
-    """Mean ratios (filtered / all points) over each group's frames, for each (window, min_parallax)."""
+def rules_rows(groups: dict[str, list[dict]]) -> list[dict]:
+    """Mean ratios (filtered / all points) over each group's frames, for each rule of ``RULES``."""
     rows = []
-    for label, tasks in groups.items():
-        for window, min_parallax in SENSITIVITY:
+    for rule in RULES:
+        for label, tasks in groups.items():
             per = []
             for t in tasks:
-                keep = trusted_anchors(t["sparse"], window=window, min_parallax=min_parallax, intrinsics=t.get("K"))
+                keep = _rule(t, *rule)
                 per.append((int(((t["sparse"] > 0) & ~keep).sum()), _pair(t, keep)))
-            row = {"tasks": label, "window": window, "min_parallax": min_parallax,
-                   "dropped": statistics.fmean(d for d, _ in per)}  # fmt: skip
+            row = {"rule": _rule_name(*rule), "tasks": label, "dropped": statistics.fmean(d for d, _ in per)}
             row.update({f"{n}/{k}": statistics.fmean(p[n][k] for _, p in per) for n in PAIR
                         for k in ("rmse_ratio", "mae_ratio")})  # fmt: skip
             rows.append(row)
     return rows
 
 
-def format_sensitivity(rows: list[dict]) -> str:
+def format_rules(rows: list[dict]) -> str:
     keys = [f"{n}/{k}" for n in PAIR for k in ("rmse_ratio", "mae_ratio")]
-    head = ["tasks", "window", "min_parallax [px]", "mean dropped", "prior RMSE ratio", "prior MAE ratio",
+    head = ["rule (window, band, votes)", "tasks", "mean dropped", "prior RMSE ratio", "prior MAE ratio",
             "Laplace RMSE ratio", "Laplace MAE ratio"]  # fmt: skip
-    cells = [[r["tasks"], r["window"], f"{r['min_parallax']:g}", f"{r['dropped']:.0f}", *(f"{r[k]:.4f}" for k in keys)]
-             for r in rows]  # fmt: skip
-    return _table(head, cells, 1)
+    cells = [[r["rule"], r["tasks"], f"{r['dropped']:.0f}", *(f"{r[k]:.4f}" for k in keys)] for r in rows]
+    return _table(head, cells, 2)
+
+
+def mae_gap_rows(frames: list[dict]) -> list[dict]:
+    """Where the filtered Laplace fill's MAE differs from the morphological fill's: edges (a ground-truth jump over
+    1 m within 7x7) and smooth surfaces; each region's share of the summed absolute error difference, per GT pixel."""
+    rows = []
+    for t in frames:
+        s, gt = t["sparse"], t["gt"]
+        m = gt > 0
+        lap = laplace_fill(_keep(s, trusted_anchors(s)))
+        ipb = morphological_fill(s, d_max=100.0)
+        hi = torch.nn.functional.max_pool2d(torch.where(m, gt, torch.zeros_like(gt)), 7, 1, 3)
+        lo = -torch.nn.functional.max_pool2d(torch.where(m, -gt, torch.full_like(gt, -1e3)), 7, 1, 3)
+        edge = m & (hi - lo > 1.0)
+        for region, mask in (("all", m), ("edges", edge), ("smooth", m & ~edge)):
+            el, ei = (lap - gt)[mask].abs().double(), (ipb - gt)[mask].abs().double()
+            rows.append({"frame": t["name"], "region": region, "share": mask.sum().item() / m.sum().item(),
+                         "mae_laplace_mm": 1e3 * el.mean().item(), "mae_morph_mm": 1e3 * ei.mean().item(),
+                         "diff_per_pixel_mm": 1e3 * (el.sum() - ei.sum()).item() / m.sum().item()})  # fmt: skip
+    return rows
+
+
+def format_mae_gap(rows: list[dict]) -> str:
+    head = ["frame", "region", "share of GT pixels", "MAE Laplace + filter [mm]", "MAE morphological [mm]",
+            "contribution to the MAE gap [mm]"]  # fmt: skip
+    cells = [[r["frame"], r["region"], f"{r['share']:.3f}", f"{r['mae_laplace_mm']:.1f}", f"{r['mae_morph_mm']:.1f}",
+              f"{r['diff_per_pixel_mm']:+.1f}"] for r in rows]  # fmt: skip
+    return _table(head, cells, 2)
 
 
 def timing(t: dict, runs: int = 5) -> dict:
@@ -278,17 +386,22 @@ def main() -> None:
     exact = exact_rows(tasks)
     print("\n## Exact samples (every point right): what the filter's defaults cost\n\n" + format_exact(exact))
     crop = [f for f in frames if f["view"] == "crop"]
-    diode = [t for t in tasks if t["set"] == "diode_indoor" and t["density"] == "4 %"]
-    sens = sensitivity_rows({"KITTI-DC crop (calibration)": crop, "DIODE @ 4 % (defaults)": diode})
-    print("\n## Sensitivity check (a check, not a tuning: the defaults, window 5 and 1 px, come from the geometry)\n")
-    print(format_sensitivity(sens))
+    groups = {"KITTI-DC crop (K)": crop}
+    for name, density in (("nyu_v2", "4 %"), ("diode_indoor", "4 %"), ("kitti_object (hold-out)", "hold-out")):
+        groups[f"{name.split(' ')[0]} @ {density}"] = [t for t in tasks if (t["set"], t["density"]) == (name, density)]
+    gap = mae_gap_rows(crop)
+    print("\n## The MAE gap to the morphological fill (crop, defaults): edges and smooth surfaces\n")
+    print(format_mae_gap(gap))
+    rules = rules_rows(groups)
+    print("\n## The rules tried (the defaults first; the first rule second)\n")
+    print(format_rules(rules))
     times = timing(frames[0])
     a, p = times["trusted_anchors"], times["Poisson prior"]
     print(f"\ntiming: 352x1216 crop of frame {frames[0]['name']}, one thread, median of 5: trusted_anchors "
           f"{a:.1f} ms, Poisson prior {p:.1f} ms ({a / p:.3f}x)")  # fmt: skip
     if args.json:
         results = {"torch": torch.__version__, "kitti_dc_points": points,
-                   "kitti_dc": kitti, "exact": exact, "sensitivity": sens, "timing_ms": times}  # fmt: skip
+                   "kitti_dc": kitti, "exact": exact, "mae_gap": gap, "rules": rules, "timing_ms": times}  # fmt: skip
         args.json.parent.mkdir(parents=True, exist_ok=True)
         atomic_write(args.json, lambda f: f.write(json.dumps(results, indent=1, sort_keys=True).encode()))
         print(f"(stored in {args.json})")

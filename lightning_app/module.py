@@ -63,7 +63,8 @@ def _filter_spec(f) -> dict | None:
         return None
     offset = None if f.lidar_offset is None else list(f.lidar_offset)
     k = None if f.intrinsics is None else f.intrinsics.tolist()
-    return {"window": f.window, "min_parallax": f.min_parallax, "lidar_offset": offset, "intrinsics": k}
+    return {"window": list(f.window), "min_parallax": f.min_parallax, "min_votes": f.min_votes, "lidar_offset": offset,
+            "intrinsics": k}  # fmt: skip
 
 
 def build_model(spec: dict) -> OASISDC:
@@ -96,8 +97,13 @@ def build_model(spec: dict) -> OASISDC:
         from oasis_modules import TrustedAnchors
 
         k = filt.get("intrinsics")
+        window = filt["window"]
         filt = TrustedAnchors(
-            filt["window"], filt["min_parallax"], filt["lidar_offset"], None if k is None else torch.tensor(k)
+            window if isinstance(window, int) else tuple(window),
+            filt["min_parallax"],
+            filt["lidar_offset"],
+            None if k is None else torch.tensor(k),
+            min_votes=filt.get("min_votes", 1),  # checkpoints saved before min_votes existed ran the one-vote rule
         )
     return OASISDC(prior, head, refiner, spec["use_residual"], spec["use_scale"], d_max=d_max, anchor_filter=filt)
 

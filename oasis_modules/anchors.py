@@ -18,7 +18,8 @@ crosses depth :math:`z_n` at the camera pixel :math:`r`, and
 
 is the parallax between the two depths seen from the LiDAR. When it is at least ``min_parallax`` pixels, the
 LiDAR can have seen :math:`q` past the edge of the surface :math:`n` lies on while the camera sees that surface at
-:math:`p_q`: :math:`q` is not trusted. The threshold grows with depth (it is one on the inverse-depth difference,
+:math:`p_q`; when ``min_votes`` nearer anchors (two by default: a surface seen by two returns, not one stray return)
+show such a band, :math:`q` is not trusted. The threshold grows with depth (it is one on the inverse-depth difference,
 :math:`1/z_n - 1/z_q`), so the ground plane's smooth depth change between neighbouring beams at 40 m (0.3 px)
 passes while a point 30 m deep next to one 10 m deep (4 px) does not. A sensor at the camera centre
 (``lidar_offset=None``) has no parallax: every valid anchor is trusted.
@@ -43,6 +44,9 @@ KITTI_LIDAR_OFFSET = (0.06, -0.08, -0.27)
 """The Velodyne's centre in the rectified frame of KITTI's left colour camera (x right, y down, z forward, metres):
 27 cm behind, 8 cm above and 6 cm to the right of it (``calib_velo_to_cam.txt`` and ``P_rect_02`` of the
 2011_09_26 calibration: -0.272, -0.076, +0.058)."""
+
+DEFAULT_WINDOW = (5, 7)
+"""KITTI's neighbourhood (rows, columns): one beam gap tall, one azimuth step to each side wide."""
 
 _DEFAULT_FOCAL = 0.6
 """Without ``intrinsics``: the focal length as a fraction of the larger image side (KITTI: 721.5 px for 1216 px,
@@ -112,28 +116,50 @@ def _camera(intrinsics: torch.Tensor | None, batch: int, h: int, w: int, like: t
     return tuple(k[:, i, j].view(-1, 1, 1, 1) for i, j in ((0, 0), (1, 1), (0, 2), (1, 2)))
 
 
+def _window(value: object) -> tuple[int, int]:
+    """``window`` as (rows, columns): an odd integer >= 3 for a square, or a pair of them."""
+    pair = value if isinstance(value, (tuple, list)) and len(value) == 2 else (value, value)
+    if not all(not isinstance(v, bool) and isinstance(v, int) and v >= 3 and v % 2 == 1 for v in pair):
+        raise ValueError(f"window must be an odd integer >= 3 or a (rows, columns) pair of them, got {value!r}.")
+    return int(pair[0]), int(pair[1])
+
+
+def _votes(value: object, window: tuple[int, int]) -> int:
+    most = window[0] * window[1] - 1
+    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= most:
+        raise ValueError(f"min_votes must be an integer in [1, {most}] for a {window[0]}x{window[1]} window, got "
+                         f"{value!r}.")  # fmt: skip
+    return value
+
+
 def trusted_anchors(
     sparse: torch.Tensor,
     *,
-    window: int = 5,
+    window: int | tuple[int, int] = DEFAULT_WINDOW,
     min_parallax: float = 1.0,
+    min_votes: int = 2,
     lidar_offset: Sequence[float] | torch.Tensor | None = KITTI_LIDAR_OFFSET,
     intrinsics: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    r"""Mark the anchors of a sparse depth map that no nearer neighbour shows to be seen through a foreground edge.
+    r"""Mark the anchors of a sparse depth map that nearer neighbours show to be seen through a foreground edge.
 
-    An anchor is dropped when a nearer anchor in its ``window`` x ``window`` neighbourhood is so much nearer that
-    the parallax between the two depths, seen from the LiDAR, is at least ``min_parallax`` pixels (the formula is in
-    the module's docstring and ``docs/anchors.md``): the LiDAR may then have looked past the nearer surface's edge.
-    Missing pixels (0, negative, NaN, inf) are never anchors. The defaults are KITTI's: its LiDAR offset, a 5x5
-    window (inside one beam gap, about 5 px at 721 px focal length: a wider window reaches the next beam, where the
-    ground plane alone is several metres nearer) and a one-pixel band; they were chosen from that geometry and
-    checked, not searched, on the real frames (``docs/anchors.md``).
+    An anchor is dropped when at least ``min_votes`` nearer anchors in its ``window`` neighbourhood are each so much
+    nearer that the parallax between the two depths, seen from the LiDAR, is at least ``min_parallax`` pixels (the
+    formula is in the module's docstring and ``docs/anchors.md``): the LiDAR may then have looked past the nearer
+    surface's edge. Missing pixels (0, negative, NaN, inf) are never anchors. The defaults are KITTI's, from its
+    sensor: its LiDAR offset; a window of 5 rows (inside one beam gap, 4-5 px at 721 px focal length: a taller one
+    reaches the next beam, where the ground alone is several metres nearer) by 7 columns (one azimuth step of the
+    HDL-64E at 10 Hz is 0.17 deg, 2.2 px, 2-3 px between the projected returns of a row: +-3 px holds the next
+    return of the same beam on each side); two votes (an occluder must be seen by two returns, so one stray nearer
+    return, a mixed pixel at an edge, cannot delete a point); a one-pixel band. ``docs/anchors.md`` says how they
+    were chosen and what the other rules measured.
 
     Args:
         sparse: ``(B, 1, H, W)`` sparse depth in metres, 0 = missing.
-        window: odd neighbourhood size in pixels, at least 3.
+        window: the neighbourhood: an odd size in pixels (a square), or a ``(rows, columns)`` pair of them; each
+            at least 3.
         min_parallax: the smallest see-through band, in pixels, that drops an anchor.
+        min_votes: how many nearer anchors of the window must each show such a band (1: any single one).
         lidar_offset: the LiDAR centre in the camera frame (x right, y down, z forward), metres: 3 numbers or a
             ``(B, 3)`` tensor (:func:`lidar_offset_from_extrinsics` reads it off a calibration). ``None``: the
             depth comes from the camera's own viewpoint (samples of a registered depth map, stereo), nothing is
@@ -146,8 +172,8 @@ def trusted_anchors(
 
     Raises:
         TypeError: if ``sparse`` is not a floating tensor, or ``lidar_offset`` / ``intrinsics`` have the wrong type.
-        ValueError: if a shape is wrong, ``window`` is not an odd integer >= 3, or ``min_parallax`` is not
-            positive.
+        ValueError: if a shape is wrong, ``window`` is not an odd integer >= 3 (or a pair of them), ``min_votes`` is
+            not an integer between 1 and the window's size minus 1, or ``min_parallax`` is not positive.
 
     Shape:
         - sparse: :math:`(B, 1, H, W)`
@@ -164,8 +190,8 @@ def trusted_anchors(
 
     """
     check_depth_map(sparse, "sparse", min_size=1)
-    if isinstance(window, bool) or not isinstance(window, int) or window < 3 or window % 2 == 0:
-        raise ValueError(f"window must be an odd integer >= 3, got {window!r}.")
+    rows, cols = _window(window)
+    min_votes = _votes(min_votes, (rows, cols))
     min_parallax = positive_float(min_parallax, "min_parallax")
     valid = _anchors(sparse, None)
     if lidar_offset is None:
@@ -183,30 +209,30 @@ def trusted_anchors(
         gx = fx * bx - bz * (u - cx)  # = fx (b_x - b_z m_x)
         gy = fy * by - bz * (v - cy)
         scale = torch.sqrt(gx * gx + gy * gy)
-        denominator_shift = -bz  # (z_q - b_z) below
-        one = torch.ones_like(z)
-        zq = torch.where(valid, z, one)
-        radius = window // 2
-        padded = torch.nn.functional.pad(z, (radius, radius, radius, radius))
-        drop = torch.zeros_like(valid)
-        for dy in range(window):
-            for dx in range(window):
-                if dy == radius and dx == radius:
+        zq = torch.where(valid, z, torch.ones_like(z))
+        # scale (z_q - z_n) / ((z_q - b_z) z_n) >= min_parallax  <=>  z_n <= z_max, once per pixel instead of a
+        # division per neighbour: z_max = scale z_q / (scale + min_parallax (z_q - b_z)) < z_q (0 where scale is 0)
+        z_max = scale * zq / (scale + min_parallax * (zq - bz).clamp_min(1e-6))
+        z_max = torch.where(valid, z_max, torch.zeros_like(z_max))  # a missing q collects no votes
+        ry, rx = rows // 2, cols // 2
+        padded = torch.nn.functional.pad(z, (rx, rx, ry, ry))
+        votes = torch.zeros_like(z, dtype=torch.uint8)  # at most rows x cols - 1 <= 255 for the sizes in use
+        for dy in range(rows):
+            for dx in range(cols):
+                if dy == ry and dx == rx:
                     continue
                 zn = padded[..., dy : dy + h, dx : dx + w]
-                nearer = valid & (zn > 0) & (zn < zq)
-                zn = torch.where(nearer, zn, one)
-                parallax = scale * (zq - zn) / ((zq + denominator_shift).clamp_min(1e-6) * zn)
-                drop |= nearer & (parallax >= min_parallax)
-    return valid & ~drop
+                votes += (zn > 0) & (zn <= z_max) & (zn < zq)
+    return valid & (votes < min_votes)
 
 
 class TrustedAnchors(nn.Module):
     r"""The occlusion test of :func:`trusted_anchors` as a module that stores its geometry.
 
     Args:
-        window: odd neighbourhood size in pixels.
+        window: the neighbourhood: an odd size in pixels or a ``(rows, columns)`` pair of them.
         min_parallax: the smallest see-through band, in pixels, that drops an anchor.
+        min_votes: how many nearer anchors must each show such a band.
         lidar_offset: the LiDAR centre in the camera frame in metres (3 numbers), ``None`` for a sensor at the
             camera centre (nothing dropped).
         intrinsics: optional ``(3, 3)`` camera matrix (a buffer); ``forward`` can also take one per call.
@@ -227,16 +253,18 @@ class TrustedAnchors(nn.Module):
 
     def __init__(
         self,
-        window: int = 5,
+        window: int | tuple[int, int] = DEFAULT_WINDOW,
         min_parallax: float = 1.0,
         lidar_offset: Sequence[float] | None = KITTI_LIDAR_OFFSET,
         intrinsics: torch.Tensor | None = None,
+        min_votes: int = 2,
     ) -> None:
         super().__init__()
         probe = torch.zeros(1, 1, 1, 1)
-        trusted_anchors(probe, window=window, min_parallax=min_parallax, lidar_offset=lidar_offset)
-        self.window = int(window)
+        trusted_anchors(probe, window=window, min_parallax=min_parallax, min_votes=min_votes, lidar_offset=lidar_offset)
+        self.window = _window(window)
         self.min_parallax = float(min_parallax)
+        self.min_votes = int(min_votes)
         self.lidar_offset = None if lidar_offset is None else tuple(float(v) for v in lidar_offset)
         k = None if intrinsics is None else torch.as_tensor(intrinsics).float()
         self.register_buffer("intrinsics", k, persistent=False)  # configuration (saved in the model spec)
@@ -249,6 +277,7 @@ class TrustedAnchors(nn.Module):
             sparse,
             window=self.window,
             min_parallax=self.min_parallax,
+            min_votes=self.min_votes,
             lidar_offset=self.lidar_offset if lidar_offset is None else lidar_offset,
             intrinsics=self.intrinsics if intrinsics is None else intrinsics,
         )
@@ -256,8 +285,8 @@ class TrustedAnchors(nn.Module):
     def extra_repr(self) -> str:
         k = None if self.intrinsics is None else "(3, 3)"
         return (
-            f"window={self.window}, min_parallax={self.min_parallax:g}, lidar_offset={self.lidar_offset}, "
-            f"intrinsics={k}"
+            f"window={self.window}, min_parallax={self.min_parallax:g}, min_votes={self.min_votes}, "
+            f"lidar_offset={self.lidar_offset}, intrinsics={k}"
         )
 
     def __repr__(self) -> str:

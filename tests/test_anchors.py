@@ -29,28 +29,30 @@ def _k(f: float, cx: float, cy: float) -> torch.Tensor:
     return torch.tensor([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
 
 
-def _reference(sparse: np.ndarray, K: np.ndarray, b, window: int, min_parallax: float) -> np.ndarray:
-    """The rule of the docstring, pixel by pixel: drop q if a nearer n in the window has |p_q - r| >= min_parallax."""
+def _reference(sparse: np.ndarray, K: np.ndarray, b, window, min_parallax: float, min_votes: int) -> np.ndarray:
+    """The rule of the docstring, pixel by pixel: drop q if at least ``min_votes`` nearer n in the (rows, columns)
+    window each have |p_q - r| >= min_parallax."""
     h, w = sparse.shape
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     valid = np.isfinite(sparse) & (sparse > 0)
     keep = valid.copy()
-    rad = window // 2
+    ry, rx = (window // 2, window // 2) if isinstance(window, int) else (window[0] // 2, window[1] // 2)
     for y in range(h):
         for x in range(w):
             if not valid[y, x]:
                 continue
             zq = float(sparse[y, x])
             mx, my = (x - cx) / fx, (y - cy) / fy
-            for yy in range(max(0, y - rad), min(h, y + rad + 1)):
-                for xx in range(max(0, x - rad), min(w, x + rad + 1)):
+            votes = 0
+            for yy in range(max(0, y - ry), min(h, y + ry + 1)):
+                for xx in range(max(0, x - rx), min(w, x + rx + 1)):
                     if not valid[yy, xx] or sparse[yy, xx] >= zq:
                         continue
                     zn = float(sparse[yy, xx])
                     k = (zq - zn) / ((zq - b[2]) * zn)
                     px, py = fx * k * (b[0] - b[2] * mx), fy * k * (b[1] - b[2] * my)
-                    if math.hypot(px, py) >= min_parallax:
-                        keep[y, x] = False
+                    votes += math.hypot(px, py) >= min_parallax
+            keep[y, x] = votes < min_votes
     return keep
 
 
@@ -62,13 +64,17 @@ def _random_sparse(seed: int, h: int = 14, w: int = 18, density: float = 0.35) -
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-@pytest.mark.parametrize(("window", "min_parallax"), [(5, 1.0), (3, 0.5), (7, 2.0)])
-def test_matches_numpy_transcription(seed, window, min_parallax):
+@pytest.mark.parametrize(
+    ("window", "min_parallax", "min_votes"), [((5, 7), 1.0, 2), (5, 1.0, 1), ((3, 5), 0.5, 3), (7, 2.0, 1)]
+)
+def test_matches_numpy_transcription(seed, window, min_parallax, min_votes):
     sparse = _random_sparse(seed)
     K = _k(F_KITTI, 8.0, 6.5)
     b = (0.05, -0.1, -0.3)
-    got = trusted_anchors(sparse, window=window, min_parallax=min_parallax, lidar_offset=b, intrinsics=K)
-    want = _reference(sparse[0, 0].double().numpy(), K.double().numpy(), b, window, min_parallax)
+    got = trusted_anchors(
+        sparse, window=window, min_parallax=min_parallax, min_votes=min_votes, lidar_offset=b, intrinsics=K
+    )
+    want = _reference(sparse[0, 0].double().numpy(), K.double().numpy(), b, window, min_parallax, min_votes)
     assert got.dtype == torch.bool and got.shape == sparse.shape
     np.testing.assert_array_equal(got[0, 0].numpy(), want)
     assert int((sparse > 0).sum() - got.sum()) > 0  # the case is not trivial: something was dropped
@@ -167,9 +173,13 @@ def test_border_single_point_and_missing_values():
     assert torch.equal(trusted_anchors(one, intrinsics=K), one > 0)
     corner = one.clone()
     corner[..., 1, 1] = 10.0
-    keep = trusted_anchors(corner, intrinsics=K)
+    assert torch.equal(trusted_anchors(corner, intrinsics=K), corner > 0)  # one nearer return is one vote of two
+    keep = trusted_anchors(corner, intrinsics=K, min_votes=1)
     assert not bool(keep[..., 0, 0]) and bool(keep[..., 1, 1])
-    corner[..., 8, 8], corner[..., 7, 8] = 40.0, 12.0  # the opposite corner
+    corner[..., 1, 0] = 11.0  # a second return of the near surface
+    keep = trusted_anchors(corner, intrinsics=K)
+    assert not bool(keep[..., 0, 0]) and bool(keep[..., 1, 1]) and bool(keep[..., 1, 0])
+    corner[..., 8, 8], corner[..., 7, 8], corner[..., 8, 5] = 40.0, 12.0, 12.0  # the opposite corner
     assert not bool(trusted_anchors(corner, intrinsics=K)[..., 8, 8])
     bad = torch.zeros(1, 1, 9, 9)
     bad[..., 4, 4] = 30.0
@@ -218,10 +228,22 @@ def test_no_host_reads_and_no_gradient():
 
 def test_errors_name_the_argument():
     s = _random_sparse(0)
-    with pytest.raises(ValueError, match="window must be an odd integer >= 3, got 4"):
+    with pytest.raises(
+        ValueError, match=r"window must be an odd integer >= 3 or a \(rows, columns\) pair of them, got 4"
+    ):
         trusted_anchors(s, window=4)
-    with pytest.raises(ValueError, match="window must be an odd integer >= 3, got 1"):
+    with pytest.raises(ValueError, match="window must be an odd integer >= 3 .*, got 1"):
         trusted_anchors(s, window=1)
+    with pytest.raises(ValueError, match=r"window must be .*, got \(5, 6\)"):
+        trusted_anchors(s, window=(5, 6))
+    with pytest.raises(ValueError, match=r"window must be .*, got \(5, 5, 5\)"):
+        trusted_anchors(s, window=(5, 5, 5))
+    with pytest.raises(ValueError, match=r"min_votes must be an integer in \[1, 34\] for a 5x7 window, got 0"):
+        trusted_anchors(s, min_votes=0)
+    with pytest.raises(ValueError, match=r"min_votes must be an integer in \[1, 8\] for a 3x3 window, got 9"):
+        trusted_anchors(s, window=3, min_votes=9)
+    with pytest.raises(ValueError, match="min_votes must be an integer .*, got 1.5"):
+        trusted_anchors(s, min_votes=1.5)
     with pytest.raises(ValueError, match="min_parallax"):
         trusted_anchors(s, min_parallax=0.0)
     with pytest.raises(ValueError, match=r"lidar_offset must have shape \(3,\) or \(1, 3\), got \(2,\)"):
@@ -241,11 +263,14 @@ def test_module_repr_and_extrinsics():
     T[:3, 3] = torch.tensor([0.058, -0.076, -0.272])
     off = lidar_offset_from_extrinsics(T)
     module = TrustedAnchors(lidar_offset=off.tolist())
-    assert "window=5" in repr(module) and "min_parallax=1" in repr(module)
+    assert "window=(5, 7)" in repr(module) and "min_parallax=1" in repr(module) and "min_votes=2" in repr(module)
     s = _random_sparse(1)
     assert torch.equal(module(s), trusted_anchors(s, lidar_offset=off))
     with pytest.raises(ValueError, match="window"):
         TrustedAnchors(window=6)
+    with pytest.raises(ValueError, match="min_votes"):
+        TrustedAnchors(min_votes=0)
+    assert torch.equal(TrustedAnchors(window=3, min_votes=1)(s), trusted_anchors(s, window=3, min_votes=1))
 
 
 K_SCENE = _k(F_KITTI, 15.5, 11.5)
@@ -298,6 +323,11 @@ def test_checkpoint_spec_round_trip():
     spec = model_spec_of(model)
     rebuilt = build_model(spec)
     assert repr(rebuilt.anchor_filter) == repr(model.anchor_filter)
+    old = {**spec["anchor_filter"], "window": 5}
+    del old["min_votes"]  # a checkpoint from before min_votes: the one-vote rule it was trained with
+    spec["anchor_filter"] = old
+    rebuilt = build_model(spec).anchor_filter
+    assert (rebuilt.window, rebuilt.min_votes) == ((5, 5), 1)
     del spec["anchor_filter"]  # a checkpoint from before the option
     assert build_model(spec).anchor_filter is None
 
@@ -369,7 +399,8 @@ def test_lightning_module_option_reaches_the_checkpoint(tmp_path):
 
     module = OASISLitModule(d_max=80.0, anchor_filter=True)
     assert isinstance(module.model.anchor_filter, TrustedAnchors)
-    assert module.hparams["model_spec"]["anchor_filter"]["window"] == 5
+    spec = module.hparams["model_spec"]["anchor_filter"]
+    assert (spec["window"], spec["min_votes"]) == ([5, 7], 2)
     restored = OASISLitModule(model_spec=module.hparams["model_spec"])
     assert repr(restored.model.anchor_filter) == repr(module.model.anchor_filter)
     depth, sparse = _scene()
