@@ -96,8 +96,8 @@ def check_positive(value: float | None, name: str, allow_none: bool = True) -> N
         raise ValueError(f"{name} must be a positive number, got {value!r}.")
 
 
-def compute_dtype(*tensors: torch.Tensor) -> tuple[torch.dtype, torch.dtype]:
-    """The dtype to return and the one to compute in: the promoted input dtype, at least float32, for both.
+def compute_dtype(*tensors: torch.Tensor) -> torch.dtype:
+    """The dtype to compute in and to return: the promoted input dtype, at least float32.
 
     The package's one output-dtype policy: depth maps come out in at least float32 (bf16 holds 80 m to 0.3 m), from
     the prior, the alignment, the head and the refiner alike; float64 inputs stay float64.
@@ -105,7 +105,7 @@ def compute_dtype(*tensors: torch.Tensor) -> tuple[torch.dtype, torch.dtype]:
     out = torch.float32
     for t in tensors:
         out = torch.promote_types(out, t.dtype)
-    return out, out
+    return out
 
 
 def positive_float(value: object, name: str) -> float:

@@ -321,7 +321,7 @@ def align_scale_shift(
         check_finite(relative, "relative")
     elif _host_reads_allowed(relative.device):
         _host_checks(relative, sparse, mask, space, d_max)
-    out_dtype, work = compute_dtype(relative, sparse)
+    work = compute_dtype(relative, sparse)  # computed and returned in it
     rel = relative.to(work)
     s = sparse.to(work)
     b = rel.shape[0]
@@ -350,4 +350,4 @@ def align_scale_shift(
     metric = _to_metric(scale.view(b, 1, 1, 1) * rel + shift.view(b, 1, 1, 1), far, space)
     # the fit's scale and shift in the units of the relative map as given
     scale, shift = scale / half, shift - scale * (centre / half)
-    return metric.to(out_dtype), scale.to(out_dtype), shift.to(out_dtype)
+    return metric.to(work), scale.to(work), shift.to(work)

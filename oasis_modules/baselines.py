@@ -59,7 +59,7 @@ def nearest_fill(sparse: torch.Tensor) -> torch.Tensor:
         # labels number the zero pixels in scan order, which is the order np.nonzero returns them in
         lut = np.concatenate([[0.0], values[b, 0][ys, xs]]).astype(np.float32)
         out[b, 0] = lut[labels]
-    return torch.from_numpy(out).to(device=sparse.device, dtype=compute_dtype(sparse)[0])
+    return torch.from_numpy(out).to(device=sparse.device, dtype=compute_dtype(sparse))
 
 
 def laplace_fill(sparse: torch.Tensor, *, tol: float = 1e-6, max_iter: int = 500) -> torch.Tensor:
@@ -96,7 +96,7 @@ def laplace_fill(sparse: torch.Tensor, *, tol: float = 1e-6, max_iter: int = 500
     with torch.no_grad():
         hierarchy = MultigridHierarchy(unknown[:, 0], work, free_border=True)
         res = pcg_solve(hierarchy, rhs[:, 0], tol, max_iter, _check_every(sparse.device))
-    return torch.where(anchors, s, res.x.unsqueeze(1)).to(compute_dtype(sparse)[0])
+    return torch.where(anchors, s, res.x.unsqueeze(1)).to(compute_dtype(sparse))
 
 
 def morphological_fill(sparse: torch.Tensor, d_max: float = 100.0, extend_top: bool = True) -> torch.Tensor:
@@ -151,4 +151,4 @@ def morphological_fill(sparse: torch.Tensor, d_max: float = 100.0, extend_top: b
         d[valid] = d_max - d[valid]
         d[~valid] = 0.0
         out[b, 0] = d
-    return torch.from_numpy(out).to(device=sparse.device, dtype=compute_dtype(sparse)[0])
+    return torch.from_numpy(out).to(device=sparse.device, dtype=compute_dtype(sparse))

@@ -275,7 +275,7 @@ def poisson_prior(
         check_finite(guide, "guide")
     elif _host_reads_allowed(guide.device):
         _host_checks(guide, sparse, mask)
-    out_dtype, work = compute_dtype(guide, sparse)
+    work = compute_dtype(guide, sparse)  # computed and returned in it
     g = guide.to(work)
     s = sparse.to(work)
     if sync_free:
@@ -293,8 +293,8 @@ def poisson_prior(
     if sync_free:
         out = _sync_free_solve(g / unit, s_clean / unit, anchors, zero, tol, iters, work, return_info)
         if return_info:
-            return (out[0] * unit).to(out_dtype), out[1]
-        return (out * unit).to(out_dtype)
+            return (out[0] * unit).to(work), out[1]
+        return (out * unit).to(work)
     if not bool(anchors.any()):
         out = g.clone()
         info = PoissonInfo(
@@ -302,11 +302,11 @@ def poisson_prior(
             torch.zeros(b, dtype=work, device=g.device),
             torch.ones(b, dtype=torch.bool, device=g.device),
         )
-        return (out.to(out_dtype), info) if return_info else out.to(out_dtype)
+        return (out.to(work), info) if return_info else out.to(work)
     unknown, rhs = _system(g / unit, s_clean / unit, anchors, zero)
     solve = _solve_untraced if torch.compiler.is_compiling() else _solve
     x, iterations, residual, converged = solve(rhs, unknown, work, tol, iters, _check_every(g.device))
-    out = torch.where(anchors, s_clean, g + x * unit).to(out_dtype)
+    out = torch.where(anchors, s_clean, g + x * unit).to(work)
     if not torch.compiler.is_compiling() and not bool(converged.all()):
         failed = (~converged).nonzero().flatten().tolist()
         warnings.warn(
@@ -334,7 +334,7 @@ def _sync_free_solve(
     zero: torch.Tensor,
     tol: float,
     iters: int,
-    out_dtype: torch.dtype,
+    work: torch.dtype,
     return_info: bool,
 ) -> torch.Tensor | tuple[torch.Tensor, PoissonInfo]:
     """The solve of ``poisson_prior(..., sync_free=True)``: no host read, every branch decided by shapes alone."""
@@ -345,7 +345,7 @@ def _sync_free_solve(
     # the no-anchor shortcut on the device: such a sample has b = 0, x = 0, and returns the guide exactly
     has_anchors = anchors.flatten(1).any(1)
     out = torch.where(has_anchors.view(-1, 1, 1, 1), out, g)
-    out = out.to(out_dtype)
+    out = out.to(work)
     if return_info:
         converged = converged & torch.isfinite(out).flatten(1).all(1)
         return out, PoissonInfo(iterations, residual, converged)
