@@ -323,7 +323,8 @@ def format_rules(rows: list[dict]) -> str:
 
 def mae_gap_rows(frames: list[dict]) -> list[dict]:
     """Where the filtered Laplace fill's MAE differs from the morphological fill's: edges (a ground-truth jump over
-    1 m within 7x7) and smooth surfaces; each region's share of the summed absolute error difference, per GT pixel."""
+    1 m within 7x7) or smooth surfaces, and above the top LiDAR return of each column or within the LiDAR band; each
+    region's share of the summed absolute error difference, per GT pixel (each split adds up to the frame's gap)."""
     rows = []
     for t in frames:
         s, gt = t["sparse"], t["gt"]
@@ -333,19 +334,27 @@ def mae_gap_rows(frames: list[dict]) -> list[dict]:
         hi = torch.nn.functional.max_pool2d(torch.where(m, gt, torch.zeros_like(gt)), 7, 1, 3)
         lo = -torch.nn.functional.max_pool2d(torch.where(m, -gt, torch.full_like(gt, -1e3)), 7, 1, 3)
         edge = m & (hi - lo > 1.0)
-        for region, mask in (("all", m), ("edges", edge), ("smooth", m & ~edge)):
+        has = s[0, 0] > 0  # above the top LiDAR return of its column: extrapolated by both fills
+        top = torch.where(has.any(0), has.float().argmax(0), torch.tensor(float(s.shape[-2]))).long()
+        above = (torch.arange(s.shape[-2]).view(-1, 1) < top.view(1, -1))[None, None]
+        regions = (("all", m), ("edges", edge), ("smooth", m & ~edge), ("above the top return", m & above),
+                   ("LiDAR band", m & ~above))  # fmt: skip
+        for region, mask in regions:
             el, ei = (lap - gt)[mask].abs().double(), (ipb - gt)[mask].abs().double()
+            rmse = {"rmse_laplace_mm": 1e3 * el.pow(2).mean().sqrt().item(),
+                    "rmse_morph_mm": 1e3 * ei.pow(2).mean().sqrt().item()}  # fmt: skip
             rows.append({"frame": t["name"], "region": region, "share": mask.sum().item() / m.sum().item(),
-                         "mae_laplace_mm": 1e3 * el.mean().item(), "mae_morph_mm": 1e3 * ei.mean().item(),
+                         "mae_laplace_mm": 1e3 * el.mean().item(), "mae_morph_mm": 1e3 * ei.mean().item(), **rmse,
                          "diff_per_pixel_mm": 1e3 * (el.sum() - ei.sum()).item() / m.sum().item()})  # fmt: skip
     return rows
 
 
 def format_mae_gap(rows: list[dict]) -> str:
     head = ["frame", "region", "share of GT pixels", "MAE Laplace + filter [mm]", "MAE morphological [mm]",
-            "contribution to the MAE gap [mm]"]  # fmt: skip
+            "contribution to the MAE gap [mm]", "RMSE Laplace + filter [mm]", "RMSE morphological [mm]"]  # fmt: skip
     cells = [[r["frame"], r["region"], f"{r['share']:.3f}", f"{r['mae_laplace_mm']:.1f}", f"{r['mae_morph_mm']:.1f}",
-              f"{r['diff_per_pixel_mm']:+.1f}"] for r in rows]  # fmt: skip
+              f"{r['diff_per_pixel_mm']:+.1f}", f"{r['rmse_laplace_mm']:.0f}", f"{r['rmse_morph_mm']:.0f}"]
+             for r in rows]  # fmt: skip
     return _table(head, cells, 2)
 
 
@@ -390,7 +399,7 @@ def main() -> None:
     for name, density in (("nyu_v2", "4 %"), ("diode_indoor", "4 %"), ("kitti_object (hold-out)", "hold-out")):
         groups[f"{name.split(' ')[0]} @ {density}"] = [t for t in tasks if (t["set"], t["density"]) == (name, density)]
     gap = mae_gap_rows(crop)
-    print("\n## The MAE gap to the morphological fill (crop, defaults): edges and smooth surfaces\n")
+    print("\n## The MAE gap to the morphological fill (crop, defaults): where it lies\n")
     print(format_mae_gap(gap))
     rules = rules_rows(groups)
     print("\n## The rules tried (the defaults first; the first rule second)\n")
