@@ -216,7 +216,8 @@ def trusted_anchors(
         z_max = torch.where(valid, z_max, torch.zeros_like(z_max))  # a missing q collects no votes
         ry, rx = rows // 2, cols // 2
         padded = torch.nn.functional.pad(z, (rx, rx, ry, ry))
-        votes = torch.zeros_like(z, dtype=torch.uint8)  # at most rows x cols - 1 <= 255 for the sizes in use
+        count = torch.uint8 if rows * cols - 1 <= 255 else torch.int32  # votes never wrap around
+        votes = torch.zeros_like(z, dtype=count)
         for dy in range(rows):
             for dx in range(cols):
                 if dy == ry and dx == rx:

@@ -80,6 +80,19 @@ def test_matches_numpy_transcription(seed, window, min_parallax, min_votes):
     assert int((sparse > 0).sum() - got.sum()) > 0  # the case is not trivial: something was dropped
 
 
+def test_wide_window_counts_beyond_255_votes():
+    sparse = torch.full((1, 1, 20, 20), 10.0)
+    sparse[..., 10, 10] = 40.0  # a 17x17 window: 288 neighbours, 250 of them nearer
+    sparse[..., 2, 2:19] = sparse[..., 3, 2:19] = 50.0  # 34 farther
+    sparse[..., 4, 2:6] = 50.0  # and 4 more
+    K = _k(F_KITTI, 9.5, 9.5)
+    for votes, dropped in ((250, True), (251, False), (260, False)):
+        keep = trusted_anchors(sparse, window=17, min_votes=votes, intrinsics=K)
+        want = _reference(sparse[0, 0].double().numpy(), K.double().numpy(), KITTI_LIDAR_OFFSET, 17, 1.0, votes)
+        np.testing.assert_array_equal(keep[0, 0].numpy(), want)
+        assert bool(keep[..., 10, 10]) is not dropped
+
+
 def test_default_geometry_is_a_centred_kitti_camera():
     sparse = _random_sparse(3, 20, 30)
     f = 0.6 * 30
