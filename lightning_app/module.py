@@ -97,9 +97,8 @@ def build_model(spec: dict) -> OASISDC:
         from oasis_modules import TrustedAnchors
 
         k = filt.get("intrinsics")
-        window = filt["window"]
         filt = TrustedAnchors(
-            window if isinstance(window, int) else tuple(window),
+            filt["window"],  # an int (older specs) or a [rows, columns] list
             filt["min_parallax"],
             filt["lidar_offset"],
             None if k is None else torch.tensor(k),

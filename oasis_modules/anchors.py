@@ -211,19 +211,22 @@ def trusted_anchors(
         scale = torch.sqrt(gx * gx + gy * gy)
         zq = torch.where(valid, z, torch.ones_like(z))
         # scale (z_q - z_n) / ((z_q - b_z) z_n) >= min_parallax  <=>  z_n <= z_max, once per pixel instead of a
-        # division per neighbour: z_max = scale z_q / (scale + min_parallax (z_q - b_z)) < z_q (0 where scale is 0)
+        # division per neighbour: z_max = scale z_q / (scale + min_parallax (z_q - b_z)) < z_q (0 where scale is 0),
+        # capped below z_q (a nearer neighbour only, whatever the rounding); a missing q collects no votes
         z_max = scale * zq / (scale + min_parallax * (zq - bz).clamp_min(1e-6))
-        z_max = torch.where(valid, z_max, torch.zeros_like(z_max))  # a missing q collects no votes
+        z_max = torch.minimum(z_max, torch.nextafter(zq, torch.zeros_like(zq)))
+        z_max = torch.where(valid, z_max, torch.zeros_like(z_max))
+        # missing neighbours (and the padding) are infinitely far: one comparison per shift decides a vote
         ry, rx = rows // 2, cols // 2
-        padded = torch.nn.functional.pad(z, (rx, rx, ry, ry))
+        far = torch.where(valid, z, torch.full_like(z, float("inf")))
+        padded = torch.nn.functional.pad(far, (rx, rx, ry, ry), value=float("inf"))
         count = torch.uint8 if rows * cols - 1 <= 255 else torch.int32  # votes never wrap around
         votes = torch.zeros_like(z, dtype=count)
         for dy in range(rows):
             for dx in range(cols):
                 if dy == ry and dx == rx:
                     continue
-                zn = padded[..., dy : dy + h, dx : dx + w]
-                votes += (zn > 0) & (zn <= z_max) & (zn < zq)
+                votes += padded[..., dy : dy + h, dx : dx + w] <= z_max
     return valid & (votes < min_votes)
 
 
