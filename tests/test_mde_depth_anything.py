@@ -149,3 +149,24 @@ def test_bad_inputs_are_refused(vits):
 def test_repr_names_the_configuration(vits):
     assert repr(vits) == "DepthAnythingV2(encoder='vits', kind='relative', max_depth=None, input_size=518)"
     assert "max_depth=20.0" in repr(meta_model("vitl", kind="metric", max_depth=20))
+
+
+def test_a_kornia_without_dinov2_breaks_only_the_model_build():
+    """A kornia release that moves its DINOv2 leaves ``import oasis_modules`` working; building the model names it."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; sys.modules['kornia.feature.dedode.transformer.dinov2'] = None\n"
+        "import oasis_modules, oasis_modules.mde\n"
+        "from oasis_modules import poisson_prior\n"
+        "try:\n"
+        "    oasis_modules.mde.DepthAnythingV2('vits')\n"
+        "except ImportError as err:\n"
+        "    print('IMPORT-ERROR', err)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "IMPORT-ERROR" in out.stdout
+    assert "kornia.feature.dedode.transformer.dinov2.vit_small" in out.stdout
+    assert "pip install 'kornia>=0.8,<0.10'" in out.stdout

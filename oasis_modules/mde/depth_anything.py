@@ -7,16 +7,6 @@ from typing import NamedTuple
 
 import torch
 from kornia.core.exceptions import DeviceError, ShapeError, TypeCheckError
-
-try:  # kornia's DINOv2 (DeDoDe's copy): an internal-looking path, pinned in pyproject.toml (tested with 0.9.2)
-    from kornia.feature.dedode.transformer.dinov2 import vit_base, vit_giant2, vit_large, vit_small
-except ImportError as _err:  # pragma: no cover - a kornia release that moved it
-    import kornia as _kornia
-
-    raise ImportError(
-        f"oasis-dc builds Depth Anything V2 on kornia.feature.dedode.transformer.dinov2, which this kornia "
-        f"({_kornia.__version__}) does not have; install the range pyproject.toml pins: pip install 'kornia>=0.8,<0.10'"
-    ) from _err
 from kornia.geometry.transform import resize
 from torch import nn
 
@@ -52,7 +42,35 @@ DEPTH_ANYTHING_V2_CONFIGS: dict[str, EncoderConfig] = {
 }
 """The four official configurations, by encoder name: widths, depths, heads, head widths and the tapped blocks."""
 
-_BUILDERS = {"vits": vit_small, "vitb": vit_base, "vitl": vit_large, "vitg": vit_giant2}
+_DINOV2_MODULE = "kornia.feature.dedode.transformer.dinov2"
+"""Kornia's DINOv2 (DeDoDe's copy): an internal-looking path, pinned in ``pyproject.toml`` (tested with 0.9.2)."""
+
+_BUILDER_NAMES = {"vits": "vit_small", "vitb": "vit_base", "vitl": "vit_large", "vitg": "vit_giant2"}
+
+
+def _dinov2_builder(encoder: str):
+    """Kornia's DINOv2 builder of ``encoder``, imported when a model is built.
+
+    Imported here rather than with the package, so a kornia release that moves the module breaks only the building
+    of a Depth Anything model (with an error that names the versions), not ``import oasis_modules``.
+
+    Raises:
+        ImportError: if this kornia has no DINOv2 at :data:`_DINOV2_MODULE`.
+
+    """
+    import importlib
+
+    try:
+        module = importlib.import_module(_DINOV2_MODULE)
+        return getattr(module, _BUILDER_NAMES[encoder])
+    except (ImportError, AttributeError) as err:
+        import kornia
+
+        raise ImportError(
+            f"oasis-dc builds Depth Anything V2 on {_DINOV2_MODULE}.{_BUILDER_NAMES[encoder]}, which this kornia "
+            f"({kornia.__version__}) does not have; install the range pyproject.toml pins: pip install "
+            f"'kornia>=0.8,<0.10'"
+        ) from err
 
 
 class MonocularPrediction(NamedTuple):
@@ -149,7 +167,7 @@ class DepthAnythingV2(nn.Module):
         cfg = DEPTH_ANYTHING_V2_CONFIGS[self.encoder]
         self.config = cfg
         # drop_path_uniform only avoids a tensor .item() (the rate is 0), so that the model can be built on "meta".
-        self.pretrained = _BUILDERS[self.encoder](
+        self.pretrained = _dinov2_builder(self.encoder)(
             img_size=_IMG_SIZE,
             patch_size=PATCH_SIZE,
             init_values=1.0,
