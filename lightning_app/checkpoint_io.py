@@ -4,8 +4,11 @@ Lightning's :class:`~lightning.pytorch.plugins.io.TorchCheckpointIO` writes thro
 temporary file lies in the system's temporary folder, then moves it; across filesystems that move is a copy, and a
 full disk leaves a truncated ``last.ckpt`` or ``step=N.ckpt`` under a valid name, in place of the good one.
 :class:`AtomicCheckpointIO` writes a temporary file in the checkpoint's own folder instead, flushes and fsyncs it,
-and ``os.replace``-s it onto the name: a reader sees the old file or the new one, never part of one. The OASIS-DC
-command line (:mod:`lightning_app.train_cli`) uses it for every run.
+and ``os.replace``-s it onto the name: a reader sees the old file or the new one, never part of one. A save also
+removes the temporary files a killed run (``kill -9``) left in that folder, as the map writers do
+(:mod:`oasis_modules.mde.maps_io`: only ``.<name>.<8 characters>.tmp`` regular files older than an hour). The
+OASIS-DC command line (:mod:`lightning_app.train_cli`) and the fine-tuning recipe (:mod:`lightning_app.recipe`) use
+it for every run.
 """
 
 from __future__ import annotations
@@ -19,6 +22,8 @@ import torch
 from lightning.fabric.utilities.cloud_io import _is_local_file_protocol
 from lightning.fabric.utilities.types import _PATH
 from lightning.pytorch.plugins.io import TorchCheckpointIO
+
+from oasis_modules.mde.maps_io import _remove_stale_temporaries
 
 __all__ = ["AtomicCheckpointIO"]
 
@@ -66,8 +71,9 @@ class AtomicCheckpointIO(TorchCheckpointIO):
     The checkpoint is written by ``torch.save`` to a hidden temporary file beside the target (``.<name>.<random>.tmp``,
     so in the same filesystem), flushed, fsynced and renamed onto the target with ``os.replace``; the folder is
     fsynced after. If anything fails (a full disk, an interrupt) the temporary file is removed and the file already
-    under the name, the previous good checkpoint, is left as it was. Remote paths (``s3://...``) are saved by
-    Lightning's own plugin. Loading and removing are Lightning's.
+    under the name, the previous good checkpoint, is left as it was. Before it writes, a save removes the stale
+    temporary files of a killed run in the folder (ours only: ``.<name>.<8 characters>.tmp``, older than an hour).
+    Remote paths (``s3://...``) are saved by Lightning's own plugin. Loading and removing are Lightning's.
 
     Examples:
         >>> import tempfile, pathlib
@@ -101,6 +107,7 @@ class AtomicCheckpointIO(TorchCheckpointIO):
             return
         dest = Path(os.fspath(path).removeprefix("file://"))
         dest.parent.mkdir(parents=True, exist_ok=True)
+        _remove_stale_temporaries(dest.parent)  # left by a run killed during a save; never raises
         fd, tmp = _create_beside(dest)
         try:
             with os.fdopen(fd, "wb") as f:

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+from pathlib import Path
 
 
 def _demo(argv: list[str]) -> int:
@@ -70,9 +72,114 @@ _USER_ERRORS = (ValueError, TypeError, FileNotFoundError, FileExistsError, IsADi
 """What a user's input can raise (the package's errors name the argument or file): one line, exit status 2."""
 
 
+class DefaultsHelpFormatter(argparse.HelpFormatter):
+    """``--help`` with ``(default: X)`` after every option that has a default its help does not state already.
+
+    Options without a value to show (``None``, ``False`` of a flag, an empty list, a required option) are left as
+    they are, and so is a help text that says ``default`` itself.
+    """
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if (
+            "default" in text.lower()
+            or action.required
+            or not action.option_strings
+            or default is None
+            or default is False
+            or default is argparse.SUPPRESS
+            or default == []
+        ):
+            return text
+        return f"{text} (default: %(default)s)"
+
+
+def check_input_file(option: str, path: Path | None, what: str) -> None:
+    """Refuse an input ``option`` that names a folder or nothing, before anything heavy runs.
+
+    Args:
+        option: the option as the user types it, e.g. ``"--image"``.
+        path: its value; ``None`` (not given) passes.
+        what: what it should be, e.g. ``"an RGB image file"``.
+
+    Raises:
+        IsADirectoryError: if ``path`` is a folder.
+        FileNotFoundError: if it does not exist. Both name ``option``, ``what`` and ``path``; ``main`` prints them
+            in one line with exit status 2.
+
+    """
+    if path is None:
+        return
+    if path.is_dir():
+        raise IsADirectoryError(f"{option}: expected {what}, got the folder {str(path)!r}.")
+    if not path.exists():
+        raise FileNotFoundError(f"{option}: expected {what}, but {str(path)!r} does not exist.")
+
+
+def check_output_path(option: str, path: Path, what: str, *, folder: bool = False) -> None:
+    """Refuse an output ``option`` that cannot be written, before any work is done.
+
+    A file's ``path`` must not be a folder, a folder's (``folder=True``) not a file, and the nearest existing folder
+    above it must be writable as far as the system tells this process (root passes on a read-only file system such
+    as ``/proc``: the command itself then names ``option`` when the write fails).
+
+    Args:
+        option: the option as the user types it, e.g. ``"--out"``.
+        path: its value.
+        what: what it should be, e.g. ``"the output PNG's file name"``.
+        folder: whether ``path`` is a folder (created if missing) rather than a file.
+
+    Raises:
+        IsADirectoryError: for a file's ``path`` that is a folder.
+        NotADirectoryError: for a folder's ``path`` that is a file, or a file above ``path``.
+        PermissionError: for a folder above ``path`` that this process cannot write. Each names ``option`` and
+            ``path``; ``main`` prints them in one line with exit status 2.
+
+    """
+    if folder and path.exists() and not path.is_dir():
+        raise NotADirectoryError(f"{option}: expected {what}, got the file {str(path)!r}.")
+    if not folder and path.is_dir():
+        raise IsADirectoryError(f"{option}: expected {what}, got the folder {str(path)!r} (name a file in it).")
+    ancestor = path if folder else path.parent
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise NotADirectoryError(f"{option}: cannot write {str(path)!r}: {str(ancestor)!r} is a file, not a folder.")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise PermissionError(f"{option}: cannot write {str(path)!r}: the folder {str(ancestor)!r} is not writable.")
+
+
 def _one_line(err: BaseException) -> str:
     text = " ".join(str(err).split()) or type(err).__name__
     return text if len(text) <= 600 else text[:597] + "..."
+
+
+def _names_an_extra(err: ImportError) -> bool:
+    """Whether ``err`` is the package's own message for a missing optional dependency (``pip install 'oasis-dc[x]'``).
+
+    Such a message names the extra to install (e.g. ``"... needs h5py, in the 'nyu' extra: pip install
+    'oasis-dc[nyu]'"``): a missing extra is the user's set-up, not a bug, so it gets one line and exit status 2. Any
+    other ``ImportError`` keeps its traceback.
+    """
+    return "oasis-dc[" in str(err) and "pip install" in str(err)
+
+
+def _asks_for_help(argv: list[str]) -> bool:
+    """Whether a command's arguments ask for its help (``-h``/``--help``), so that nothing heavy runs before it."""
+    return any(a in ("-h", "--help") for a in argv)
+
+
+def _version() -> str:
+    """The installed distribution's version (no import of the package, hence of torch); the source's without one."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("oasis-dc")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        from oasis_modules import __version__
+
+        return __version__
 
 
 def _choose_threads() -> None:
@@ -113,7 +220,9 @@ def main(argv: list[str] | None = None) -> int:
 
     A user error (a bad option value, a missing or malformed file: the exceptions of ``_USER_ERRORS``) prints one
     line, ``oasis-dc <command>: error: <what>``, and exits with status 2; ``--debug`` anywhere on the line shows the
-    traceback instead. Anything else is a bug and keeps its traceback.
+    traceback instead. So does a missing optional dependency whose message names the extra to install (the ``nyu``
+    extra, h5py and scipy, for NYUv2: ``pip install 'oasis-dc[nyu]'``). Anything else is a bug and keeps its
+    traceback. ``--version`` and ``<command> --help`` import neither torch nor the package.
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
@@ -122,9 +231,7 @@ def main(argv: list[str] | None = None) -> int:
         print(_overview())
         return 0 if argv else 2
     if argv[0] == "--version":
-        from oasis_modules import __version__
-
-        print(f"oasis-dc {__version__}")
+        print(f"oasis-dc {_version()}")
         return 0
     if argv[0] not in _COMMANDS:
         import difflib
@@ -136,17 +243,23 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     command, rest = argv[0], argv[1:]
-    # large CPU temporaries reuse freed memory instead of page-faulting in new memory (OASIS_DC_MALLOC=default: off)
-    from oasis_modules.allocator import _apply_from_environment
+    if not _asks_for_help(rest):  # --help prints before torch is imported: these settings import it
+        # large CPU temporaries reuse freed memory instead of page-faulting in new memory (OASIS_DC_MALLOC=default: off)
+        from oasis_modules.allocator import _apply_from_environment
 
-    _apply_from_environment()
-    _choose_threads()
+        _apply_from_environment()
+        _choose_threads()
     _one_line_usage_errors(command)
     if debug:
         return _COMMANDS[command][0](rest)
     try:
         return _COMMANDS[command][0](rest)
     except _USER_ERRORS as err:
+        print(f"oasis-dc {command}: error: {_one_line(err)} (--debug shows the traceback)", file=sys.stderr)
+        return 2
+    except ImportError as err:
+        if not _names_an_extra(err):
+            raise
         print(f"oasis-dc {command}: error: {_one_line(err)} (--debug shows the traceback)", file=sys.stderr)
         return 2
 

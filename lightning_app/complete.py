@@ -10,11 +10,12 @@ from __future__ import annotations
 import argparse
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import numpy as np
-import torch
+from lightning_app.cli import DefaultsHelpFormatter, check_input_file, check_output_path
 
-from lightning_app.writer import colorize_depth, write_depth_png, write_png_atomic
+if TYPE_CHECKING:  # torch is imported where it is used: ``oasis-dc complete --help`` does not wait for it
+    import torch
 
 __all__ = ["METHODS", "complete_frame", "complete_main"]
 
@@ -24,6 +25,9 @@ fills of :mod:`oasis_modules.baselines` (which read none)."""
 
 
 def _read_image(path: Path) -> torch.Tensor:
+    import numpy as np
+    import torch
+
     from oasis_modules.data._io import read_rgb
 
     rgb = read_rgb(path)  # (H, W, 3) uint8 RGB, with a clear error for a missing or unreadable file
@@ -31,6 +35,9 @@ def _read_image(path: Path) -> torch.Tensor:
 
 
 def _read_sparse(path: Path, scale: float) -> torch.Tensor:
+    import numpy as np
+    import torch
+
     from oasis_modules.data._io import read_depth
 
     depth = np.ascontiguousarray(read_depth(path, scale), dtype=np.float32)
@@ -117,6 +124,8 @@ def complete_frame(
             is needed, a checkpoint whose prior aligns in another ``space``, or a frame the method refuses.
 
     """
+    import torch
+
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}.")
     if method != "prior" and checkpoint is not None:
@@ -165,7 +174,11 @@ def complete_frame(
 
 def complete_main(argv: list[str]) -> int:
     """Parse the options of ``oasis-dc complete`` and write the completed depth map."""
-    p = argparse.ArgumentParser(prog="oasis-dc complete", description=__doc__.splitlines()[0].replace("``", ""))
+    p = argparse.ArgumentParser(
+        prog="oasis-dc complete",
+        description=__doc__.splitlines()[0].replace("``", ""),
+        formatter_class=DefaultsHelpFormatter,
+    )
     p.add_argument("--image", required=True, type=Path, help="RGB image")
     p.add_argument("--sparse", required=True, type=Path, help="sparse depth: 16-bit PNG (see --depth-scale) or .npy")
     p.add_argument(
@@ -180,7 +193,9 @@ def complete_main(argv: list[str]) -> int:
     src.add_argument("--weights", type=Path, help="a local Depth Anything V2 checkpoint to compute the map with")
     p.add_argument("--space", choices=("disparity", "depth"), default=None, help="the map's space (default: its own)")
     p.add_argument("--checkpoint", default=None, help="a fitted OASIS-DC checkpoint (omit: training-free --method)")
-    p.add_argument("--depth-scale", type=float, default=256.0, help="PNG value per metre (KITTI 256, NYU 1000)")
+    p.add_argument(
+        "--depth-scale", type=float, default=256.0, help="PNG value per metre of --sparse (KITTI 256, NYU 1000)"
+    )
     p.add_argument(
         "--png-scale",
         type=float,
@@ -216,7 +231,21 @@ def complete_main(argv: list[str]) -> int:
     for option, value in scales:
         if value is not None and not (math.isfinite(value) and value > 0):
             p.error(f"{option} must be a positive number, got {value}")
+    check_input_file("--image", args.image, "an RGB image file")
+    check_input_file("--sparse", args.sparse, "a sparse-depth file (16-bit PNG or .npy)")
+    check_input_file("--relative", args.relative, "a monocular map file (.npy, .pfm, 16-bit .png)")
+    check_input_file("--weights", args.weights, "a Depth Anything V2 checkpoint file")
+    check_input_file("--checkpoint", None if args.checkpoint is None else Path(args.checkpoint), "a checkpoint file")
+    check_output_path("--out", args.out, "the output PNG's file name")
+    preview = args.out.with_name(args.out.stem + "_preview.png")
+    if args.out.exists() and not args.overwrite:
+        p.error(f"--out {args.out} exists; pass --overwrite to replace it")
     anchor_filter = _anchor_filter(p, args)
+    import numpy as np
+    import torch
+
+    from lightning_app.writer import colorize_depth, write_depth_png, write_png_atomic
+
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     try:
         device = torch.device(device)
@@ -224,8 +253,6 @@ def complete_main(argv: list[str]) -> int:
         p.error(f"--device {args.device!r} is not a torch device (cpu, cuda, cuda:1, ...)")
     if device.type == "cuda" and not torch.cuda.is_available():
         p.error(f"--device {args.device} asks for CUDA, but this torch sees no GPU")
-    if args.out.exists() and not args.overwrite:
-        p.error(f"{args.out} exists; pass --overwrite to replace it")
     image = _read_image(args.image)
     sparse = _read_sparse(args.sparse, args.depth_scale)
     if image.shape[-2:] != sparse.shape[-2:]:
@@ -260,9 +287,11 @@ def complete_main(argv: list[str]) -> int:
         anchor_filter=anchor_filter,
         method=args.method,
     )
-    write_depth_png(args.out, depth[0, 0])
-    preview = args.out.with_name(args.out.stem + "_preview.png")
-    write_png_atomic(preview, colorize_depth(depth[0, 0], args.d_max))
+    try:
+        write_depth_png(args.out, depth[0, 0])
+        write_png_atomic(preview, colorize_depth(depth[0, 0], args.d_max))
+    except OSError as err:  # the system names the hidden temporary file: name the option and the target instead
+        p.error(f"--out: cannot write {str(args.out)!r} or its preview ({err.strerror or err})")
     fills = {"laplace": "Laplace", "nearest": "nearest-neighbour", "morphological": "morphological"}
     mode = "OASIS-DC checkpoint" if args.checkpoint else "training-free Poisson prior"
     if args.method != "prior":

@@ -14,7 +14,8 @@ used), then
 
 With ``--seeds`` it repeats steps 2 and 3 for every seed (each seed generates its own scenes, draws its own subsets
 and initialises its own models, as ``--seed`` does) and reports the mean and the sample standard deviation over the
-seeds. It prints one line per phase as it goes, with the time elapsed.
+seeds. It prints one line per phase as it goes, with the time elapsed, and during each fine-tuning a step counter
+every ~10 % of its steps (plain flushed lines, which read well through ``| tee``).
 
 Everything here is a simulation: the numbers show that the machinery works, not how it does on real data.
 """
@@ -22,18 +23,25 @@ Everything here is a simulation: the numbers show that the machinery works, not 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import statistics
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import cv2
-import numpy as np
-import torch
+from lightning_app.cli import DefaultsHelpFormatter, check_output_path
+
+if TYPE_CHECKING:  # numpy, OpenCV and torch are imported where they are used: ``demo --help`` does not wait for them
+    import numpy as np
+    import torch
 
 __all__ = ["main"]
 
 _PRIOR = "Poisson prior (training-free)"
+_FAST_TIME = "about 10 s on a 2-core CPU, 5 s of it loading torch and Lightning (measured: 9 s)"
+"""What ``demo --fast`` takes, measured with ``time oasis-dc demo --fast`` (niced, one torch thread)."""
 _ERROR_MAX_M = 5.0
 
 
@@ -53,6 +61,39 @@ class _Progress:
     @staticmethod
     def line(text: str = "") -> None:
         print(text, flush=True)
+
+
+class _StepCounter:
+    """A flushed ``step k/N`` line every ~10 % of a fine-tuning's ``total`` steps, with the seconds since its start.
+
+    :meth:`counting` counts the optimiser steps of the ``with`` block through torch's global optimiser-step hook
+    (``torch.optim.optimizer.register_optimizer_step_post_hook``), removed on exit: the recipe's ``finetune`` builds
+    its own Trainer and takes no callbacks, so the counter watches the one optimiser step each training step makes.
+    """
+
+    def __init__(self, total: int, line: Callable[[str], None], indent: str = "      "):
+        self.total, self.line, self.indent = int(total), line, indent
+        self.every = max(1, round(self.total / 10))
+        self.count, self.t0 = 0, time.perf_counter()
+
+    def advance(self) -> None:
+        """Count one step; print its line at every ``every``-th step and at the last."""
+        self.count += 1
+        if self.count <= self.total and (self.count % self.every == 0 or self.count == self.total):
+            seconds = time.perf_counter() - self.t0
+            percent = 100 * self.count / max(self.total, 1)
+            self.line(f"{self.indent}step {self.count}/{self.total} ({percent:.0f} %), {seconds:.0f} s")
+
+    @contextlib.contextmanager
+    def counting(self) -> Iterator[_StepCounter]:
+        from torch.optim.optimizer import register_optimizer_step_post_hook
+
+        self.count, self.t0 = 0, time.perf_counter()
+        handle = register_optimizer_step_post_hook(lambda optimizer, args, kwargs: self.advance())
+        try:
+            yield self
+        finally:
+            handle.remove()
 
 
 def one_shot_note() -> str:
@@ -105,6 +146,8 @@ def _spread_table(runs: list[dict[str, dict]], reference: str = _PRIOR) -> tuple
 
 def _panel(array: np.ndarray, title: str) -> np.ndarray:
     """``array`` with ``title`` on a black box at its top left, the font shrunk to fit the width."""
+    import cv2
+
     out = array.copy()
     scale = 0.45
     while scale > 0.3 and cv2.getTextSize(title, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0] > out.shape[1] - 8:
@@ -117,6 +160,9 @@ def _panel(array: np.ndarray, title: str) -> np.ndarray:
 
 def _error_map(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     """``|pred - gt|`` through inferno from 0 (black) to ``_ERROR_MAX_M`` m, grey where there is no ground truth."""
+    import cv2
+    import numpy as np
+
     from lightning_app.writer import _MISSING_BGR
 
     valid = np.isfinite(gt) & (gt > 0)
@@ -138,6 +184,9 @@ def _figure(
         d_max: the far end of the depth colours.
 
     """
+    import cv2
+    import numpy as np
+
     from lightning_app.writer import _colorbar_strip, _depth_strip, colorize_depth
 
     gt = item["gt"][0].numpy()
@@ -193,7 +242,10 @@ def _finetune_and_score(seed: int, args, settings: dict, progress: _Progress) ->
     for shots in (1, 10):
         steps = settings["steps"][shots]
         progress.phase(f"seed {seed}: fine-tuning OASIS-DC on {shots} frame(s), {steps} steps ...")
-        model, seconds = finetune(shots, train_args, seed, where / f"{shots}shot", steps=steps, crop=settings["crop"])
+        with _StepCounter(steps, progress.line).counting():
+            model, seconds = finetune(
+                shots, train_args, seed, where / f"{shots}shot", steps=steps, crop=settings["crop"]
+            )
         models[f"OASIS-DC {shots}-shot"] = model
         progress.line(f"    fine-tuned OASIS-DC on {shots} frame(s): {steps} steps in {seconds:.0f} s")
     methods = method_table(settings["d_max"], "disparity", models)
@@ -205,8 +257,12 @@ def _finetune_and_score(seed: int, args, settings: dict, progress: _Progress) ->
 
 def main(argv: list[str] | None = None) -> int:
     """Run the demo; returns the process exit code."""
-    parser = argparse.ArgumentParser(prog="oasis-dc demo", description=__doc__.splitlines()[0].replace("``", ""))
-    parser.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder")
+    parser = argparse.ArgumentParser(
+        prog="oasis-dc demo",
+        description=__doc__.splitlines()[0].replace("``", ""),
+        formatter_class=DefaultsHelpFormatter,
+    )
+    parser.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder (created)")
     seeding = parser.add_mutually_exclusive_group()
     seeding.add_argument(
         "--seed", type=int, default=None, help="seeds the scenes, the subsets and the training (default 0)"
@@ -219,8 +275,19 @@ def main(argv: list[str] | None = None) -> int:
         help="several seeds, one whole run each (its own scenes): the table gives mean ± std over them "
         "(the time grows with their number)",
     )
-    parser.add_argument("--fast", action="store_true", help="small scenes and short training, for CI (about 1 min)")
+    parser.add_argument(
+        "--fast",
+        action="store_true",
+        help=f"small scenes and short training, for CI: {_FAST_TIME}; the full demo takes minutes (README)",
+    )
     args = parser.parse_args(argv)
+    check_output_path("--out", args.out, "a folder for the table and the figure (created)", folder=True)
+    try:  # now, not after minutes of training
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        parser.error(f"--out: cannot create the folder {str(args.out)!r} ({err.strerror or err})")
+    import torch
+
     from lightning_app.recipe import recipe_steps
     from lightning_app.writer import atomic_write, write_png_atomic
     from oasis_modules import PoissonPrior, poisson_prior
@@ -282,7 +349,6 @@ def main(argv: list[str] | None = None) -> int:
     )
 
     progress.phase("writing the table and the figure ...")
-    args.out.mkdir(parents=True, exist_ok=True)
     md = atomic_write(args.out / "table.md", lambda f: f.write(text.encode()))
     js = atomic_write(args.out / "results.json", lambda f: f.write(json.dumps(summary, indent=2).encode()))
     methods, per_frame = first  # the figure shows the first seed's first held-out frame, the one of phase 1

@@ -8,28 +8,28 @@ the models were moved elsewhere.
 
 Without a relative map (no ``relative/`` folder, no ``--relative``, ``--weights`` or ``--surrogate``) only the three
 classical fills are scored, training-free and without monocular weights; the table header says so. Any folder layout
-is read (``--rgb-dir``, ``--sparse-dir``, ``--gt-dir``), optionally cropped as KITTI (``--kitti-crop``); the NYUv2
-protocol draws the sparse input from the ground truth (``--sample-points 500 --seed 0``), so that no sparse folder
-is needed; ``--frames N`` adds a table of the first N frames' errors.
+is read (``--rgb-dir``, ``--sparse-dir``, ``--gt-dir``), files named differently in each sub-folder are paired by a
+name pattern (``--rgb-glob 'rgb_*' --gt-glob 'sync_depth_*'``: the ``*`` is the frame's name), optionally cropped as
+KITTI (``--kitti-crop``); the NYUv2 protocol draws the sparse input from the ground truth (``--sample-points 500
+--seed 0``), so that no sparse folder is needed; ``--frames N`` adds a table of the first N frames' errors.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import time
 import zlib
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import torch
+from lightning_app.cli import DefaultsHelpFormatter, check_output_path
 
-from lightning_app.writer import atomic_write
-from oasis_modules import PoissonPrior, align_scale_shift
-from oasis_modules.alignment import MIN_DEPTH
-from oasis_modules.baselines import laplace_fill, morphological_fill, nearest_fill
-from oasis_modules.metrics import KITTIMetrics, valid_depth_mask
+if TYPE_CHECKING:  # torch and the package are imported where they are used: ``evaluate --help`` does not wait
+    import torch
 
 __all__ = [
     "CLASSICAL_METHODS",
@@ -40,7 +40,7 @@ __all__ = [
     "method_table",
 ]
 
-Method = Callable[[dict], torch.Tensor]
+Method = Callable[[dict], "torch.Tensor"]
 
 CLASSICAL_METHODS = ("nearest-neighbour fill", "Laplace interpolation", "morphological fill (IP-Basic style)")
 
@@ -60,6 +60,9 @@ def method_table(
         ValueError: for ``models`` with ``with_map=False`` (a model reads the map).
 
     """
+    from oasis_modules import PoissonPrior, align_scale_shift
+    from oasis_modules.baselines import laplace_fill, morphological_fill, nearest_fill
+
     if not with_map and models:
         raise ValueError("the OASIS-DC models read a relative map: they need with_map=True.")
     prior = PoissonPrior(space=space, d_max=d_max)
@@ -93,10 +96,12 @@ def evaluate_dataset(
     """Run every method on every frame (up to ``limit``); per method: RMSE, MAE (m, per-image mean), time (s).
 
     The errors are :class:`~oasis_modules.metrics.KITTIMetrics` (the devkit convention), converted to metres. A
-    frame that a method refuses (a ``ValueError``: too few sparse points, a constant or non-finite map) stops the run
-    with an error naming the frame and the method (``on_error="stop"``), or, with ``on_error="skip"``, is left out
-    for every method (so that all rows score the same frames) and its key and reason are appended to ``skipped``.
-    Every frame needs ground truth, and a relative map unless all the methods are :data:`CLASSICAL_METHODS`.
+    frame that cannot be read as a sample (a ``ValueError`` or ``OSError`` of the dataset: a relative map with a NaN,
+    a truncated or missing map file, a sparse draw the frame cannot give) or that a method refuses (a ``ValueError``:
+    too few sparse points, a constant or non-finite map) stops the run with an error naming the frame and its file or
+    method (``on_error="stop"``), or, with ``on_error="skip"``, is left out for every method (so that all rows score
+    the same frames) and its key and reason are appended to ``skipped``. Every frame needs ground truth, and a
+    relative map unless all the methods are :data:`CLASSICAL_METHODS`; a frame without either always stops the run.
 
     Args:
         dataset: frames as :class:`~oasis_modules.data.DepthCompletionDataset` samples (``image``, ``sparse``,
@@ -114,16 +119,33 @@ def evaluate_dataset(
     Raises:
         ValueError: on a bad ``on_error``, a frame without ground truth (or without a map a method needs), or a
             frame a method refuses with ``on_error="stop"``.
+        OSError: for a frame file that cannot be read, with ``on_error="stop"``.
 
     """
+    import torch
+
+    from oasis_modules.alignment import MIN_DEPTH
+    from oasis_modules.metrics import KITTIMetrics, valid_depth_mask
+
     if on_error not in ("stop", "skip"):
         raise ValueError(f"on_error must be 'stop' or 'skip', got {on_error!r}.")
     n = len(dataset) if limit is None else min(limit, len(dataset))
     scores = {name: KITTIMetrics(clamp_pred=MIN_DEPTH) for name in methods}
     times: dict[str, list[float]] = {name: [] for name in methods}
     needs_map = any(name not in CLASSICAL_METHODS for name in methods)
+
+    def skip(key, err: BaseException) -> None:
+        if skipped is not None:
+            skipped.append((key, " ".join(str(err).split()) or type(err).__name__))
+
     for i in range(n):
-        item = dataset[i]
+        try:
+            item = dataset[i]
+        except (ValueError, OSError) as err:  # the dataset's errors name the frame and its file
+            if on_error == "stop":
+                raise
+            skip(_frame_key(dataset, i), err)
+            continue
         if "gt" not in item or (needs_map and "relative" not in item):
             what = "both a relative map and ground truth" if needs_map else "ground truth"
             raise ValueError(f"frame {item.get('key', i)!r} needs {what} to be scored.")
@@ -143,8 +165,7 @@ def evaluate_dataset(
         except ValueError as err:
             if on_error == "stop":
                 raise
-            if skipped is not None:
-                skipped.append((item.get("key", i), " ".join(str(err).split())))
+            skip(item.get("key", i), err)
             continue
         for name, pred in preds.items():
             times[name].append(spent[name])
@@ -165,8 +186,19 @@ def evaluate_dataset(
     return out
 
 
+def _frame_key(dataset, i: int):
+    """The key of frame ``i`` of ``dataset`` without reading it (its index where the dataset has no ``keys``)."""
+    keys = getattr(dataset, "keys", None)
+    return keys[i] if isinstance(keys, list) and i < len(keys) else i
+
+
 def _frame_errors(key, batch: dict, preds: dict[str, torch.Tensor]) -> dict:
     """One frame's RMSE and MAE (m) by method, as :class:`~oasis_modules.metrics.KITTIMetrics` scores them."""
+    import torch
+
+    from oasis_modules.alignment import MIN_DEPTH
+    from oasis_modules.metrics import KITTIMetrics
+
     rmse, mae = {}, {}
     for name, pred in preds.items():
         metric = KITTIMetrics(clamp_pred=MIN_DEPTH)
@@ -246,6 +278,8 @@ def write_results(
     With ``per_frame`` (see :func:`evaluate_dataset`) ``table.md`` ends with the first ``frames`` of them
     (:func:`format_per_frame`) and ``per_frame.json`` holds them all.
     """
+    from oasis_modules.mde.maps_io import atomic_write
+
     out.mkdir(parents=True, exist_ok=True)
     table = _report(results, header, reference, per_frame=per_frame, frames=frames)
     if per_frame is not None and frames > 0:
@@ -264,9 +298,13 @@ def _surrogate(dataset, strength: float, source: str = "sparse"):
 
     Frame ``i`` is seeded with ``i``; with ``source="sparse"`` (the default) the ground truth is not even passed on.
     """
+    import torch
+
     from oasis_modules.synthetic import surrogate_relative_map
 
     class _WithSurrogate(torch.utils.data.Dataset):
+        keys = getattr(dataset, "keys", None)
+
         def __len__(self):
             return len(dataset)
 
@@ -296,21 +334,186 @@ def _sampled(dataset, points: int, seed: int):
 
     The draw is :func:`~oasis_modules.synthetic.uniform_samples` on the frame's (cropped) ground truth, seeded by
     ``seed`` and the frame's key (so a frame keeps its points when others are added or ``--limit`` changes). A frame
-    with fewer valid pixels keeps them all.
+    with ``points`` or fewer valid pixels is refused with a ``ValueError`` naming it and the counts: drawing every
+    pixel would feed the ground truth itself to the methods and score them near 0.
     """
+    import torch
+
     from oasis_modules.synthetic import uniform_samples
 
     class _WithSamples(torch.utils.data.Dataset):
+        keys = getattr(dataset, "keys", None)
+
         def __len__(self):
             return len(dataset)
 
         def __getitem__(self, i):
             item = dict(dataset[i])
-            seed_i = _frame_seed(seed, str(item.get("key", i)))
-            item["sparse"] = uniform_samples(item["gt"][None], points, seed_i)[0]
+            key = str(item.get("key", i))
+            gt = item["gt"][None]
+            valid = int(((gt > 0) & torch.isfinite(gt)).sum())
+            if points >= valid:
+                raise ValueError(
+                    f"frame {key!r}: --sample-points {points} must be fewer than its {valid} valid ground-truth "
+                    "pixels (after the crop): drawing them all would score the ground truth against itself."
+                )
+            item["sparse"] = uniform_samples(gt, points, _frame_seed(seed, key))[0]
             return item
 
     return _WithSamples()
+
+
+def _check_glob(pattern: str | None, option: str = "pattern") -> None:
+    """Raise ``ValueError`` naming ``option`` unless ``pattern`` is ``None`` or a file name with exactly one ``*``."""
+    if pattern is None:
+        return
+    if pattern.count("*") != 1 or "/" in pattern or any(c in pattern for c in "?[]"):
+        raise ValueError(
+            f"{option} must be a file name with exactly one * (the frame's name) and no / ? [ ], e.g. 'rgb_*.jpg' or "
+            f"'rgb_*', got {pattern!r}."
+        )
+
+
+def _files_by_frame(folder: Path, pattern: str | None, suffixes: tuple[str, ...]) -> dict[str, Path]:
+    """The files of ``folder`` (recursively) with one of ``suffixes``, by frame name, as ``pattern`` pairs them.
+
+    ``pattern`` holds one ``*``, which stands for the frame's name: ``"rgb_*.jpg"`` gives ``rgb_00050.jpg`` the
+    name ``00050``. A pattern that ends in none of ``suffixes`` is matched against the file's name without its suffix
+    (``"rgb_*"`` takes any of them); ``None`` is ``"*"``, the file's name itself. Files that do not match, and hidden
+    ones, are left out; in a sub-folder the name keeps its folder (``seq_01/00050``).
+
+    Raises:
+        ValueError: for a bad ``pattern``, or two files that give one frame name (``a.png`` and ``a.npy``).
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> root = pathlib.Path(tempfile.mkdtemp())
+        >>> for name in ("rgb_00050.jpg", "rgb_00100.jpg", "notes.txt"):
+        ...     (root / name).touch()
+        >>> sorted(_files_by_frame(root, "rgb_*", (".jpg", ".png")))
+        ['00050', '00100']
+
+    """
+    _check_glob(pattern)
+    prefix, _, rest = (pattern or "*").partition("*")
+    whole_name = rest.lower().endswith(suffixes)
+    out: dict[str, Path] = {}
+    for path in sorted(folder.rglob("*")):
+        rel = path.relative_to(folder)
+        if path.suffix.lower() not in suffixes or any(part.startswith(".") for part in rel.parts) or not path.is_file():
+            continue
+        name = rel.name if whole_name else rel.name[: -len(path.suffix)]
+        if len(name) <= len(prefix) + len(rest) or not (name.startswith(prefix) and name.endswith(rest)):
+            continue
+        frame = name[len(prefix) : len(name) - len(rest)]
+        key = frame if rel.parent == Path(".") else f"{rel.parent.as_posix()}/{frame}"
+        if key in out:
+            raise ValueError(
+                f"{str(out[key])!r} and {str(path)!r} both give the frame {key!r} (pattern {pattern or '*'!r}); "
+                "keep one, or make the pattern narrower."
+            )
+        out[key] = path
+    return out
+
+
+def _pattern_folder(
+    root: Path,
+    *,
+    rgb_glob: str | None = None,
+    sparse_glob: str | None = None,
+    gt_glob: str | None = None,
+    depth_scale: float = 256.0,
+    gt_depth_scale: float | None = None,
+    rgb_dir: str = "rgb",
+    sparse_dir: str = "sparse",
+    gt_dir: str | None = "gt",
+    relative: object = None,
+    relative_space: str | None = None,
+    crop_size: tuple[int, int] | None = None,
+    crop_mode: str = "center",
+    anchor_filter: object = None,
+):
+    """A :class:`~oasis_modules.data.DepthFolder`-like dataset whose files are paired by name patterns.
+
+    As a ``DepthFolder`` (the same sub-folders, encodings, sample format, ``root/relative`` and ``root/intrinsics.txt``
+    when present), except that the RGB, sparse and ground-truth files of a frame need not share their name: each
+    sub-folder's files are matched by :func:`_files_by_frame` with its pattern (``rgb_glob="rgb_*"`` and
+    ``gt_glob="sync_depth_*"`` pair ``rgb_00050.jpg`` with ``sync_depth_00050.png``, frame ``00050``). The frames are
+    the files of ``sparse_dir``; relative maps are looked up by the RGB file's name, as ``precompute-mde`` names
+    them. Per-frame intrinsics (``root/intrinsics/``) are not read.
+
+    Raises:
+        FileNotFoundError: for a missing folder, no frame, or a frame without its RGB image (or its ground truth when
+            ``gt_dir`` exists), naming the folder and the pattern.
+        ValueError: for a bad pattern or option.
+
+    """
+    import numpy as np
+
+    from oasis_modules.data._base import DepthCompletionDataset, Frame
+    from oasis_modules.data._io import IMAGE_SUFFIXES, check_dir, check_root, read_depth, read_intrinsics, read_rgb
+    from oasis_modules.data.folder import DEPTH_SUFFIXES
+
+    class PatternFolder(DepthCompletionDataset):
+        def __init__(self) -> None:
+            self.root = check_root(root)
+            source = relative
+            if source is None and (self.root / "relative").is_dir():
+                source = self.root / "relative"
+            super().__init__(source, relative_space, crop_size, crop_mode, anchor_filter)
+            for value, name in ((depth_scale, "depth_scale"), (gt_depth_scale, "gt_depth_scale")):
+                if value is not None and not (math.isfinite(value) and value > 0):
+                    raise ValueError(f"{name} must be a positive number, got {value}.")
+            self.depth_scale = float(depth_scale)
+            self.gt_depth_scale = self.depth_scale if gt_depth_scale is None else float(gt_depth_scale)
+            layout = "the DepthFolder layout: rgb/, sparse/, optional gt/"
+            self.rgb_dir = check_dir(self.root / rgb_dir, layout)
+            self.sparse_dir = check_dir(self.root / sparse_dir, layout)
+            self.gt_dir = None if gt_dir is None or not (self.root / gt_dir).is_dir() else self.root / gt_dir
+            self.has_gt = self.gt_dir is not None
+            self.globs = {"rgb": rgb_glob, "sparse": sparse_glob, "gt": gt_glob}
+            frames = _files_by_frame(self.sparse_dir, sparse_glob, DEPTH_SUFFIXES)
+            if not frames:
+                raise FileNotFoundError(
+                    f"no depth files ({', '.join(DEPTH_SUFFIXES)}) matching {sparse_glob or '*'!r} in "
+                    f"{str(self.sparse_dir)!r}."
+                )
+            images = _files_by_frame(self.rgb_dir, rgb_glob, IMAGE_SUFFIXES)
+            gts = {} if self.gt_dir is None else _files_by_frame(self.gt_dir, gt_glob, DEPTH_SUFFIXES)
+            self._items = []
+            for key, sparse in frames.items():
+                if key not in images:
+                    raise FileNotFoundError(
+                        f"no RGB image for frame {key!r} ({str(sparse)!r}) in {str(self.rgb_dir)!r}: expected a "
+                        f"file matching {rgb_glob or '*'!r} with * = {key.rsplit('/', 1)[-1]!r}."
+                    )
+                if self.gt_dir is not None and key not in gts:
+                    raise FileNotFoundError(
+                        f"no ground truth for frame {key!r} ({str(sparse)!r}) in {str(self.gt_dir)!r}: expected a "
+                        f"file matching {gt_glob or '*'!r} with * = {key.rsplit('/', 1)[-1]!r}."
+                    )
+                self._items.append((key, images[key], sparse, gts.get(key)))
+            self.keys = [key for key, *_ in self._items]
+            self.unmatched_gt = sorted(set(gts) - set(frames))
+            self.sequences = [k.rsplit("/", 1)[0] if "/" in k else self.root.name for k in self.keys]
+            k_file = self.root / "intrinsics.txt"
+            self._K = read_intrinsics(k_file) if k_file.is_file() else None
+            self.has_intrinsics = self._K is not None
+
+        def _load(self, index: int) -> Frame:
+            key, image_path, sparse_path, gt_path = self._items[index]
+            image = read_rgb(image_path)
+            sparse = read_depth(sparse_path, self.depth_scale)
+            gt = None if gt_path is None else read_depth(gt_path, self.gt_depth_scale)
+            name = image_path.relative_to(self.rgb_dir).as_posix()
+            K = None if self._K is None else np.array(self._K)
+            return Frame(image, sparse, gt, K, key, name, image_path, sparse_path, gt_path)
+
+        def _describe(self) -> list[str]:
+            globs = ", ".join(f"{k}_glob={v!r}" for k, v in self.globs.items() if v is not None)
+            return [f"root={str(self.root)!r}", globs, f"depth_scale={self.depth_scale:g}"]
+
+    return PatternFolder()
 
 
 def _unmatched_gt(ds) -> list[str]:
@@ -319,6 +522,8 @@ def _unmatched_gt(ds) -> list[str]:
 
     if ds.gt_dir is None:
         return []
+    if hasattr(ds, "unmatched_gt"):  # a pattern_folder: it paired the files itself
+        return ds.unmatched_gt
     names = {
         p.relative_to(ds.gt_dir).with_suffix("").as_posix()
         for p in ds.gt_dir.rglob("*")
@@ -327,9 +532,20 @@ def _unmatched_gt(ds) -> list[str]:
     return sorted(names - set(ds.keys))
 
 
+_GLOB_HELP = (
+    "a file-name pattern with one * that stands for the frame's name, pairing files named differently in each "
+    "sub-folder (e.g. --rgb-glob 'rgb_*' --gt-glob 'sync_depth_*' pairs rgb_00050.jpg with sync_depth_00050.png); "
+    "without a suffix any suffix is taken; default: the frame's name itself"
+)
+
+
 def evaluate_main(argv: list[str]) -> int:
     """Parse the options of ``oasis-dc evaluate`` and print (and write) the table."""
-    p = argparse.ArgumentParser(prog="oasis-dc evaluate", description=__doc__.splitlines()[0].replace("``", ""))
+    p = argparse.ArgumentParser(
+        prog="oasis-dc evaluate",
+        description=__doc__.splitlines()[0].replace("``", ""),
+        formatter_class=DefaultsHelpFormatter,
+    )
     p.add_argument(
         "--data", required=True, type=Path, help="a DepthFolder: rgb/, sparse/, gt/, optional relative/ (see --*-dir)"
     )
@@ -342,6 +558,14 @@ def evaluate_main(argv: list[str]) -> int:
     p.add_argument(
         "--gt-dir", default="gt", help="the ground-truth sub-folder of --data (default gt; KITTI: groundtruth)"
     )
+    p.add_argument("--rgb-glob", metavar="PATTERN", default=None, help=f"the RGB files: {_GLOB_HELP}")
+    p.add_argument("--sparse-glob", metavar="PATTERN", default=None, help="the same for the sparse files")
+    p.add_argument(
+        "--gt-glob",
+        metavar="PATTERN",
+        default=None,
+        help="the same for the ground-truth files (with --sample-points they are the frames)",
+    )
     p.add_argument(
         "--kitti-crop",
         action="store_true",
@@ -353,7 +577,8 @@ def evaluate_main(argv: list[str]) -> int:
         default=None,
         metavar="N",
         help="the NYUv2 protocol: N valid ground-truth pixels drawn at random (after the crop) as the sparse input, "
-        "instead of a sparse folder; the frames are then the files of --gt-dir",
+        "instead of a sparse folder; the frames are then the files of --gt-dir; N must be fewer than a frame's "
+        "valid pixels",
     )
     p.add_argument(
         "--seed", type=int, default=None, help="with --sample-points: the seed of the draw (default 0; per frame key)"
@@ -387,37 +612,52 @@ def evaluate_main(argv: list[str]) -> int:
         "--checkpoint", action="append", default=[], help="a fitted OASIS-DC checkpoint (repeatable; needs maps)"
     )
     p.add_argument("--d-max", type=float, default=80.0, help="largest depth in metres")
-    p.add_argument("--limit", type=int, default=None, help="at most this many frames")
+    p.add_argument("--limit", type=int, default=None, metavar="N", help="at most N frames (default: all)")
     p.add_argument(
         "--frames",
         type=int,
-        default=0,
+        default=None,
         metavar="N",
         help="add a per-frame table (RMSE of every method) of the first N scored frames; all of them go to "
-        "per_frame.json (default 0: none)",
+        "per_frame.json (default: none)",
     )
     p.add_argument(
         "--on-error",
         choices=("stop", "skip"),
         default="stop",
-        help="a frame a method refuses (too few points, a bad map): stop naming it (default), or skip it for every "
-        "method and list it",
+        help="a frame that cannot be scored (too few points, a bad or unreadable map: a NaN, a truncated file): "
+        "stop naming it and its file (default), or skip it for every method and list it",
     )
     p.add_argument("--out", type=Path, default=Path("outputs/evaluate"), help="where table.md and results.json go")
     from lightning_app.complete import _anchor_filter, _anchor_options
 
     _anchor_options(p)
     args = p.parse_args(argv)
-    for option, value in (("--frames", args.frames), ("--limit", args.limit), ("--seed", args.seed)):
-        if value is not None and value < 0:
-            p.error(f"{option} must be 0 or more, got {value}")
+    for option, value in (("--frames", args.frames), ("--limit", args.limit), ("--sample-points", args.sample_points)):
+        if value is not None and value < 1:
+            p.error(f"{option} must be at least 1, got {value}")
+    if args.seed is not None and args.seed < 0:
+        p.error(f"--seed must be 0 or more, got {args.seed}")
+    scales = (("--depth-scale", args.depth_scale), ("--gt-depth-scale", args.gt_depth_scale), ("--d-max", args.d_max))
+    for option, value in scales:
+        if value is not None and not (math.isfinite(value) and value > 0):
+            p.error(f"{option} must be a positive number, got {value}")
+    if args.surrogate is not None and not (math.isfinite(args.surrogate) and args.surrogate >= 0):
+        p.error(f"--surrogate must be a number >= 0 (1.0 = AbsRel 0.08), got {args.surrogate}")
+    for option, pattern in (("--rgb-glob", args.rgb_glob), ("--sparse-glob", args.sparse_glob),
+                            ("--gt-glob", args.gt_glob)):  # fmt: skip
+        try:
+            _check_glob(pattern, option)
+        except ValueError as err:
+            p.error(str(err))
+    frames = args.frames or 0
+    check_output_path("--out", args.out, "a folder for table.md and results.json (created if missing)", folder=True)
     anchor_filter = _anchor_filter(p, args)
     sampling = args.sample_points is not None
     if sampling:
-        if args.sample_points < 1:
-            p.error(f"--sample-points must be at least 1, got {args.sample_points}")
-        if args.sparse_dir is not None:
-            p.error("--sample-points draws the sparse input from the ground truth: drop --sparse-dir")
+        if args.sparse_dir is not None or args.sparse_glob is not None:
+            given = "--sparse-dir" if args.sparse_dir is not None else "--sparse-glob"
+            p.error(f"--sample-points draws the sparse input from the ground truth: drop {given}")
         if anchor_filter:
             p.error("--anchor-filter on drops LiDAR points seen through edges; --sample-points draws none")
         if not (args.data / args.gt_dir).is_dir():
@@ -433,19 +673,32 @@ def evaluate_main(argv: list[str]) -> int:
 
         relative = load_depth_anything_v2(args.weights)
     gt_scale = args.gt_depth_scale or args.depth_scale
-    ds = DepthFolder(
-        args.data,
-        depth_scale=gt_scale if sampling else args.depth_scale,
-        gt_depth_scale=args.gt_depth_scale,
-        rgb_dir=args.rgb_dir,
-        sparse_dir=args.gt_dir if sampling else (args.sparse_dir or "sparse"),
-        gt_dir=args.gt_dir,
-        relative=relative,
-        relative_space=args.space if args.weights is None else None,
-        crop_size=KITTI_CROP if args.kitti_crop else None,
-        crop_mode="bottom",
-        anchor_filter=anchor_filter or None,
-    )
+    folder_args = {
+        "depth_scale": gt_scale if sampling else args.depth_scale,
+        "gt_depth_scale": args.gt_depth_scale,
+        "rgb_dir": args.rgb_dir,
+        "sparse_dir": args.gt_dir if sampling else (args.sparse_dir or "sparse"),
+        "gt_dir": args.gt_dir,
+        "relative": relative,
+        "relative_space": args.space if args.weights is None else None,
+        "crop_size": KITTI_CROP if args.kitti_crop else None,
+        "crop_mode": "bottom",
+        "anchor_filter": anchor_filter or None,
+    }
+    globs = {"rgb_glob": args.rgb_glob, "sparse_glob": args.gt_glob if sampling else args.sparse_glob}
+    globs["gt_glob"] = args.gt_glob
+    try:
+        if any(v is not None for v in globs.values()):
+            ds = _pattern_folder(args.data, **globs, **folder_args)
+        else:
+            ds = DepthFolder(args.data, **folder_args)
+    except FileNotFoundError as err:
+        if not str(err).startswith(("no RGB image", "no ground truth")):
+            raise
+        raise FileNotFoundError(
+            f"{err} Files named differently in each sub-folder are paired by --rgb-glob / --gt-glob / --sparse-glob "
+            "(e.g. --rgb-glob 'rgb_*' --gt-glob 'sync_depth_*')."
+        ) from err
     if not ds.has_gt:
         p.error(f"{args.data} has no {args.gt_dir}/ folder: there is nothing to score against (see --gt-dir)")
     unmatched, sparse_dir = ([] if sampling else _unmatched_gt(ds)), ds.sparse_dir
@@ -485,8 +738,13 @@ def evaluate_main(argv: list[str]) -> int:
     if args.surrogate is not None and args.surrogate_source == "gt":
         methods, reference = _label_oracle(methods), f"{reference} [oracle structure]"
     skipped: list = []
-    per_frame: list | None = [] if args.frames > 0 else None
+    per_frame: list | None = [] if frames > 0 else None
     results = evaluate_dataset(ds, methods, args.limit, on_error=args.on_error, skipped=skipped, per_frame=per_frame)
+    if not results:
+        why = f"; skipped: {skipped[0][0]}: {skipped[0][1]}" + (", ..." if len(skipped) > 1 else "") if skipped else ""
+        raise ValueError(
+            f"no frame of {str(args.data)!r} could be scored ({len(skipped)} skipped{why}); nothing was written."
+        )
     if anchor_filter:
         maps += f"; sparse points seen through foreground edges dropped ({anchor_filter!r})"
     if sampling:
@@ -501,9 +759,12 @@ def evaluate_main(argv: list[str]) -> int:
     if skipped:
         header += f"Skipped {len(skipped)} frame(s) (--on-error skip): " + "; ".join(f"{k}: {r}" for k, r in skipped)
         header += "\n\n"
-    md, js = write_results(
-        args.out, results, header=header, reference=reference, per_frame=per_frame, frames=args.frames
-    )
-    print(_report(results, header, reference, per_frame=per_frame, frames=args.frames))
+    try:
+        md, js = write_results(
+            args.out, results, header=header, reference=reference, per_frame=per_frame, frames=frames
+        )
+    except OSError as err:  # the system names a hidden temporary file: name the option and the folder instead
+        p.error(f"--out: cannot write table.md and results.json in {str(args.out)!r} ({err.strerror or err})")
+    print(_report(results, header, reference, per_frame=per_frame, frames=frames))
     print(f"wrote {md} and {js}" + (f" and {args.out / 'per_frame.json'}" if per_frame is not None else ""))
     return 0

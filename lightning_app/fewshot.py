@@ -13,20 +13,22 @@ import argparse
 import csv
 import io
 import math
-import warnings
+import re
 from pathlib import Path
 
-from lightning_app.datamodule import DepthCompletionDataModule
-from lightning_app.module import OASISLitModule
-from lightning_app.train_cli import CONFIG_DIR, OASISCLI
-from lightning_app.writer import atomic_write
+# Nothing here imports torch or Lightning at module level (``oasis-dc fewshot --help`` stays fast): the runs import
+# lightning_app.train_cli, .module and .datamodule inside the functions that need them.
 
-__all__ = ["REGIMES", "fewshot_main", "summarize"]
+__all__ = ["REGIMES", "build_parser", "fewshot_main", "normalise_overrides", "overrides_key", "summarize"]
+
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+"""The bundled configs (``lightning_app.train_cli.CONFIG_DIR``, without importing it)."""
 
 REGIMES = {"1": "1shot", "10": "10shot", "100": "100shot", "seq": "1seq"}
 _LABELS = {"1shot": "1-shot", "10shot": "10-shot", "100shot": "100-shot", "1seq": "1-sequence"}
 _COLUMNS = [("test/rmse_mm", "RMSE [mm]"), ("test/mae_mm", "MAE [mm]"), ("test/irmse_1km", "iRMSE [1/km]"),
             ("test/imae_1km", "iMAE [1/km]")]  # fmt: skip
+_FIT_HELP = "`oasis-dc fit --help` lists the options that pass through"
 
 
 def _config_for(prefix: str, regime: str) -> Path:
@@ -50,13 +52,19 @@ def _read_rows(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
+def _atomic_text(path: Path, text: str) -> None:
+    from lightning_app.writer import atomic_write
+
+    atomic_write(path, lambda f: f.write(text.encode()))
+
+
 def _write_rows(path: Path, rows: list[dict[str, str]]) -> None:
     fields = sorted({k for r in rows for k in r}, key=lambda k: (k not in ("regime", "seed", "checkpoint"), k))
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=fields)
     writer.writeheader()
     writer.writerows(rows)
-    atomic_write(path, lambda f: f.write(buf.getvalue().encode()))
+    _atomic_text(path, buf.getvalue())
 
 
 def summarize(rows: list[dict[str, str]]) -> str:
@@ -84,7 +92,116 @@ def summarize(rows: list[dict[str, str]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def normalise_overrides(tokens: list[str]) -> list[str]:
+    """The pass-through options as ``--key=value``, from either form (``--data.root /data/kitti``, ``--data.root=``).
+
+    Every option of ``oasis-dc fit`` but the ones that print and exit (``--print_config``, ``--*.help``: refused)
+    takes a value, its booleans too (``--trainer.enable_progress_bar=false``), so a token that does not start with
+    ``--`` is the value of the option before it; an option without ``=`` before another option (or last) is kept as it
+    is, for ``oasis-dc fit`` to judge.
+
+    Args:
+        tokens: what the ``fewshot`` parser left, in order.
+
+    Raises:
+        ValueError: for a value that follows no option, naming it, or for ``--print_config`` or a ``.help``.
+
+    Examples:
+        >>> normalise_overrides(["--data.root", "/data/kitti", "--trainer.max_steps=2", "--model.lr", "-1e-3"])
+        ['--data.root=/data/kitti', '--trainer.max_steps=2', '--model.lr=-1e-3']
+
+    """
+    out: list[str] = []
+    i = 0
+    while i < len(tokens):
+        token = tokens[i]
+        if not token.startswith("--") or token == "--":
+            raise ValueError(
+                f"unrecognised argument {token!r}: expected a pass-through option, --section.key=value or "
+                "--section.key value (e.g. --data.root /data/kitti), or an option of `oasis-dc fewshot --help`."
+            )
+        name = token.partition("=")[0]
+        if name == "--print_config" or name.endswith(".help"):  # print and exit: `fit`'s business, not a protocol's
+            raise ValueError(
+                f"{name} does not pass through to the runs of `oasis-dc fewshot` (expected --section.key=value "
+                f"options); ask `oasis-dc fit --config <family>_<regime> ... {name}` instead."
+            )
+        value = tokens[i + 1] if i + 1 < len(tokens) else None
+        if "=" in token or value is None or value.startswith("--"):
+            out.append(token)
+            i += 1
+        else:
+            out.append(f"{token}={value}")
+            i += 2
+    return out
+
+
+def _option_name(option: str) -> str:
+    """``--trainer.callbacks+=X`` -> ``trainer.callbacks``."""
+    return option.partition("=")[0].removeprefix("--").removesuffix("+")
+
+
+def _depend(a: str, b: str) -> bool:
+    """Whether the order of two options with these names matters (the same key, one inside the other, a config)."""
+    if {a, b} & {"config", "c", "print_config"}:
+        return True
+    return a == b or a.startswith(b + ".") or b.startswith(a + ".")
+
+
+def overrides_key(overrides: list[str]) -> str:
+    """The resume key of normalised pass-through options: the same options in another order give the same key.
+
+    Options on unrelated keys commute (``--model.lr=1 --trainer.max_steps=9`` and the reverse are one setting); the
+    order of options on one key, or on a key and one inside it (``--data.dataset_args={...}`` then
+    ``--data.dataset_args.height=3``), is kept, as it changes what ``oasis-dc fit`` gets. The key is the
+    lexicographically first order that keeps those.
+
+    Examples:
+        >>> overrides_key(["--trainer.max_steps=9", "--model.lr=2", "--model.lr=1"])
+        '--model.lr=2 --model.lr=1 --trainer.max_steps=9'
+
+    """
+    names = [_option_name(o) for o in overrides]
+    before = [{j for j in range(i) if _depend(names[i], names[j])} for i in range(len(overrides))]
+    order: list[int] = []
+    while len(order) < len(overrides):
+        ready = [i for i in range(len(overrides)) if i not in order and before[i] <= set(order)]
+        order.append(min(ready, key=lambda i: (overrides[i], i)))
+    return " ".join(overrides[i] for i in order)
+
+
+def _stored_key(text: str) -> str:
+    """The resume key of a row's ``overrides`` (older rows hold the options in the order they were given)."""
+    return overrides_key(re.split(r" (?=--)", text.strip())) if text.strip() else ""
+
+
+def _check_overrides(configs: dict[str, Path], overrides: list[str]) -> None:
+    """Parse every regime's config with the pass-through options as ``oasis-dc fit`` will, before the first run.
+
+    Raises:
+        ValueError: naming the option (or the config) that ``oasis-dc fit`` refuses, and why, in one line.
+
+    """
+    from lightning_app.train_cli import fit_options_error
+
+    for regime, config in configs.items():
+        base = ["--config", str(config)]
+        message = fit_options_error([*base, *overrides])
+        if message is None:
+            continue
+        alone = fit_options_error(base)
+        if alone is not None:
+            raise ValueError(f"config {str(config)!r} (regime {regime}): {alone}")
+        bad = [o for o in overrides if fit_options_error([*base, o]) is not None]
+        which = f"option {bad[0]}" if len(bad) == 1 else f"options {' '.join(bad or overrides)}"
+        raise ValueError(f"pass-through {which} (regime {regime}): {message.rstrip('.')}; {_FIT_HELP}.")
+
+
 def _run_one(config: Path, regime: str, seed: int, out: Path, overrides: list[str]) -> dict[str, str]:
+    from lightning_app.datamodule import DepthCompletionDataModule
+    from lightning_app.module import OASISLitModule
+    from lightning_app.train_cli import OASISCLI, quiet_lightning
+
     run_dir = out / regime / f"seed{seed}"
     args = [
         "--config",
@@ -95,8 +212,7 @@ def _run_one(config: Path, regime: str, seed: int, out: Path, overrides: list[st
         f"--trainer.default_root_dir={run_dir}",
         *overrides,
     ]
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended")
+    with quiet_lightning(None):
         cli = OASISCLI(
             OASISLitModule,
             DepthCompletionDataModule,
@@ -105,23 +221,25 @@ def _run_one(config: Path, regime: str, seed: int, out: Path, overrides: list[st
             save_config_kwargs={"overwrite": True},
             auto_configure_optimizers=False,
         )
-    cli.trainer.fit(cli.model, cli.datamodule)
-    ckpt = cli.trainer.checkpoint_callback
-    chosen = (ckpt.best_model_path or ckpt.last_model_path) if ckpt is not None else ""
-    results = cli.trainer.test(cli.model, cli.datamodule, ckpt_path=chosen or None, verbose=False)
-    row = {"regime": regime, "seed": str(seed), "overrides": " ".join(overrides), "checkpoint": chosen}
+        cli.trainer.fit(cli.model, cli.datamodule)
+        ckpt = cli.trainer.checkpoint_callback
+        chosen = (ckpt.best_model_path or ckpt.last_model_path) if ckpt is not None else ""
+        results = cli.trainer.test(cli.model, cli.datamodule, ckpt_path=chosen or None, verbose=False)
+    row = {"regime": regime, "seed": str(seed), "overrides": overrides_key(overrides), "checkpoint": chosen}
     for key, value in (results[0] if results else {}).items():
         row[key] = f"{float(value):.6g}"
     return row
 
 
-def fewshot_main(argv: list[str]) -> int:
-    """Parse the ``fewshot`` options and run the protocol; further ``--section.key=value`` go to every run."""
+def build_parser() -> argparse.ArgumentParser:
+    """The parser of ``oasis-dc fewshot``'s own options (importing neither torch nor Lightning)."""
     parser = argparse.ArgumentParser(
         prog="oasis-dc fewshot",
         description=__doc__.splitlines()[0].replace("``", ""),
-        epilog="Further options in the form --section.key=value (--trainer.max_steps=100, --data.root=/data/kitti, "
-        "--model.lr=0.001, ...) pass through to every run's `oasis-dc fit`; `oasis-dc fit --help` lists them.",
+        epilog="Further options, --section.key=value or --section.key value (--trainer.max_steps=100, --data.root "
+        "/data/kitti, --model.lr=0.001, ...), pass through to every run's `oasis-dc fit`; `oasis-dc fit --help` lists "
+        "them. They are checked before the first run, and results.csv keeps the runs of one set of them (in any "
+        "order): a rerun with the same ones resumes, other ones need another --out.",
     )
     parser.add_argument("--config", required=True, help="config family prefix, e.g. kitti or path/to/mine")
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5], help="subset seeds (default 1-5)")
@@ -130,32 +248,38 @@ def fewshot_main(argv: list[str]) -> int:
     )
     parser.add_argument("--sequence", action="store_true", help="also run the one-sequence regime")
     parser.add_argument("--out", default="outputs/fewshot", help="output folder (runs, subsets, results)")
-    args, overrides = parser.parse_known_args(argv)
-    bad = [o for o in overrides if not o.startswith("--")]
-    if bad:
-        parser.error(f"unrecognised arguments: {' '.join(bad)}")
+    return parser
+
+
+def fewshot_main(argv: list[str]) -> int:
+    """Parse the ``fewshot`` options and run the protocol; further ``--section.key[=]value`` go to every run."""
+    parser = build_parser()
+    args, rest = parser.parse_known_args(argv)
+    overrides = normalise_overrides(rest)
     regimes = [REGIMES[s] for s in args.shots] + (["1seq"] if args.sequence else [])
     configs = {r: _config_for(args.config, r) for r in regimes}  # fail before any training
+    _check_overrides(configs, overrides)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     csv_path, md_path = out / "results.csv", out / "results.md"
     rows = _read_rows(csv_path)
-    key = " ".join(overrides)
-    other = sorted({r.get("overrides", "") for r in rows} - {key})
+    key = overrides_key(overrides)
+    other = sorted({r.get("overrides", "") for r in rows if _stored_key(r.get("overrides", "")) != key})
     if other:  # a table mixes runs of one setting only: the resume is keyed on the overrides too
-        parser.error(
-            f"{csv_path} holds runs made with other overrides ({other[0]!r}, this run: {key!r}); "
+        raise ValueError(
+            f"--out {str(out)!r}: {csv_path} holds runs made with other overrides ({other[0]!r}, this run: {key!r}); "
             "pass another --out for these settings"
         )
     for regime in regimes:
         for seed in args.seeds:
             if any(r["regime"] == regime and r["seed"] == str(seed) for r in rows):
-                print(f"[fewshot] {regime} seed {seed}: done already, skipped (same overrides)")
+                print(f"[fewshot] {regime} seed {seed}: done already, skipped (same overrides)", flush=True)
                 continue
-            print(f"[fewshot] {regime} seed {seed}: {configs[regime]}")
-            rows.append(_run_one(configs[regime], regime, seed, out, overrides))
+            print(f"[fewshot] {regime} seed {seed}: {configs[regime]}", flush=True)
+            row = _run_one(configs[regime], regime, seed, out, overrides)
+            rows.append({**row, "overrides": key})
             _write_rows(csv_path, rows)
-            atomic_write(md_path, lambda f: f.write(summarize(rows).encode()))
+            _atomic_text(md_path, summarize(rows))
     print(summarize(rows))
     print(f"[fewshot] wrote {csv_path} and {md_path}")
     return 0

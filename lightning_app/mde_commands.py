@@ -11,6 +11,9 @@ Images are read by the package's one image reader (:func:`oasis_modules.data._io
 read them: 8-bit images are scaled by 1/255, 16-bit ones by 1/65535; a float or other pixel type is refused. A file
 that cannot be read (empty, corrupt, a float TIFF) or whose map cannot be written is reported and skipped: the other
 maps are written, and the command ends with one ``failed: <image>: <reason>`` line per bad file and exit status 1.
+A user error before any map is written (a bad option, a missing or unreadable checkpoint, an output that cannot be
+written) prints one line and exits with status 2, as every ``oasis-dc`` command; so does ``convert-weights``, whose
+warnings (a kind guessed from the file name only) print as one ``warning: ...`` line.
 """
 
 from __future__ import annotations
@@ -18,67 +21,96 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import numpy as np
-import torch
-from tqdm import tqdm
+from lightning_app.cli import DefaultsHelpFormatter, check_input_file, check_output_path
 
-from oasis_modules.data._io import read_rgb_float
-from oasis_modules.mde import (
-    KINDS,
-    MANIFEST_NAME,
-    CheckpointError,
-    DepthAnythingV2,
-    atomic_write,
-    convert_checkpoint,
-    load_depth_anything_v2,
-    map_key,
-    write_map,
-)
+if TYPE_CHECKING:  # torch and the package are imported where they are used: ``--help`` does not wait for them
+    import torch
+
+    from oasis_modules.mde import DepthAnythingV2
 
 __all__ = ["IMAGE_SUFFIXES", "convert_weights_main", "list_images", "precompute_mde_main", "read_rgb"]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".pgm", ".tif", ".tiff", ".webp")
 _FORMATS = {"npy": ".npy", "png": ".png", "pfm": ".pfm"}
-_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
-_ERRORS = (CheckpointError, FileNotFoundError, FileExistsError, ValueError, OSError)
+_DTYPES = ("bfloat16", "float16", "float32")  # torch dtypes, by name
+_KINDS = ("relative", "metric")  # oasis_modules.mde.KINDS, without importing torch to build the parser
+_ENCODERS = ("vits", "vitb", "vitl", "vitg")
 _MANIFEST_VERSION = 1
 
 
-def _fail(prog: str, err: BaseException) -> int:
-    print(f"{prog}: error: {err}", file=sys.stderr)
-    return 1
+def _errors() -> tuple[type[BaseException], ...]:
+    """What a user's input can raise here: a bad checkpoint, a missing or unwritable file, a bad value."""
+    from oasis_modules.mde import CheckpointError
+
+    return (CheckpointError, FileNotFoundError, FileExistsError, ValueError, OSError)
+
+
+def _fail(prog: str, err: BaseException | str) -> int:
+    """Print ``err`` as one ``<prog>: error: ...`` line on stderr; return 2, the status of a user error."""
+    print(f"{prog}: error: {_one_line(err) if isinstance(err, BaseException) else err}", file=sys.stderr)
+    return 2
 
 
 def convert_weights_main(argv: list[str]) -> int:
-    """``oasis-dc convert-weights IN OUT.safetensors``: check a checkpoint and rewrite it as safetensors."""
+    """``oasis-dc convert-weights IN OUT.safetensors``: check a checkpoint and rewrite it as safetensors.
+
+    A user error prints one line and returns 2. A warning of the conversion (the file's name suggests a kind, but
+    nothing in the file says so, so none is recorded: ``--kind`` states it) prints as one ``warning: ...`` line on
+    stderr, without Python's file and source line.
+    """
     parser = argparse.ArgumentParser(
         prog="oasis-dc convert-weights",
         description="Check a Depth Anything V2 checkpoint (.pth/.pt/.safetensors, official or transformers layout) "
         "against the model and rewrite it as .safetensors, with its encoder, kind and source SHA-256 as metadata.",
+        formatter_class=DefaultsHelpFormatter,
     )
     parser.add_argument("src", type=Path, help="the checkpoint to convert")
     parser.add_argument("dst", type=Path, help="the .safetensors file to write")
-    parser.add_argument("--encoder", choices=("vits", "vitb", "vitl", "vitg"), help="expected encoder (detected)")
-    parser.add_argument("--kind", choices=KINDS, help="record the kind (default: what the file says, if anything)")
+    parser.add_argument("--encoder", choices=_ENCODERS, help="expected encoder (detected)")
+    parser.add_argument(
+        "--kind",
+        choices=_KINDS,
+        help="record the kind (default: what the file's metadata or config says, if anything; a guess from the "
+        "file name alone is only a warning)",
+    )
     parser.add_argument("--max-depth", type=float, help="record the range of a metric model, metres")
     parser.add_argument("--sha256", help="expected SHA-256 of the source file")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing destination")
     args = parser.parse_args(argv)
+    caught: list[warnings.WarningMessage] = []
+    error: BaseException | str | None = None
     try:
-        meta = convert_checkpoint(
-            args.src,
-            args.dst,
-            encoder=args.encoder,
-            kind=args.kind,
-            max_depth=args.max_depth,
-            sha256=args.sha256,
-            overwrite=args.overwrite,
-        )
-    except _ERRORS as err:
-        return _fail(parser.prog, err)
+        check_input_file("src", args.src, "a checkpoint file (.pth/.pt/.safetensors)")
+        check_output_path("dst", args.dst, "the .safetensors file to write")
+        from oasis_modules.mde import convert_checkpoint
+
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", UserWarning)
+            meta = convert_checkpoint(
+                args.src,
+                args.dst,
+                encoder=args.encoder,
+                kind=args.kind,
+                max_depth=args.max_depth,
+                sha256=args.sha256,
+                overwrite=args.overwrite,
+            )
+    except OSError as err:
+        error = err
+        if err.errno is not None and err.filename is not None and Path(err.filename) != args.src:
+            # the system names the hidden temporary file beside the destination: name the destination instead
+            error = f"dst: cannot write {str(args.dst)!r} ({err.strerror or err})"
+    except _errors() as err:
+        error = err
+    for w in caught:  # one clean line each, not Python's "file:line: UserWarning" and its source line
+        print(f"{parser.prog}: warning: {_one_line(w.message)}", file=sys.stderr)
+    if error is not None:
+        return _fail(parser.prog, error)
     kind = meta.get("kind", "unrecorded")
     print(f"wrote {args.dst} (encoder {meta['encoder']}, kind {kind}, from {meta['source']} {meta['source_sha256']})")
     return 0
@@ -97,6 +129,11 @@ def read_rgb(path: str | Path) -> torch.Tensor:
             channels (a float32 TIFF, say).
 
     """
+    import numpy as np
+    import torch
+
+    from oasis_modules.data._io import read_rgb_float
+
     rgb = read_rgb_float(Path(path))
     return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).unsqueeze(0)
 
@@ -105,12 +142,15 @@ def list_images(folder: Path, recursive: bool = False) -> list[Path]:
     """The image files of ``folder`` (relative paths, sorted), by suffix; hidden files are skipped.
 
     Raises:
-        FileNotFoundError: if ``folder`` does not exist.
+        FileNotFoundError: if ``folder`` does not exist or is not a folder.
         ValueError: if two images would share a map (``a.png`` and ``a.jpg``).
 
     """
+    from oasis_modules.mde import map_key
+
     if not folder.is_dir():
-        raise FileNotFoundError(f"image folder {str(folder)!r} does not exist.")
+        what = "is a file, not a folder" if folder.exists() else "does not exist"
+        raise FileNotFoundError(f"image folder {str(folder)!r} {what}.")
     found = (p.relative_to(folder) for p in (folder.rglob("*") if recursive else folder.iterdir()))
     images = sorted(
         rel
@@ -145,6 +185,8 @@ def _manifest(args: argparse.Namespace, model: DepthAnythingV2, suffix: str) -> 
 
 
 def _check_or_write_manifest(out: Path, manifest: dict) -> None:
+    from oasis_modules.mde import MANIFEST_NAME, atomic_write
+
     path = out / MANIFEST_NAME
     if path.is_file():
         try:
@@ -180,25 +222,30 @@ def _one_line(err: BaseException) -> str:
 
 
 def precompute_mde_main(argv: list[str]) -> int:
-    """``oasis-dc precompute-mde``: write the monocular maps of a folder of images, resumably."""
+    """``oasis-dc precompute-mde``: write the monocular maps of a folder of images, resumably.
+
+    Returns 0 when every map is written (or was there), 1 when some images failed (each is listed; the other maps are
+    written), 2 for a user error before any map is written.
+    """
     parser = argparse.ArgumentParser(
         prog="oasis-dc precompute-mde",
         description="Run Depth Anything V2 on every image of a folder and write one map per image "
         "(OUT/<image name>.<format>), skipping maps already written. Relative models write disparity "
         "(affine-invariant), metric ones depth in metres.",
+        formatter_class=DefaultsHelpFormatter,
     )
     parser.add_argument("--weights", type=Path, required=True, help="the checkpoint (.pth/.pt/.safetensors)")
     parser.add_argument("--images", type=Path, required=True, help="the folder of images")
     parser.add_argument("--out", type=Path, required=True, help="the folder of maps (created)")
-    parser.add_argument("--encoder", choices=("vits", "vitb", "vitl", "vitg"), help="expected encoder (detected)")
-    parser.add_argument("--kind", choices=KINDS, default="relative", help="relative (default) or metric")
+    parser.add_argument("--encoder", choices=_ENCODERS, help="expected encoder (detected)")
+    parser.add_argument("--kind", choices=_KINDS, default="relative", help="relative (default) or metric")
     parser.add_argument("--max-depth", type=float, help="range of a metric model in metres (20 indoor, 80 outdoor)")
     parser.add_argument("--format", choices=sorted(_FORMATS), default="npy", help="map format (default npy)")
     parser.add_argument("--png-scale", type=float, help="png only: stored uint16 = map * scale (e.g. 256)")
     parser.add_argument("--input-size", type=int, default=518, help="lower bound of the network sides (518)")
     parser.add_argument("--batch-size", type=int, default=1, help="images per forward pass (same-size runs)")
     parser.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda:0")
-    parser.add_argument("--dtype", choices=sorted(_DTYPES), default="float32", help="parameter dtype")
+    parser.add_argument("--dtype", choices=_DTYPES, default="float32", help="parameter dtype")
     parser.add_argument("--recursive", action="store_true", help="also images in subfolders (mirrored in --out)")
     parser.add_argument("--sha256", help="expected SHA-256 of the weights file")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -211,22 +258,39 @@ def precompute_mde_main(argv: list[str]) -> int:
     if suffix == ".png" and (args.png_scale is None or not args.png_scale > 0):
         parser.error("--format png needs a positive --png-scale (stored uint16 = map * scale)")
     try:
+        check_input_file("--weights", args.weights, "a checkpoint file (.pth/.pt/.safetensors)")
+        if args.images.exists() and not args.images.is_dir():
+            raise NotADirectoryError(f"--images: expected a folder of images, got the file {str(args.images)!r}.")
+        check_output_path("--out", args.out, "a folder for the maps (created if missing)", folder=True)
+    except OSError as err:
+        return _fail(parser.prog, err)
+    import torch
+    from tqdm import tqdm
+
+    from oasis_modules import mde
+
+    try:
         images = list_images(args.images, args.recursive)
-        model = load_depth_anything_v2(
+        model = mde.load_depth_anything_v2(
             args.weights,
             encoder=args.encoder,
             kind=args.kind,
             max_depth=args.max_depth,
             device=args.device,
-            dtype=_DTYPES[args.dtype],
+            dtype=getattr(torch, args.dtype),
             sha256=args.sha256,
         )
         model.input_size = args.input_size
-        args.out.mkdir(parents=True, exist_ok=True)
-        _check_or_write_manifest(args.out, _manifest(args, model, suffix))
-    except _ERRORS as err:
+        try:
+            args.out.mkdir(parents=True, exist_ok=True)
+            _check_or_write_manifest(args.out, _manifest(args, model, suffix))
+        except OSError as err:  # the system names a folder above --out or a hidden temporary file
+            if err.errno is None:
+                raise
+            return _fail(parser.prog, f"--out: cannot write the maps in {str(args.out)!r} ({err.strerror or err})")
+    except _errors() as err:
         return _fail(parser.prog, err)
-    targets = {rel: args.out / (map_key(rel) + suffix) for rel in images}
+    targets = {rel: args.out / (mde.map_key(rel) + suffix) for rel in images}
     pending = [rel for rel in images if not targets[rel].is_file()]
     done, failed = len(images) - len(pending), []
     bar = tqdm(total=len(images), initial=done, unit="image", desc="precompute-mde", disable=args.no_progress)
@@ -246,7 +310,7 @@ def precompute_mde_main(argv: list[str]) -> int:
                 for (rel, _), m in zip(batch, value, strict=True):
                     try:
                         targets[rel].parent.mkdir(parents=True, exist_ok=True)
-                        write_map(targets[rel], m[0], png_scale=args.png_scale)
+                        mde.write_map(targets[rel], m[0], png_scale=args.png_scale)
                     except (ValueError, OSError) as err:
                         failed.append(f"{rel}: {_one_line(err)}")
                 bar.update(len(batch))

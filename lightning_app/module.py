@@ -16,7 +16,7 @@ from oasis_modules.losses import DepthCompletionLoss
 from oasis_modules.metrics import KITTIMetrics, PooledMAE, PooledRMSE
 from oasis_modules.oasisdc import OASISDC, OASISDCOutput
 
-__all__ = ["OASISLitModule", "build_model", "load_checkpoint", "model_spec_of"]
+__all__ = ["OASISLitModule", "build_model", "check_checkpoint", "load_checkpoint", "model_spec_of"]
 
 _SCHEDULES = ("onecycle", "cosine", "constant")
 _BAD_FRAMES = ("skip", "stop")
@@ -192,8 +192,9 @@ class OASISLitModule(pl.LightningModule):
         bad_frames: what a training step does with a batch it cannot learn from (a frame the prior refuses, such
             as one with fewer than 2 LiDAR points; a non-finite loss; a non-finite gradient): ``"skip"`` (default)
             warns, naming the frames, and takes no optimiser step, so no weight is touched; after
-            :data:`MAX_SKIPPED_IN_A_ROW` skipped steps in a row the run stops. ``"stop"`` raises at once, naming the
-            frames. Validation and test always stop on a frame the model refuses, naming it.
+            :data:`MAX_SKIPPED_IN_A_ROW` skipped steps in a row (a refused frame, a non-finite loss or a non-finite
+            gradient alike) the run stops. ``"stop"`` raises at once, naming the frames. Validation and test always
+            stop on a frame the model refuses, naming it.
         cuda_graph: on a GPU, predict through :class:`~oasis_modules.runner.FrameRunner` (the sync-free forward
             replayed as one CUDA graph per batch shape); ``False``: the eager forward. Training and validation are
             never captured.
@@ -255,6 +256,7 @@ class OASISLitModule(pl.LightningModule):
         self._cache = _PriorCache(prior_cache)
         self._runner = None
         self._skipped_in_a_row = 0
+        self._loss_ok = False  # set by training_step, read by on_before_optimizer_step
         self._step_frames: list = []
         if not train_residual:
             self.model.head.residual.requires_grad_(False)
@@ -326,13 +328,14 @@ class OASISLitModule(pl.LightningModule):
     # ------------------------------------------------------------------------------------------------ steps
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor | None:
         self._step_frames = _frame_names(batch)
+        self._loss_ok = False
         try:
             loss, terms = self._training_loss(batch)
         except ValueError as err:  # a frame the prior refuses: named, then skipped or stopped on (``bad_frames``)
             return self._bad_step(str(err))
         if not bool(torch.isfinite(loss)):
             return self._bad_step(f"the loss is {float(loss)}")
-        self._skipped_in_a_row = 0
+        self._loss_ok = True  # the run of skipped steps ends only once the optimiser step is taken, gradients checked
         bs = batch["image"].shape[0]
         self.log("train/loss", loss, prog_bar=True, batch_size=bs)
         if self._trainer is not None and self.trainer.optimizers:
@@ -368,9 +371,16 @@ class OASISLitModule(pl.LightningModule):
         return None
 
     def on_before_optimizer_step(self, optimizer) -> None:
-        """A non-finite gradient never reaches the weights: the step is dropped as a bad step (``bad_frames``)."""
+        """A non-finite gradient never reaches the weights: the step is dropped as a bad step (``bad_frames``).
+
+        Lightning calls this hook after every training step, also one :meth:`training_step` skipped (no loss): that
+        step was counted there. A step whose gradient is finite ends the run of skipped steps; one whose gradient is
+        not counts towards :data:`MAX_SKIPPED_IN_A_ROW` like a skipped loss.
+        """
         grads = [p.grad for p in self.model.parameters() if p.grad is not None]
         if not grads or bool(torch.stack([torch.isfinite(g).all() for g in grads]).all()):
+            if self._loss_ok:  # an optimiser step is taken (a skipped loss has no gradient, and was counted)
+                self._skipped_in_a_row = 0
             return
         for p in self.model.parameters():
             p.grad = None  # the optimiser skips parameters without a gradient: nothing moves
@@ -440,44 +450,126 @@ class OASISLitModule(pl.LightningModule):
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
 
-def load_checkpoint(path) -> OASISLitModule:
-    """An :class:`OASISLitModule` from a checkpoint of ``oasis-dc fit``, in eval mode on the CPU.
+_SHOWN_KEYS = 5  # keys named in a "does not fit" message
 
-    The file is read as the monocular weights are (:func:`~oasis_modules.mde.read_state_dict`'s reader):
-    ``torch.load(weights_only=True)``, tensors and plain containers only, so a pickle that asks for anything else is
-    refused and nothing in it runs; an archive that declares gigabytes is refused before it is inflated.
 
-    Raises:
-        FileNotFoundError: if ``path`` is not a file.
-        ValueError: if it is not a readable torch file, or not an OASIS-DC checkpoint (a Depth Anything V2 checkpoint,
-            say), or its weights do not fit its architecture; the message names the file.
+def _keys(keys: list[str], quote: bool = True) -> str:
+    shown = ", ".join(map(repr, keys[:_SHOWN_KEYS]) if quote else keys[:_SHOWN_KEYS])
+    return shown + (f" and {len(keys) - _SHOWN_KEYS} more" if len(keys) > _SHOWN_KEYS else "")
 
-    """
+
+def _check_fit(module: nn.Module, state_dict: dict, source: str) -> None:
+    """Refuse a state dict whose keys or shapes are not those of ``module``, naming the keys (nothing is loaded)."""
+    expected = module.state_dict()
+    missing = [k for k in expected if k not in state_dict]
+    unexpected = [k for k in state_dict if k not in expected]
+    shapes = [
+        f"{k!r} (the checkpoint's {tuple(state_dict[k].shape)}, this model's {tuple(v.shape)})"
+        for k, v in expected.items()
+        if k in state_dict and tuple(state_dict[k].shape) != tuple(v.shape)
+    ]
+    problems = []
+    if missing:
+        problems.append(f"{len(missing)} missing key(s): {_keys(missing)}")
+    if unexpected:
+        problems.append(f"{len(unexpected)} unexpected key(s): {_keys(unexpected)}")
+    if shapes:
+        problems.append(f"{len(shapes)} tensor(s) of another shape: {_keys(shapes, quote=False)}")
+    if problems:
+        raise ValueError(f"{source} does not fit this oasis-dc: {'; '.join(problems)}.")
+
+
+def _read_checked(path) -> tuple[dict, OASISLitModule]:
+    """The checks of :func:`check_checkpoint`; returns the checkpoint and the module its weights were loaded into."""
     from pathlib import Path
 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist or is not a file.")
-    from oasis_modules.mde.reading import _check_declared_size, _load_torch
+    from oasis_modules.mde.reading import _check_declared_size, _check_finite, _load_torch
 
+    source = f"checkpoint {str(path)!r}"
     _check_declared_size(path)  # refuse an archive that would inflate to gigabytes, before reading it
     ckpt = _load_torch(path)  # weights_only: a pickle that wants code is refused, naming what it asked for
-    spec = ckpt.get("hyper_parameters", {}).get("model_spec") if isinstance(ckpt, dict) else None
+    hparams = ckpt.get("hyper_parameters") if isinstance(ckpt, dict) else None
+    spec = hparams.get("model_spec") if isinstance(hparams, dict) else None
     if not isinstance(ckpt, dict) or "state_dict" not in ckpt or not isinstance(spec, dict):
         found = sorted(ckpt)[:6] if isinstance(ckpt, dict) else type(ckpt).__name__
         raise ValueError(
-            f"checkpoint {str(path)!r} is not an OASIS-DC checkpoint from `oasis-dc fit` (expected 'state_dict' and "
-            f"'hyper_parameters' with a 'model_spec'; found {found}). Depth Anything V2 weights go to --weights."
+            f"{source} is not an OASIS-DC checkpoint from `oasis-dc fit` (expected 'state_dict' and "
+            f"'hyper_parameters' with a 'model_spec'; found {found}). Depth Anything V2 weights are the monocular "
+            "model: `oasis-dc complete --weights`, `oasis-dc precompute-mde --weights`."
         )
-    hparams = dict(ckpt["hyper_parameters"])
+    state_dict = ckpt["state_dict"]
+    if not isinstance(state_dict, dict):
+        raise ValueError(f"{source}: its 'state_dict' must be a dict of tensors, got {type(state_dict).__name__}.")
+    not_tensors = [str(k) for k, v in state_dict.items() if not isinstance(v, torch.Tensor)]
+    if not_tensors:
+        raise ValueError(f"{source}: its 'state_dict' holds {len(not_tensors)} entries that are not tensors: "
+                         f"{_keys(not_tensors)}.")  # fmt: skip
+    _check_finite(state_dict, source)  # NaN, inf or bit-flipped (beyond 1e10) weights, naming the keys
+    hparams = dict(hparams)
     try:
         import inspect
 
         known = set(inspect.signature(OASISLitModule.__init__).parameters) - {"self", "model", "model_spec"}
         # the CLI saves its own bookkeeping (``_instantiator``, ...) beside the module's arguments
         module = OASISLitModule(**{k: v for k, v in hparams.items() if k in known}, model_spec=spec)
-        module.load_state_dict(ckpt["state_dict"])
     except (TypeError, ValueError, RuntimeError, KeyError) as err:
         first = str(err).strip().splitlines()[0]
-        raise ValueError(f"checkpoint {str(path)!r} does not fit this oasis-dc: {first}") from None
-    return module.eval()
+        raise ValueError(f"{source} does not fit this oasis-dc: {first}") from None
+    _check_fit(module, state_dict, source)
+    try:
+        module.load_state_dict(state_dict)
+    except (TypeError, ValueError, RuntimeError, KeyError) as err:
+        lines = [line.strip() for line in str(err).strip().splitlines() if line.strip()]
+        detail = "; ".join(lines[1:4] if len(lines) > 1 else lines)  # past torch's "Error(s) in loading ..." line
+        raise ValueError(f"{source} does not fit this oasis-dc: {detail}") from None
+    return ckpt, module
+
+
+def check_checkpoint(path) -> dict:
+    """Check a checkpoint of ``oasis-dc fit`` as :func:`load_checkpoint` does; return it as read.
+
+    For callers that hand the file to Lightning afterwards (``--ckpt_path``): every check of
+    :func:`load_checkpoint` runs, in one read of the file, before anything else happens.
+
+    * the file exists; its archive does not declare gigabytes (refused before it is inflated);
+    * it is read with ``torch.load(weights_only=True)``: a pickle that asks for code is refused and nothing runs;
+    * it is an OASIS-DC checkpoint (``state_dict``, ``hyper_parameters`` with a ``model_spec``), not a Depth
+      Anything V2 state dict;
+    * every weight is finite and within ±1e10 (a NaN, an inf, a bit flip in an exponent), naming the bad keys;
+    * the weights fit the architecture the checkpoint records: the missing, unexpected and reshaped keys are named.
+
+    Args:
+        path: the checkpoint file.
+
+    Returns:
+        The checkpoint dict (``state_dict``, ``hyper_parameters``, and Lightning's entries when it has them), its
+        tensors on the CPU.
+
+    Raises:
+        FileNotFoundError: if ``path`` is not a file.
+        ValueError: if any check fails (:class:`~oasis_modules.mde.CheckpointError`, a ``ValueError``, for an
+            unreadable, unsafe, oversized or corrupt file); the message names the file.
+
+    """
+    return _read_checked(path)[0]
+
+
+def load_checkpoint(path) -> OASISLitModule:
+    """An :class:`OASISLitModule` from a checkpoint of ``oasis-dc fit``, in eval mode on the CPU.
+
+    The file is read as the monocular weights are (:func:`~oasis_modules.mde.read_state_dict`'s reader):
+    ``torch.load(weights_only=True)``, tensors and plain containers only, so a pickle that asks for anything else is
+    refused and nothing in it runs; an archive that declares gigabytes is refused before it is inflated. The checks
+    are those of :func:`check_checkpoint`: non-finite or bit-flipped weights are refused naming the keys, and weights
+    that do not fit name the missing, unexpected or reshaped keys.
+
+    Raises:
+        FileNotFoundError: if ``path`` is not a file.
+        ValueError: if it is not a readable torch file, or not an OASIS-DC checkpoint (a Depth Anything V2 checkpoint,
+            say), or its weights are not finite or do not fit its architecture; the message names the file.
+
+    """
+    return _read_checked(path)[1].eval()

@@ -83,6 +83,7 @@ def finetune(
     import lightning.pytorch as pl
     import torch
 
+    from lightning_app.checkpoint_io import AtomicCheckpointIO
     from lightning_app.datamodule import DepthCompletionDataModule
     from lightning_app.module import OASISLitModule
     from oasis_modules import OASISDC
@@ -114,6 +115,7 @@ def finetune(
             )
         )
     trainer = pl.Trainer(
+        plugins=[AtomicCheckpointIO()],  # the selection checkpoints: a full disk never leaves half a file
         max_steps=steps,
         max_epochs=-1,
         accelerator="cpu",

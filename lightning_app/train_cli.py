@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import os
+import re
 import sys
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
+from jsonargparse import DefaultHelpFormatter
 from lightning.pytorch.callbacks import BasePredictionWriter, ModelCheckpoint, ProgressBar, TQDMProgressBar
 from lightning.pytorch.cli import LightningCLI
 
@@ -15,11 +20,218 @@ from lightning_app.datamodule import DepthCompletionDataModule
 from lightning_app.module import OASISLitModule
 from lightning_app.writer import DepthPredictionWriter
 
-__all__ = ["CONFIG_DIR", "MetricsProgressBar", "OASISCLI", "checkpoint_summary", "lightning_main", "resolve_config"]
+__all__ = [
+    "CONFIG_DIR",
+    "MetricsProgressBar",
+    "OASISCLI",
+    "PlainHelpFormatter",
+    "check_ckpt_path",
+    "checkpoint_summary",
+    "fit_options_error",
+    "lightning_main",
+    "plain_text",
+    "quiet_lightning",
+    "resolve_config",
+]
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 
 _EVALUATION_COMMANDS = ("validate", "test", "predict")
+
+# ------------------------------------------------------------------------------------------------ readable help
+_ROLE = re.compile(r":(?:[a-z]+:)?[a-z]+:`(?P<tilde>~?)(?P<body>[^`]*)`")  # :class:`~a.b.C`, :py:func:`f`
+_LINK = re.compile(r"`(?P<text>[^`<]+?)\s*<(?P<target>[^>`]+)>`__?")  # `text <https://...>`_
+_REFERENCE = re.compile(r"`(?P<text>[^`]+)`__?")  # `text`_
+_LITERAL = re.compile(r"``(?P<body>.+?)``", re.DOTALL)  # ``None``
+
+
+def _role_text(match: re.Match) -> str:
+    body = match["body"]
+    titled = re.fullmatch(r"(?s)(.+?)\s*<[^>]*>", body)  # :ref:`the CLI docs <lightning-cli>` -> the CLI docs
+    if titled:
+        return titled[1]
+    return body.rsplit(".", 1)[-1] if match["tilde"] else body
+
+
+def plain_text(text: str) -> str:
+    """``text`` without reST markup, as the help of the commands shows docstrings.
+
+    A role keeps its text (the last name of a ``~``-path, the title of a titled reference), a literal loses its double
+    backquotes, and a link keeps its text and its address.
+
+    Examples:
+        >>> plain_text(":class:`~oasis_modules.TrustedAnchors` and ``None``; see :data:`MAX_SKIPPED_IN_A_ROW`")
+        'TrustedAnchors and None; see MAX_SKIPPED_IN_A_ROW'
+        >>> plain_text("`Semantics <https://docs.pytorch.org/x.html>`_")
+        'Semantics (https://docs.pytorch.org/x.html)'
+
+    """
+    text = _ROLE.sub(_role_text, text)
+    text = _LINK.sub(lambda m: f"{m['text']} ({m['target']})", text)
+    text = _REFERENCE.sub(lambda m: m["text"], text)
+    return _LITERAL.sub(lambda m: m["body"], text)
+
+
+class PlainHelpFormatter(DefaultHelpFormatter):
+    """jsonargparse's help formatter, with the reST markup of docstrings (the project's and Lightning's) removed.
+
+    The help of ``fit``, ``validate``, ``test`` and ``predict`` is built from docstrings; this shows them as text
+    (:func:`plain_text`), before they are wrapped.
+    """
+
+    def _get_help_string(self, action) -> str:
+        return plain_text(super()._get_help_string(action))
+
+    def _format_text(self, text: str) -> str:
+        return super()._format_text(plain_text(text))
+
+    def start_section(self, heading: str | None) -> None:
+        super().start_section(plain_text(heading) if heading else heading)
+
+
+# ------------------------------------------------------------------------------------------------ quiet runs
+class _DropLitLoggerTip(logging.Filter):
+    """Drop Lightning's advertisement for its cloud logger (a tip printed on every run, about a service)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "try installing [litlogger]" not in record.getMessage()
+
+
+_RANK_ZERO_LOGGERS = ("lightning.pytorch.utilities.rank_zero", "lightning.fabric.utilities.rank_zero")
+
+
+@contextlib.contextmanager
+def quiet_lightning(subcommand: str | None) -> Iterator[None]:
+    """Silence, while a command runs, the Lightning messages that are harmless for this command line.
+
+    Each is matched by its message, only inside this context (the library and other programs see them all):
+
+    * the "Tip: ... litlogger" line (an advertisement, printed whether or not a logger is declared);
+    * the ``isinstance(treespec, LeafSpec)`` deprecation (Lightning's own use of a torch API: nothing a user of
+      ``oasis-dc`` can change, and the call still works);
+    * "Total length of ``list`` across ranks is zero": a 1-shot subset holds no frame out, so the DataModule's
+      validation loader is ``[]`` on purpose (an empty ``DataLoader`` is a different message and still warns);
+    * on ``validate``, ``test`` and ``predict`` only, "The dirpath has changed ...": those commands save no
+      checkpoint, so the checkpoint callback's bookkeeping they do not reload is never used (on ``fit`` it is
+      kept: a resumed run in another folder restarts its best-k bookkeeping, which a user should know);
+    * "LightningCLI's args parameter is intended ...": we pass the parsed ``sys.argv`` on as ``args`` on purpose
+      (after resolving bundled config names).
+
+    Args:
+        subcommand: ``"fit"``, ``"validate"``, ``"test"``, ``"predict"``, or ``None`` for a run built with
+            ``run=False`` (``oasis-dc fewshot``, which fits and tests).
+
+    """
+    tip = _DropLitLoggerTip()
+    loggers = [logging.getLogger(name) for name in _RANK_ZERO_LOGGERS]
+    for logger in loggers:
+        logger.addFilter(tip)
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated")
+            warnings.filterwarnings("ignore", message=r"Total length of `list` across ranks is zero\.")
+            warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended")
+            if subcommand in _EVALUATION_COMMANDS:
+                warnings.filterwarnings("ignore", message="The dirpath has changed from")
+            yield
+    finally:
+        for logger in loggers:
+            logger.removeFilter(tip)
+
+
+# ------------------------------------------------------------------------------------------------ --ckpt_path
+_FOUND_BY_LIGHTNING = ("last", "best", "hpc")  # names Lightning resolves itself, not files
+_LIGHTNING_KEYS = ("pytorch-lightning_version", "state_dict")
+_DEPTH_ANYTHING_PREFIXES = ("pretrained.", "depth_head.", "backbone.embeddings.")  # official and transformers layouts
+_DEPTH_ANYTHING_TIP = (
+    "Depth Anything V2 weights go to `oasis-dc precompute-mde --weights` (its maps then to --data.relative) or "
+    "`oasis-dc convert-weights`"
+)
+
+
+def _what_it_is(ckpt: Any) -> str | None:
+    """``None`` for a Lightning checkpoint of ``OASISLitModule``, else what ``ckpt`` is, for the error message."""
+    import torch
+
+    if not isinstance(ckpt, dict):
+        return f"a pickled {type(ckpt).__name__}, not a checkpoint of `oasis-dc fit`"
+    hparams = ckpt.get("hyper_parameters")
+    has_spec = isinstance(hparams, dict) and isinstance(hparams.get("model_spec"), dict)
+    missing = [k for k in _LIGHTNING_KEYS if k not in ckpt]
+    if not missing:
+        if has_spec:
+            return None
+        return (
+            "a Lightning checkpoint of another model (no 'model_spec' in its hyper_parameters), not of `oasis-dc fit`"
+        )
+    tensors = sum(isinstance(v, torch.Tensor) for v in ckpt.values())
+    if ckpt and tensors == len(ckpt):
+        layout = any(str(k).startswith(_DEPTH_ANYTHING_PREFIXES) for k in ckpt)
+        kind = " in the layout of Depth Anything V2 weights" if layout else ""
+        lacking = ", ".join(map(repr, missing))
+        return (
+            f"a state dict of {tensors} tensor{'s' * (tensors != 1)}{kind}, without Lightning's keys ({lacking}): not "
+            f"a checkpoint of `oasis-dc fit`; {_DEPTH_ANYTHING_TIP}"
+        )
+    keys = sorted(map(str, ckpt))
+    shown = ", ".join(map(repr, keys[:5])) + (", ..." if len(keys) > 5 else "")
+    if has_spec:
+        return (
+            f"OASIS-DC weights without Lightning's keys ({', '.join(map(repr, missing))}), so not saved by `oasis-dc "
+            "fit`'s Trainer: `oasis-dc complete --checkpoint` and `evaluate` read it, --ckpt_path cannot resume from it"
+        )
+    return (
+        f"a dict of {len(keys)} entries ({shown or 'empty'}) without Lightning's keys: no checkpoint of `oasis-dc fit`"
+    )
+
+
+def check_ckpt_path(value: str | os.PathLike | None) -> None:
+    """Refuse a ``--ckpt_path`` that is not a checkpoint of ``oasis-dc fit``, before any Trainer is built.
+
+    Lightning would read it only once the Trainer runs (so after a ``version_N`` folder was made) and report a
+    Depth Anything state dict as ``KeyError: 'pytorch-lightning_version'``, and a corrupt file with torch's advice to
+    load it unsafely. This reads the file as :func:`~lightning_app.module.load_checkpoint` does (weights only, sizes
+    checked first), says what it is when it is not a checkpoint of ``oasis-dc fit``, and checks with
+    ``load_checkpoint`` that its weights fit this ``oasis-dc``. ``None`` and the names Lightning resolves itself
+    (``last``, ``best``, ``hpc``, ``registry...``, a URL) pass unchecked.
+
+    Args:
+        value: the ``--ckpt_path`` of ``fit``, ``validate``, ``test`` or ``predict``.
+
+    Raises:
+        FileNotFoundError: if ``value`` names no file.
+        ValueError: if the file is not a readable PyTorch checkpoint, not a Lightning checkpoint of
+            ``OASISLitModule`` (a Depth Anything V2 state dict, say), or its weights do not fit; the message names
+            ``--ckpt_path`` and the file.
+
+    """
+    if value is None or os.fspath(value) == "":
+        return
+    text = os.fspath(value)
+    path = Path(text)
+    if not path.exists() and (text in _FOUND_BY_LIGHTNING or text.startswith("registry") or "://" in text):
+        return
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"--ckpt_path {text!r} does not exist or is not a file; expected a checkpoint of `oasis-dc fit` "
+            "(<trainer.default_root_dir>/lightning_logs/version_N/checkpoints/last.ckpt)."
+        )
+    from lightning_app.module import load_checkpoint
+    from oasis_modules.mde.reading import _check_declared_size, _load_torch
+
+    try:  # the reader of load_checkpoint: never torch's weights_only=False advice, never code from the file
+        _check_declared_size(path)
+        ckpt = _load_torch(path)
+    except ValueError as err:  # CheckpointError: too large, unreadable or a pickle asking for code; names the file
+        raise ValueError(f"--ckpt_path: {err}; expected a checkpoint of `oasis-dc fit`.") from None
+    what = _what_it_is(ckpt)
+    if what is not None:
+        raise ValueError(f"--ckpt_path {text!r} is {what}.")
+    del ckpt
+    try:
+        load_checkpoint(path)  # the weights fit this oasis-dc's architecture
+    except ValueError as err:
+        raise ValueError(f"--ckpt_path: {err}") from None
 
 
 class MetricsProgressBar(TQDMProgressBar):
@@ -113,6 +325,9 @@ class OASISCLI(LightningCLI):
     * Every checkpoint is saved through :class:`~lightning_app.checkpoint_io.AtomicCheckpointIO` (written beside its
       target, synced and renamed: a full disk leaves the previous checkpoint, never a truncated one);
       ``--trainer.plugins`` replaces that default, so a run that passes its own plugins should list it among them.
+    * ``--ckpt_path`` is checked when the options are parsed (:func:`check_ckpt_path`): a file that is no checkpoint
+      of ``oasis-dc fit`` is refused in one line, before a Trainer or a run folder exists.
+    * The help shows the docstrings it is built from as plain text (:class:`PlainHelpFormatter`).
     """
 
     def __init__(self, *args, **kwargs) -> None:
@@ -121,6 +336,16 @@ class OASISCLI(LightningCLI):
             given = sys.argv[1:]
         self._argv = [str(a) for a in given] if isinstance(given, list | tuple) else []
         super().__init__(*args, **kwargs)
+
+    def init_parser(self, **kwargs):
+        kwargs.setdefault("formatter_class", PlainHelpFormatter)
+        return super().init_parser(**kwargs)
+
+    def parse_arguments(self, parser, args) -> None:
+        super().parse_arguments(parser, args)
+        subcommand = self.config.get("subcommand")
+        if subcommand:  # before LightningCLI reads the file for its hyper-parameters, and before any Trainer
+            check_ckpt_path(self.config[subcommand].get("ckpt_path"))
 
     def add_arguments_to_parser(self, parser) -> None:
         parser.set_defaults(
@@ -205,10 +430,142 @@ def _with_resolved_configs(argv: list[str]) -> list[str]:
     return out
 
 
-def _one_line_parser_errors(command: str) -> None:
+_ERROR_CONTEXT: dict[str, Any] = {"command": "fit", "argv": []}
+"""The command and the options whose parse errors :func:`_one_line_parser_errors` reports (the last run's)."""
+
+
+def _option_hint(parser, message: str) -> str:
+    """`` (did you mean --trainer.max_steps?)`` for an unrecognised ``--trainer.max_stepz=2``, else ``""``."""
+    import difflib
+
+    match = re.match(r"unrecognized arguments: (\S+)", message, re.IGNORECASE)
+    if match is None:
+        return ""
+    option = match[1].split("=", 1)[0]
+    known = [o for o in getattr(parser, "_option_string_actions", {}) if o.startswith("--")]
+    close = difflib.get_close_matches(option, known, n=1, cutoff=0.8)
+    return f" (did you mean {close[0]}?)" if close else ""
+
+
+def _chosen_dataset(argv: Sequence[str]) -> str:
+    """The ``data.dataset`` that ``argv`` selects: its last ``--data.dataset`` or config file that sets it."""
+    import inspect
+
+    import yaml
+
+    from lightning_app.datamodule import DepthCompletionDataModule
+
+    name = inspect.signature(DepthCompletionDataModule.__init__).parameters["dataset"].default
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        if arg in ("--config", "-c", "--data.dataset") and i + 1 < len(argv):
+            key, value, i = arg, argv[i + 1], i + 2
+        elif arg.startswith(("--config=", "--data.dataset=")):
+            (key, value), i = arg.split("=", 1), i + 1
+        else:
+            i += 1
+            continue
+        if key == "--data.dataset":
+            name = value
+            continue
+        try:
+            data = (yaml.safe_load(Path(value).read_text()) or {}).get("data")
+        except (OSError, yaml.YAMLError, AttributeError):
+            continue
+        if isinstance(data, dict) and isinstance(data.get("dataset"), str):
+            name = data["dataset"]
+    return name
+
+
+def _given_dict(message: str) -> dict | None:
+    """The dict in jsonargparse's ``Given value: {...}`` or ``Got value: {...}`` (the first that reads), or None."""
+    import ast
+
+    for match in re.finditer(r"(?:Given|Got) value: \{", message):
+        start, depth = match.end() - 1, 0
+        for end in range(start, len(message)):
+            depth += {"{": 1, "}": -1}.get(message[end], 0)
+            if depth == 0:
+                try:
+                    value = ast.literal_eval(message[start : end + 1])
+                except (ValueError, SyntaxError):
+                    break
+                if isinstance(value, dict):
+                    return value
+                break
+    return None
+
+
+def _dataset_args_error(message: str, argv: Sequence[str]) -> str | None:
+    """One short line for a ``data.dataset_args`` that fits no dataset (jsonargparse lists every union subtype).
+
+    An unknown key is named with the closest one the chosen dataset takes (``hieght``: did you mean ``height``?); a
+    known key with a value of the wrong type is named with its type. ``None`` when the message is of another kind.
+    """
+    if not message.startswith('Parser key "data.dataset_args"'):
+        return None
+    given = _given_dict(message)
+    if given is None:
+        return None
+    import typing
+
+    from jsonargparse import ArgumentParser
+
+    from lightning_app.datamodule import DATASETS, DepthCompletionDataModule, _check_dataset_args
+
+    name = _chosen_dataset(argv)
+    cls = DATASETS.get(name)
+    if cls is None:  # a bad --data.dataset is reported on its own
+        return None
+    head = f"--data.dataset_args of dataset {name!r}"
+    try:
+        _check_dataset_args(cls, given)  # the DataModule's check: the unknown key, with the closest known one
+    except ValueError as err:
+        text = str(err)
+        if text.startswith("dataset_args has "):  # "dataset_args has 'hieght', which ... (did you mean 'height'?)"
+            return f"{head} has {text.removeprefix('dataset_args has ')}"
+        return f"{head}: {text}"
+    hint = typing.get_type_hints(DepthCompletionDataModule.__init__).get("dataset_args")
+    for option in typing.get_args(hint):  # the typed dicts of the datasets: the one of this dataset types the keys
+        if not typing.is_typeddict(option) or not all(key in option.__annotations__ for key in given):
+            continue
+        for key, value in given.items():
+            annotation = option.__annotations__[key]
+            parser = ArgumentParser(exit_on_error=False)
+            parser.add_argument("--value", type=typing.get_type_hints(option)[key])
+            try:
+                parser.parse_object({"value": value})
+            except Exception:  # noqa: BLE001 - any refusal of the value is the answer
+                shown = getattr(annotation, "__forward_arg__", None) or getattr(annotation, "__name__", annotation)
+                return f"{head}: {key}={value!r} is not a valid {key} (expected {shown})."
+    return f"{head}: {given!r} fits no dataset's arguments ({cls.__name__} takes them)."
+
+
+def one_line_parse_error(message: str, argv: Sequence[str], parser=None) -> str:
+    """The error ``message`` of jsonargparse for the options ``argv``, as one short line.
+
+    Args:
+        message: what jsonargparse says (several lines, or the union subtypes of a typed dict).
+        argv: the options that were parsed (a config file among them is read for the chosen dataset).
+        parser: the parser that refused them, to suggest the closest option to an unrecognised one.
+
+    """
+    text = " ".join(str(message).split())
+    try:
+        shaped = _dataset_args_error(text, argv)
+    except Exception:  # noqa: BLE001 - shaping a message must never hide it: jsonargparse's own is shown instead
+        shaped = None
+    if shaped is not None:
+        return shaped
+    return text + (_option_hint(parser, text) if parser is not None else "")
+
+
+def _one_line_parser_errors(command: str, argv: Sequence[str]) -> None:
     """Make jsonargparse report a bad option in one line (not the usage block of every option) in this process."""
     import jsonargparse
 
+    _ERROR_CONTEXT.update(command=command, argv=list(argv))
     original = jsonargparse.ArgumentParser.error
     if getattr(original, "_oasis_one_line", False):
         return
@@ -216,25 +573,68 @@ def _one_line_parser_errors(command: str) -> None:
     def error(self, message: str, ex: Exception | None = None):
         if not self.exit_on_error:  # a parser that raises (jsonargparse's own nested parsing): unchanged
             return original(self, message, ex)
-        text = " ".join(str(message).split())
-        sys.stderr.write(f"oasis-dc {command}: error: {text} (oasis-dc {command} --help lists the options)\n")
+        name = _ERROR_CONTEXT["command"]
+        text = one_line_parse_error(message, _ERROR_CONTEXT["argv"], self)
+        sys.stderr.write(f"oasis-dc {name}: error: {text} (oasis-dc {name} --help lists the options)\n")
         self.exit(2)
 
     error._oasis_one_line = True  # type: ignore[attr-defined]
     jsonargparse.ArgumentParser.error = error  # type: ignore[method-assign]
 
 
+class _ParseOnlyCLI(OASISCLI):
+    """The parser of one ``oasis-dc fewshot`` run (``run=False``), raising on a bad option; it builds nothing."""
+
+    def _set_seed(self) -> None:  # a LightningCLI internal (2.x): seeding is the run's business, not the check's
+        pass
+
+    def before_instantiate_classes(self) -> None:
+        pass
+
+    def instantiate_classes(self) -> None:
+        pass
+
+
+def fit_options_error(args: Sequence[str]) -> str | None:
+    """``None`` if ``args`` parse as the options of one ``oasis-dc fewshot`` run, else what is wrong, in one line.
+
+    The options are parsed as ``oasis-dc fit`` parses them (config files read, types and choices checked), nothing is
+    instantiated and no Trainer is built.
+
+    Args:
+        args: ``--config FILE`` and ``--section.key=value`` options, as passed to :class:`OASISCLI` with ``run=False``.
+
+    """
+    import jsonargparse
+
+    args = [str(a) for a in args]
+    cli = _ParseOnlyCLI.__new__(_ParseOnlyCLI)  # kept when __init__ raises: its parser suggests the closest option
+    try:
+        with quiet_lightning(None):
+            cli.__init__(
+                OASISLitModule,
+                DepthCompletionDataModule,
+                args=args,
+                run=False,
+                parser_kwargs={"exit_on_error": False},
+                auto_configure_optimizers=False,
+            )
+    except jsonargparse.ArgumentError as err:
+        return one_line_parse_error(str(err), args, getattr(cli, "parser", None))
+    return None
+
+
 def lightning_main(argv: list[str]) -> int:
     """Run ``LightningCLI`` on ``argv`` (a subcommand first: fit, validate, test or predict)."""
-    if argv and argv[0] in ("fit", "validate", "test", "predict"):
-        _one_line_parser_errors(argv[0])
-    with warnings.catch_warnings():
-        # we pass the parsed sys.argv on as ``args`` on purpose (after resolving bundled config names)
-        warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended")
+    args = _with_resolved_configs(argv)
+    subcommand = argv[0] if argv and argv[0] in ("fit", "validate", "test", "predict") else None
+    if subcommand is not None:
+        _one_line_parser_errors(subcommand, args[1:])
+    with quiet_lightning(subcommand):
         OASISCLI(
             OASISLitModule,
             DepthCompletionDataModule,
-            args=_with_resolved_configs(argv),
+            args=args,
             seed_everything_default=0,
             save_config_kwargs={"overwrite": True},
             auto_configure_optimizers=False,

@@ -40,20 +40,31 @@ def write_png_atomic(path: str | os.PathLike, array: np.ndarray) -> Path:
 def write_depth_png(path: str | os.PathLike, depth: torch.Tensor | np.ndarray, scale: float = KITTI_SCALE) -> Path:
     """Save metric depth ``(H, W)`` (or ``(1, H, W)``) as a 16-bit PNG, ``value = round(depth * scale)``, 0 = missing.
 
-    The KITTI depth-completion format has ``scale = 256``: depths up to 255.99 m, a resolution of 3.9 mm.
+    The KITTI depth-completion format has ``scale = 256``: depths up to 255.99 m, a resolution of 3.9 mm. Zero and
+    negative depths are written as 0 (missing): the format has no negative values, and no completion method here
+    returns one (they clamp to ``[0, d_max]``). A NaN or infinite depth is refused instead: written as 0 it would pass
+    for a missing pixel, and a map that is all NaN (a checkpoint with NaN weights) for an empty one.
 
     Raises:
-        ValueError: if a depth does not fit in 16 bits at this scale (rather than wrapping around silently).
+        ValueError: naming ``path``, if ``depth`` holds a NaN or infinite value (the count is in the message; nothing
+            is written), or if a depth does not fit in 16 bits at this scale (rather than wrapping around silently).
 
     """
     d = depth.detach().float().cpu().numpy() if isinstance(depth, torch.Tensor) else np.asarray(depth, np.float32)
     d = np.squeeze(d)
     if d.ndim != 2:
         raise ValueError(f"depth must be (H, W) or (1, H, W), got shape {tuple(np.shape(depth))}.")
-    d = np.where(np.isfinite(d) & (d > 0), d, 0.0)
+    bad = int(d.size - np.count_nonzero(np.isfinite(d)))
+    if bad:
+        raise ValueError(
+            f"refusing to write {str(path)!r}: the depth map holds {bad} NaN or infinite value(s) of {d.size} pixels "
+            "(non-finite model weights or input?); nothing was written."
+        )
+    d = np.where(d > 0, d, 0.0)
     if d.max(initial=0.0) * scale > _MAX_UINT16 + 0.5:
         raise ValueError(
-            f"depth up to {d.max():.2f} m does not fit a 16-bit PNG at scale {scale} (max {_MAX_UINT16 / scale:.2f} m)."
+            f"{str(path)!r}: depth up to {d.max():.2f} m does not fit a 16-bit PNG at scale {scale} "
+            f"(max {_MAX_UINT16 / scale:.2f} m)."
         )
     return write_png_atomic(path, np.round(d * scale).astype(np.uint16))
 

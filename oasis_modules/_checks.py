@@ -74,12 +74,39 @@ def check_finite(x: torch.Tensor, name: str) -> None:
         raise not_finite_error(name, int(bad.sum()))
 
 
-def check_finite_all(tensors: dict[str, torch.Tensor]) -> None:
-    """:func:`check_finite` for several tensors in one host read; the error names the first bad one."""
-    counts = torch.stack([(~torch.isfinite(t)).sum() for t in tensors.values()]).tolist()
-    for name, count in zip(tensors, counts, strict=True):
+UNIT_RANGE_SLACK = 1e-3
+"""How far an image in ``[0, 1]`` may overshoot the range (the rounding of an earlier resize); the same slack as
+the monocular model's input check."""
+
+
+def check_finite_all(tensors: dict[str, torch.Tensor], unit_range: str | None = None) -> None:
+    """:func:`check_finite` for several tensors in one host read; the error names the first bad one.
+
+    Args:
+        tensors: the tensors to check, by the names the errors give them.
+        unit_range: the name of one of them that must also lie in ``[0, 1]`` (an image), up to
+            :data:`UNIT_RANGE_SLACK`: a 0-255 image is refused in the same host read.
+
+    Raises:
+        ValueError: naming the first non-finite tensor and its count of bad values, or the tensor outside ``[0, 1]``
+            and the range of its values.
+
+    """
+    counts = [(~torch.isfinite(t)).sum() for t in tensors.values()]
+    if unit_range is not None:
+        x = tensors[unit_range].detach()
+        counts.append(((x < -UNIT_RANGE_SLACK) | (x > 1.0 + UNIT_RANGE_SLACK)).sum())
+    counts = torch.stack(counts).tolist()
+    for name, count in zip(tensors, counts, strict=False):
         if count:
             raise not_finite_error(name, count)
+    if unit_range is not None and counts[-1]:
+        lo, hi = (float(v) for v in torch.aminmax(tensors[unit_range].detach().float()))
+        hint = " (it looks like 8-bit values: divide by 255)" if hi > 1.5 else ""
+        raise ValueError(
+            f"{unit_range} must be in [0, 1], but {counts[-1]} value(s) lie outside it (values in [{lo:.4g}, "
+            f"{hi:.4g}]){hint}."
+        )
 
 
 def not_finite_error(name: str, count: int) -> ValueError:
@@ -94,6 +121,21 @@ def check_positive(value: float | None, name: str, allow_none: bool = True) -> N
         return
     if not _is_positive_number(value):
         raise ValueError(f"{name} must be a positive number, got {value!r}.")
+
+
+def number_above(value: object, name: str, low: float, allow_none: bool = True) -> float | None:
+    """``value`` as a float if it is a finite number above ``low``; ``None`` passes when ``allow_none``.
+
+    Raises:
+        ValueError: naming ``name``, the bound and ``value``, for anything else (NaN, inf, a string, a bool).
+
+    """
+    if value is None and allow_none:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= low:
+        none = "None or " if allow_none else ""
+        raise ValueError(f"{name} must be {none}a finite number above {low:g}, got {value!r}.")
+    return float(value)
 
 
 def compute_dtype(*tensors: torch.Tensor) -> torch.dtype:

@@ -10,12 +10,18 @@ from oasis_modules._checks import (
     check_depth_map,
     check_finite,
     check_mask,
-    check_positive,
     check_same_shape_device,
     compute_dtype,
     not_finite_error,
 )
-from oasis_modules.poisson import MIN_DEPTH, _anchors, _host_reads_allowed, _masked_not_finite, anchor_mask
+from oasis_modules.poisson import (
+    MIN_DEPTH,
+    _anchors,
+    _check_d_max,
+    _host_reads_allowed,
+    _masked_not_finite,
+    anchor_mask,
+)
 
 __all__ = ["MIN_DEPTH", "align_scale_shift"]
 
@@ -262,7 +268,7 @@ def align_scale_shift(
             :func:`~oasis_modules.anchor_mask` accepts (finite, in ``(MIN_DEPTH, d_max]``), never adds one.
         space: ``"disparity"`` or ``"depth"``, the space in which ``relative`` is affine to the truth.
         robust: down-weight outliers.
-        d_max: optional largest depth in metres.
+        d_max: optional largest depth in metres, a finite number above :data:`~oasis_modules.MIN_DEPTH`.
         sync_free: read nothing on the host, for ``torch.compile(fullgraph=True)`` and CUDA graphs. The anchors are
             not packed into an array of the largest anchor count (that count is a host read): the fit runs over
             every pixel with zero weight off the anchors, the same arithmetic but for the order of the sums (the
@@ -289,8 +295,9 @@ def align_scale_shift(
         selected (``docs/poisson.md``).
 
     Raises:
-        ValueError: on bad shapes or devices, a non-finite ``relative``, an unknown ``space``, a non-positive
-            ``d_max``, or a sample with fewer than 2 usable anchors (the error names the sample).
+        ValueError: on bad shapes or devices, a non-finite ``relative``, an unknown ``space``, a ``d_max`` that
+            is not ``None`` or a finite number above ``MIN_DEPTH``, or a sample with fewer than 2 usable anchors
+            (the error names the sample).
 
     Shape:
         - relative, sparse, mask: :math:`(B, 1, H, W)`
@@ -313,7 +320,7 @@ def align_scale_shift(
         check_mask(mask, sparse, "sparse")
     if space not in _SPACES:
         raise ValueError(f"space must be one of {_SPACES}, got {space!r}.")
-    check_positive(d_max, "d_max")
+    d_max = _check_d_max(d_max)
     if anchor_filter is not None:
         trusted = anchor_filter(sparse)
         mask = trusted if mask is None else mask & trusted

@@ -159,7 +159,7 @@ class OASISDC(nn.Module):
         if d_max is None:
             given = [_module_d_max(m) for m in (head, refiner) if m is not None]
             d_max = given[0] if given else 80.0
-        self.d_max = chk.positive_float(d_max, "d_max")
+        self.d_max = chk.number_above(d_max, "d_max", MIN_DEPTH, allow_none=False)
         self.use_residual = bool(use_residual)
         self.use_scale = bool(use_scale)
         if amp_dtype not in _AMP_DTYPES:
@@ -186,6 +186,7 @@ class OASISDC(nn.Module):
         self.prior = prior
         head.check_values = False  # forward checks the inputs once, here
         self.head = head
+        refiner.check_values = False
         self.refiner = refiner
         self.anchor_filter = anchor_filter
         if sync_free is not None:
@@ -218,8 +219,36 @@ class OASISDC(nn.Module):
     def compute_prior(self, sparse: torch.Tensor, relative: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The prior ``P`` and the guide ``E`` it followed (aligned with ``use_scale``, else ``relative`` clamped).
 
-        Always in float32 at least: autocast is switched off around it.
+        Always in float32 at least: autocast is switched off around it. ``relative`` is checked as in ``forward``
+        (shape, at least 3x3 pixels, finite: one host read, skipped in the ``sync_free`` mode while ``torch.compile``
+        traces or a CUDA graph is captured); errors name ``relative`` and ``sparse``, never the internal guide.
+
+        Raises:
+            TypeError: if an input is not a floating tensor.
+            ValueError: on a wrong shape, a map under 3x3 pixels, a non-finite ``relative``, or what the prior
+                refuses (a sample with fewer than 2 anchors with ``use_scale``).
+
         """
+        self._check_maps(sparse, relative)
+        if not self.use_scale and self._host_reads_allowed(relative.device):
+            chk.check_finite(relative, "relative")  # (with use_scale the alignment checks it, naming it)
+        return self._prior_of(sparse, relative)
+
+    def _check_maps(self, sparse: torch.Tensor, relative: torch.Tensor) -> None:
+        """The shape checks of ``sparse`` and ``relative``, naming them (no host read)."""
+        chk.check_depth_map(relative, "relative")  # the solve needs 3x3 pixels
+        chk.tensor_4d(sparse, "sparse", 1)
+        chk.same_grid(relative, sparse, "relative", "sparse")
+
+    def _host_reads_allowed(self, device: torch.device) -> bool:
+        """Whether the value checks of ``forward`` and :meth:`compute_prior` run.
+
+        Never while compiling or capturing in the ``sync_free`` mode; always in the default mode, whose solve reads
+        on the host anyway.
+        """
+        return not self.sync_free or _poisson._host_reads_allowed(device)
+
+    def _prior_of(self, sparse: torch.Tensor, relative: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         with _no_autocast(relative.device):
             return self._compute_prior(sparse, relative)
 
@@ -227,18 +256,42 @@ class OASISDC(nn.Module):
         if self.use_scale:
             prior, guide = self.prior(relative, sparse, return_aligned=True)
             return prior, guide
-        chk.tensor_4d(relative, "relative", 1)
         guide = relative.clamp(MIN_DEPTH, self.d_max)
         prior = poisson_prior(
-            guide, sparse, tol=self.prior.tol, max_iter=self.prior.max_iter, sync_free=self.prior.sync_free
+            guide,
+            sparse,
+            tol=self.prior.tol,
+            max_iter=self.prior.max_iter,
+            sync_free=self.prior.sync_free,
+            d_max=self.d_max,  # the anchor rule of filter_anchors, and the prior within [0, d_max]
         )
         return prior, guide
 
     def refine_prior(
         self, image: torch.Tensor, sparse: torch.Tensor, prior: torch.Tensor, guide: torch.Tensor
     ) -> OASISDCOutput:
-        """The learnable stages (head and refiner) from a precomputed prior ``P`` and guide ``E``."""
-        chk.tensor_4d(sparse, "sparse", 1)
+        """The learnable stages (head and refiner) from a precomputed prior ``P`` and guide ``E``.
+
+        The inputs are checked as ``forward`` checks its own: shapes, and (one host read, skipped while
+        ``torch.compile`` traces or a CUDA graph is captured) a finite ``image``, ``prior`` and ``guide`` and an
+        ``image`` in ``[0, 1]``.
+
+        Raises:
+            TypeError: if an input is not a floating tensor.
+            ValueError: on a wrong shape, a non-finite input, or an image outside ``[0, 1]`` (a 0-255 image, say).
+
+        """
+        chk.tensor_4d(image, "image", self.head.in_image_channels)
+        for name, x in (("sparse", sparse), ("prior", prior), ("guide", guide)):
+            chk.tensor_4d(x, name, 1)
+            chk.same_grid(image, x, "image", name)
+        if _poisson._host_reads_allowed(image.device):  # one host read, never when compiled or captured
+            chk.check_finite_all({"image": image, "prior": prior, "guide": guide}, unit_range="image")
+        return self._refine_checked(image, sparse, prior, guide)
+
+    def _refine_checked(
+        self, image: torch.Tensor, sparse: torch.Tensor, prior: torch.Tensor, guide: torch.Tensor
+    ) -> OASISDCOutput:
         if self.amp_dtype is None:
             return self._refine_prior(image, sparse, prior, guide)
         with torch.autocast(image.device.type, dtype=self.amp_dtype):
@@ -267,17 +320,23 @@ class OASISDC(nn.Module):
         )
 
     def forward(self, image: torch.Tensor, sparse: torch.Tensor, relative: torch.Tensor) -> OASISDCOutput:
-        """Complete ``sparse`` into dense depth; see the class docstring."""
+        """Complete ``sparse`` into dense depth; see the class docstring.
+
+        The inputs are checked once: shapes (``relative`` at least 3x3 pixels), and in one host read (skipped in
+        the ``sync_free`` mode while ``torch.compile`` traces or a CUDA graph is captured) a finite ``image`` and
+        ``relative`` and an ``image`` in ``[0, 1]`` (up to 1e-3): a 0-255 image is refused, not completed.
+        """
         chk.tensor_4d(image, "image", self.head.in_image_channels)
         chk.tensor_4d(sparse, "sparse", 1)
         chk.tensor_4d(relative, "relative", 1)
         chk.same_grid(image, sparse, "image", "sparse")
         chk.same_grid(image, relative, "image", "relative")
-        if not self.sync_free or _poisson._host_reads_allowed(image.device):  # one host read, never when captured
-            chk.check_finite_all({"image": image, "relative": relative})
+        self._check_maps(sparse, relative)
+        if self._host_reads_allowed(image.device):  # one host read, never when captured
+            chk.check_finite_all({"image": image, "relative": relative}, unit_range="image")
         sparse = self.filter_anchors(sparse)
-        prior, guide = self.compute_prior(sparse, relative)
-        return self.refine_prior(image, sparse, prior, guide)
+        prior, guide = self._prior_of(sparse, relative)
+        return self._refine_checked(image, sparse, prior, guide)
 
     def extra_repr(self) -> str:
         return (

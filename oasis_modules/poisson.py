@@ -14,6 +14,7 @@ from oasis_modules._checks import (
     check_same_shape_device,
     compute_dtype,
     not_finite_error,
+    number_above,
 )
 from oasis_modules._multigrid import MultigridHierarchy
 from oasis_modules._pcg import pcg_solve
@@ -140,6 +141,14 @@ def _check_solver_options(tol: float, max_iter: int | None, sync_free: bool = Fa
     return max_iter
 
 
+def _check_d_max(d_max: object) -> float | None:
+    """``d_max`` as a float, or ``None``: a finite number above :data:`MIN_DEPTH`, else a ``ValueError`` naming it.
+
+    A NaN, an inf or a bound at or below 1 mm would leave no value that can be an anchor (or every value), silently.
+    """
+    return number_above(d_max, "d_max", MIN_DEPTH)
+
+
 def anchor_mask(sparse: torch.Tensor, mask: torch.Tensor | None = None, d_max: float | None = None) -> torch.Tensor:
     """The anchors of a sparse depth map: the finite values in ``(MIN_DEPTH, d_max]``, within ``mask`` if given.
 
@@ -151,13 +160,14 @@ def anchor_mask(sparse: torch.Tensor, mask: torch.Tensor | None = None, d_max: f
     Args:
         sparse: ``(B, 1, H, W)`` sparse metric depth, 0 (or negative, NaN, inf) = missing.
         mask: optional ``(B, 1, H, W)`` bool mask of the pixels that may be anchors.
-        d_max: optional largest depth in metres.
+        d_max: optional largest depth in metres, a finite number above :data:`MIN_DEPTH`.
 
     Returns:
         ``(B, 1, H, W)`` bool.
 
     Raises:
-        ValueError: if ``mask`` marks a pixel whose value is not finite.
+        ValueError: if ``mask`` marks a pixel whose value is not finite, or ``d_max`` is not ``None`` or a finite
+            number above :data:`MIN_DEPTH`.
 
     Examples:
         >>> s = torch.tensor([0.0, 0.0005, 5.0, 500.0, float("nan"), -2.0]).view(1, 1, 1, 6)
@@ -165,6 +175,7 @@ def anchor_mask(sparse: torch.Tensor, mask: torch.Tensor | None = None, d_max: f
         [False, False, True, False, False, False]
 
     """
+    d_max = _check_d_max(d_max)
     if mask is not None:
         bad = mask & ~torch.isfinite(sparse)
         if bool(bad.any()):
@@ -230,7 +241,11 @@ def poisson_prior(
             read, except while ``torch.compile`` traces or a CUDA graph is captured, where they cannot: there
             non-finite values propagate and the sample reports ``converged=False``. The backward (the adjoint
             solve) is sync-free too; it does not warn when the adjoint solve misses ``tol``.
-        d_max: optional largest depth in metres: sparse values above it are not anchors (:func:`anchor_mask`).
+        d_max: optional largest depth in metres, a finite number above :data:`MIN_DEPTH`: sparse values above it
+            are not anchors (:func:`anchor_mask`), and the output is clamped to ``[0, d_max]`` (as
+            :class:`~oasis_modules.PoissonPrior`'s): the solution follows the guide, which may leave the range (a
+            guide beyond ``d_max``, an overshoot near a strong guide edge). ``info`` describes the solve before the
+            clamp; the clamp passes no gradient where it acts.
 
     The system is solved on the inputs divided by a per-sample scale (the largest magnitude of the guide and the
     anchors, rounded to a power of two: the equation is linear, so this changes nothing but the range of the
@@ -246,7 +261,7 @@ def poisson_prior(
     Raises:
         TypeError: if an input is not a floating tensor or ``mask`` is not bool.
         ValueError: on a wrong shape, ``H`` or ``W`` under 3, mismatched shapes or devices, a non-finite guide, or
-            invalid ``tol`` / ``max_iter``.
+            invalid ``tol`` / ``max_iter`` / ``d_max``.
 
     Shape:
         - guide: :math:`(B, 1, H, W)`
@@ -271,6 +286,7 @@ def poisson_prior(
     if mask is not None:
         check_mask(mask, sparse, "sparse")
     iters = _check_solver_options(tol, max_iter, sync_free)
+    d_max = _check_d_max(d_max)
     if not sync_free:
         check_finite(guide, "guide")
     elif _host_reads_allowed(guide.device):
@@ -293,20 +309,20 @@ def poisson_prior(
     if sync_free:
         out = _sync_free_solve(g / unit, s_clean / unit, anchors, zero, tol, iters, work, return_info)
         if return_info:
-            return (out[0] * unit).to(work), out[1]
-        return (out * unit).to(work)
+            return _in_range((out[0] * unit).to(work), d_max), out[1]
+        return _in_range((out * unit).to(work), d_max)
     if not bool(anchors.any()):
-        out = g.clone()
+        out = _in_range(g.clone().to(work), d_max)
         info = PoissonInfo(
             torch.zeros(b, dtype=torch.int64, device=g.device),
             torch.zeros(b, dtype=work, device=g.device),
             torch.ones(b, dtype=torch.bool, device=g.device),
         )
-        return (out.to(work), info) if return_info else out.to(work)
+        return (out, info) if return_info else out
     unknown, rhs = _system(g / unit, s_clean / unit, anchors, zero)
     solve = _solve_untraced if torch.compiler.is_compiling() else _solve
     x, iterations, residual, converged = solve(rhs, unknown, work, tol, iters, _check_every(g.device))
-    out = torch.where(anchors, s_clean, g + x * unit).to(work)
+    out = _in_range(torch.where(anchors, s_clean, g + x * unit).to(work), d_max)
     if not torch.compiler.is_compiling() and not bool(converged.all()):
         failed = (~converged).nonzero().flatten().tolist()
         warnings.warn(
@@ -318,6 +334,11 @@ def poisson_prior(
     if return_info:
         return out, PoissonInfo(iterations, residual, converged)
     return out
+
+
+def _in_range(out: torch.Tensor, d_max: float | None) -> torch.Tensor:
+    """The prior within ``[0, d_max]`` when ``d_max`` is given (every anchor already is)."""
+    return out if d_max is None else out.clamp(0.0, d_max)
 
 
 def _system(g: torch.Tensor, s_clean: torch.Tensor, anchors: torch.Tensor, zero: torch.Tensor):

@@ -7,13 +7,14 @@ import warnings
 import torch
 from torch import nn
 
-from oasis_modules._checks import check_positive
+from oasis_modules._checks import check_depth_map
 from oasis_modules.alignment import _FAR_FACTOR, _SPACES, _to_metric, align_scale_shift
 from oasis_modules.anchors import TrustedAnchors
 from oasis_modules.poisson import (
     DEFAULT_MAX_ITER,
     DEFAULT_SYNC_FREE_ITER,
     _anchors,
+    _check_d_max,
     _check_solver_options,
     poisson_prior,
 )
@@ -85,11 +86,11 @@ class PoissonPrior(nn.Module):
             raise TypeError(f"anchor_filter must be a TrustedAnchors or None, got {type(anchor_filter).__name__}.")
         if space not in _SPACES:
             raise ValueError(f"space must be one of {_SPACES}, got {space!r}.")
-        check_positive(d_max, "d_max")
+        d_max = _check_d_max(d_max)
         _check_solver_options(tol, max_iter, sync_free)
         self.space = space
         self.robust = bool(robust)
-        self.d_max = None if d_max is None else float(d_max)
+        self.d_max = d_max
         self.tol = float(tol)
         self.max_iter = max_iter
         self.sync_free = bool(sync_free)
@@ -104,15 +105,15 @@ class PoissonPrior(nn.Module):
         return_aligned: bool = False,
     ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         """Return the prior ``P`` (and, with ``return_aligned=True``, the aligned monocular map ``E``)."""
+        check_depth_map(relative, "relative")  # the solve needs 3x3 pixels: say so of the caller's map
         if self.anchor_filter is not None:
             trusted = self.anchor_filter(sparse)
             mask = trusted if mask is None else mask & trusted
         aligned = self._align(relative, sparse, mask)
+        # with d_max, poisson_prior clamps to [0, d_max]: the solution can overshoot near a strong guide edge
         prior = poisson_prior(
             aligned, sparse, mask, tol=self.tol, max_iter=self.max_iter, sync_free=self.sync_free, d_max=self.d_max
         )
-        if self.d_max is not None:  # the solution can overshoot the anchors' range near a strong guide edge
-            prior = prior.clamp(0.0, self.d_max)
         return (prior, aligned) if return_aligned else prior
 
     def _align(self, relative: torch.Tensor, sparse: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:

@@ -10,6 +10,7 @@ from torch import nn
 from torch.nn import functional as nnf
 
 from oasis_modules import _checks as chk
+from oasis_modules import poisson as _poisson
 from oasis_modules.hyperbolic import _arcosh1p, _ball_factor, _no_autocast, expmap0
 
 __all__ = ["HyperbolicAffinityRefiner", "RefinerExtras"]
@@ -72,6 +73,10 @@ class HyperbolicAffinityRefiner(nn.Module):
     device, under ``torch.compile``, and exports with ``torch.export`` and to ONNX. The distances and the propagation
     are computed in float32 (float64 for a float64 module) also under autocast.
 
+    ``forward`` refuses non-finite ``features`` or ``init`` (one NaN would spread through the propagation): one host
+    read per call, skipped while ``torch.compile`` traces or a CUDA graph is captured, and when the attribute
+    ``check_values`` is ``False`` (:class:`~oasis_modules.OASISDC` checks its own inputs and turns it off).
+
     Args:
         feature_channels: ``C``, channels of the guidance features.
         kernel_sizes: distinct odd window sizes.
@@ -124,6 +129,7 @@ class HyperbolicAffinityRefiner(nn.Module):
         curvature_init = chk.positive_float(curvature_init, "curvature_init")
         tau_init = chk.positive_float(tau_init, "tau_init")
         self.alpha_init = chk.open_unit(alpha_init, "alpha_init")
+        self.check_values = True
         if curvature_init <= _CURVATURE_MIN:
             raise ValueError(f"curvature_init must be above {_CURVATURE_MIN}, got {curvature_init!r}.")
         if tau_init <= _TAU_MIN:
@@ -165,6 +171,8 @@ class HyperbolicAffinityRefiner(nn.Module):
         chk.tensor_4d(sparse, "sparse", 1)
         chk.same_grid(features, init, "features", "init")
         chk.same_grid(features, sparse, "features", "sparse")
+        if self.check_values and _poisson._host_reads_allowed(features.device):  # one host read, never when captured
+            chk.check_finite_all({"features": features, "init": init})
 
     def affinity(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The combined kernel ``W`` ``(B, n^2, H, W)`` and the gates ``(B, K, H, W)`` for guidance ``features``."""

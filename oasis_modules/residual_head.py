@@ -91,9 +91,9 @@ class ResidualHead(nn.Module):
     outputs cropped back.
 
     ``forward`` and ``encode`` refuse a non-finite ``image``, ``prior`` or ``relative`` (one NaN pixel would make the
-    whole output NaN): one host read per call, skipped while ``torch.compile`` traces or a CUDA graph is captured,
-    and when the attribute ``check_values`` is ``False`` (:class:`~oasis_modules.OASISDC` checks its own inputs and
-    turns it off).
+    whole output NaN) and an ``image`` outside ``[0, 1]`` (beyond a slack of 1e-3: a 0-255 image): one host read
+    per call, skipped while ``torch.compile`` traces or a CUDA graph is captured, and when the attribute
+    ``check_values`` is ``False`` (:class:`~oasis_modules.OASISDC` checks its own inputs and turns it off).
 
     Args:
         in_image_channels: channels of the image (3 for RGB, 1 for grey).
@@ -160,7 +160,7 @@ class ResidualHead(nn.Module):
         for name, x in (("prior", prior), ("relative", relative), ("mask", mask)):
             chk.same_grid(image, x, "image", name)
         if self.check_values and _poisson._host_reads_allowed(image.device):
-            chk.check_finite_all({"image": image, "prior": prior, "relative": relative})
+            chk.check_finite_all({"image": image, "prior": prior, "relative": relative}, unit_range="image")
 
     def encode(
         self, image: torch.Tensor, prior: torch.Tensor, relative: torch.Tensor, mask: torch.Tensor

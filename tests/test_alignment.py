@@ -337,7 +337,7 @@ def test_bad_inputs():
     x = torch.rand(1, 1, 6, 6) + 1
     with pytest.raises(ValueError, match="space must be one of"):
         align_scale_shift(x, x, space="log")
-    with pytest.raises(ValueError, match="d_max must be a positive number, got -1"):
+    with pytest.raises(ValueError, match="d_max must be None or a finite number above 0.001, got -1"):
         align_scale_shift(x, x, d_max=-1)
     with pytest.raises(ValueError, match=r"relative has shape \(1, 1, 6, 6\), sparse has shape \(1, 1, 6, 5\)"):
         align_scale_shift(x, x[..., :5])

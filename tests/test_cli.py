@@ -2,6 +2,7 @@ import subprocess
 import sys
 
 import cv2
+import pytest
 
 from lightning_app.cli import main
 
@@ -36,3 +37,111 @@ def test_version_overview_and_typo_tip(capsys):
     assert main(["fitt"]) == 2
     err = capsys.readouterr().err
     assert "did you mean `oasis-dc fit`?" in err and "oasis-dc fit --help" in err and len(err.splitlines()) == 1
+
+
+# ---------------------------------------------------------------- issue 14: help speed, extras, threads
+
+
+def _python(code: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    """Run ``code`` in a fresh interpreter (nothing imported yet), from the repository root."""
+    import os
+    from pathlib import Path
+
+    full_env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"} | (env or {})
+    root = Path(__file__).resolve().parents[1]
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=full_env, cwd=root)
+
+
+_RUN_MAIN = """
+import sys
+{before}
+from lightning_app.cli import main
+try:
+    code = main({argv!r})
+except SystemExit as exit_:
+    code = exit_.code
+print("exit", code, "torch imported:", "torch" in sys.modules, flush=True)
+{after}
+"""
+
+
+_LIGHT_COMMANDS = ("complete", "evaluate", "fewshot", "demo", "convert-weights", "precompute-mde")
+
+
+@pytest.mark.parametrize("argv", [["--version"], *([c, "--help"] for c in _LIGHT_COMMANDS)], ids=" ".join)
+def test_help_and_version_do_not_import_torch(argv):
+    proc = _python(_RUN_MAIN.format(before="", argv=argv, after=""))
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.splitlines()[-1] == "exit 0 torch imported: False", proc.stdout[-2000:]
+    if argv == ["--help"] or argv[-1] == "--help":
+        assert "usage: oasis-dc" in proc.stdout
+
+
+def test_version_comes_from_the_installed_metadata_and_falls_back_to_the_source(monkeypatch):
+    import importlib.metadata
+
+    from lightning_app import cli
+    from oasis_modules import __version__
+
+    assert cli._version() == importlib.metadata.version("oasis-dc") == __version__
+
+    def missing(name):
+        raise importlib.metadata.PackageNotFoundError(name)
+
+    monkeypatch.setattr(importlib.metadata, "version", missing)
+    assert cli._version() == __version__
+
+
+def test_a_missing_extra_is_one_line_naming_it_and_exit_2(tmp_path):
+    (tmp_path / "nyu.mat").write_bytes(b"")  # never opened: h5py is missing first
+    argv = ["fit", "--config", "nyu_1shot", f"--data.root={tmp_path / 'nyu.mat'}", "--data.relative=null",
+            "--data.dataset_args={split_file: null, num_samples: 500}",
+            f"--trainer.default_root_dir={tmp_path}"]  # fmt: skip
+    proc = _python(_RUN_MAIN.format(before="sys.modules['h5py'] = None  # as if not installed", argv=argv, after=""))
+    err = [line for line in proc.stderr.splitlines() if "error" in line.lower()]  # Lightning logs its set-up too
+    assert proc.stdout.splitlines()[-1].startswith("exit 2 "), proc.stdout[-2000:] + proc.stderr[-3000:]
+    assert len(err) == 1 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    assert err[0] == proc.stderr.strip().splitlines()[-1] and err[0].startswith("oasis-dc fit: error: ")
+    assert "pip install 'oasis-dc[nyu]'" in err[0] and "h5py" in err[0]
+
+
+def test_only_an_import_error_that_names_an_extra_is_a_user_error(monkeypatch, capsys):
+    from lightning_app import cli
+
+    def extra(argv):
+        raise ImportError("reading X needs h5py, in the 'nyu' extra: pip install 'oasis-dc[nyu]'")
+
+    def bug(argv):
+        raise ImportError("cannot import name 'foo' from 'oasis_modules'")
+
+    monkeypatch.setitem(cli._COMMANDS, "complete", (extra, ""))
+    assert cli.main(["complete"]) == 2
+    assert capsys.readouterr().err.count("\n") == 1
+    monkeypatch.setitem(cli._COMMANDS, "complete", (bug, ""))
+    with pytest.raises(ImportError, match="cannot import name"):  # a bug keeps its traceback
+        cli.main(["complete"])
+
+
+@pytest.mark.parametrize(("omp", "threads"), [(None, 1), ("2", 2)])
+def test_one_torch_thread_unless_omp_num_threads_says_otherwise(omp, threads):
+    after = "import torch; print('threads', torch.get_num_threads())"
+    env = {} if omp is None else {"OMP_NUM_THREADS": omp}
+    proc = _python(_RUN_MAIN.format(before="", argv=["complete"], after=after), env=env)  # exits 2: no options
+    assert proc.stdout.splitlines()[-2].startswith("exit 2 "), proc.stdout + proc.stderr[-2000:]
+    assert proc.stdout.splitlines()[-1] == f"threads {threads}"
+
+
+def test_help_shows_the_defaults(capsys):
+    def help_of(command):
+        with pytest.raises(SystemExit):
+            main([command, "--help"])
+        return " ".join(capsys.readouterr().out.split())
+
+    complete = help_of("complete")
+    assert "largest depth in metres (default: 80.0)" in complete
+    assert "NYU 1000) (default: 256.0)" in complete and "(default: None)" not in complete
+    evaluate = help_of("evaluate")
+    assert "(default: outputs/evaluate)" in evaluate and "(default: None)" not in evaluate
+    assert "(default: 80.0)" in evaluate
+    assert "output folder (created) (default: outputs/demo)" in help_of("demo")
+    assert "--input-size" in help_of("precompute-mde")

@@ -212,3 +212,205 @@ def test_evaluate_on_the_shared_kitti_layout(tmp_path):
     per_frame = json.loads((out / "per_frame.json").read_text())
     assert [row["key"] for row in per_frame] == ["0000000005", "0000000082"]
     assert all(row["points"] > 1000 for row in per_frame)
+
+
+# ---------------------------------------------------------------- issue 13: bad maps, bad counts, bad options
+
+
+def _with_maps(root: Path, frames: int = 3) -> Path:
+    """``_folder`` plus a relative/ folder of good maps (the scene's disparity) for every frame."""
+    data = _folder(root, frames=frames)
+    (data / "relative").mkdir()
+    for i in range(frames):
+        _, gt, _ = _scene(40, 56, seed=i)
+        np.save(data / "relative" / f"f{i}.npy", (1.0 / gt).astype(np.float32))
+    return data
+
+
+def _spoil_maps(data: Path) -> None:
+    """Frame f0's map gets one NaN, frame f2's .npy is cut short; f1 stays good."""
+    bad = np.load(data / "relative" / "f0.npy")
+    bad[3, 4] = np.nan
+    np.save(data / "relative" / "f0.npy", bad)
+    path = data / "relative" / "f2.npy"
+    path.write_bytes(path.read_bytes()[:300])
+
+
+def test_evaluate_skip_covers_a_nan_map_and_a_truncated_map_file(tmp_path, capsys):
+    data = _with_maps(tmp_path / "data")
+    _spoil_maps(data)
+    out = tmp_path / "eval"
+    assert main(["evaluate", "--data", str(data), "--on-error", "skip", "--out", str(out)]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert "Poisson prior (training-free)" in results and all(r["frames"] == 1 for r in results.values())
+    table = (out / "table.md").read_text()
+    assert "Skipped 2 frame(s) (--on-error skip): f0: " in table and "NaN" in table
+    assert "f2: " in table and "truncated" in table and str(data / "relative" / "f2.npy") in table
+    err = _one_line_error(capsys, ["evaluate", "--data", str(data), "--out", str(out)])  # stop: names the file
+    assert str(data / "relative" / "f0.npy") in err and "NaN" in err
+
+
+def test_evaluate_refuses_to_draw_as_many_points_as_the_ground_truth_has(tmp_path, capsys):
+    data = _folder(tmp_path / "data", frames=2, dirs=("rgb", None, "gt"))  # 40 x 56 = 2240 valid pixels each
+    out = tmp_path / "eval"
+    argv = ["evaluate", "--data", str(data), "--out", str(out), "--sample-points"]
+    err = _one_line_error(capsys, [*argv, "100000000"])
+    assert "frame 'f0'" in err and "--sample-points 100000000" in err and "2240 valid ground-truth pixels" in err
+    assert "2240 valid" in _one_line_error(capsys, [*argv, "2240"])
+    assert not out.exists()
+    assert main([*argv, "2239"]) == 0  # one pixel left out: allowed (the rule is "fewer than the valid pixels")
+    err = _one_line_error(capsys, [*argv, "5000", "--on-error", "skip"])  # every frame skipped: nothing to report
+    assert "no frame of" in err and "2 skipped" in err and "--sample-points 5000" in err
+
+
+@pytest.mark.parametrize(
+    ("extra", "expected"),
+    [
+        (["--limit", "0"], "--limit must be at least 1, got 0"),
+        (["--frames", "0"], "--frames must be at least 1, got 0"),
+        (["--depth-scale", "0"], "--depth-scale must be a positive number, got 0.0"),
+        (["--depth-scale", "nan"], "--depth-scale must be a positive number, got nan"),
+        (["--gt-depth-scale", "-1"], "--gt-depth-scale must be a positive number, got -1.0"),
+        (["--d-max", "inf"], "--d-max must be a positive number, got inf"),
+        (["--surrogate", "-1"], "--surrogate must be a number >= 0"),
+        (["--rgb-glob", "rgb_"], "--rgb-glob must be a file name with exactly one *"),
+        (["--gt-glob", "a*b*"], "--gt-glob must be a file name with exactly one *"),
+    ],
+)
+def test_evaluate_option_values_are_checked_by_their_names(tmp_path, capsys, extra, expected):
+    data = _folder(tmp_path / "data", frames=1)
+    err = _one_line_error(capsys, ["evaluate", "--data", str(data), "--out", str(tmp_path / "eval"), *extra])
+    assert expected in err and "depth_scale" not in err
+
+
+def test_evaluate_out_must_be_a_folder_it_can_write(tmp_path, capsys):
+    data = _folder(tmp_path / "data", frames=1)
+    (tmp_path / "r.npy").write_bytes(b"x")
+    err = _one_line_error(capsys, ["evaluate", "--data", str(data), "--out", str(tmp_path / "r.npy")])
+    assert "--out: expected a folder" in err and "got the file" in err and "r.npy" in err
+    err = _one_line_error(capsys, ["evaluate", "--data", str(data), "--out", str(tmp_path / "r.npy" / "x")])
+    assert "--out: cannot write" in err and "is a file, not a folder" in err
+
+
+# ---------------------------------------------------------------- issue 14: files paired by a name pattern
+
+
+def _nyu_layout(root: Path, frames=("00000", "00050")) -> Path:
+    """The shared NYU sample's layout: rgb/rgb_<n>.jpg and depth/sync_depth_<n>.png (millimetres)."""
+    (root / "rgb").mkdir(parents=True)
+    for i, n in enumerate(frames):
+        rgb, gt, _ = _scene(40, 56, seed=i)
+        assert cv2.imwrite(str(root / "rgb" / f"rgb_{n}.jpg"), rgb)
+        (root / "depth").mkdir(exist_ok=True)
+        assert cv2.imwrite(str(root / "depth" / f"sync_depth_{n}.png"), np.round(gt / 10 * 1000).astype(np.uint16))
+    return root
+
+
+def test_evaluate_pairs_files_by_name_patterns(tmp_path, capsys):
+    data = _nyu_layout(tmp_path / "nyu")
+    out = tmp_path / "eval"
+    base = ["evaluate", "--data", str(data), "--gt-dir", "depth", "--sample-points", "500", "--depth-scale", "1000",
+            "--d-max", "10", "--frames", "2", "--out", str(out)]  # fmt: skip
+    err = _one_line_error(capsys, base)  # the names differ: say which option pairs them
+    assert "no RGB image for" in err and "sync_depth_00000" in err and "--rgb-glob" in err
+    for globs in (["--rgb-glob", "rgb_*", "--gt-glob", "sync_depth_*"], ["--rgb-glob", "rgb_*.jpg",
+                                                                         "--gt-glob", "sync_depth_*.png"]):  # fmt: skip
+        assert main([*base, *globs]) == 0
+        per_frame = json.loads((out / "per_frame.json").read_text())
+        assert [row["key"] for row in per_frame] == ["00000", "00050"]
+        assert all(row["points"] == 500 for row in per_frame)
+        assert all(row["rmse_m"]["Laplace interpolation"] < 0.5 for row in per_frame)
+    err = _one_line_error(capsys, [*base, "--rgb-glob", "rgb_*.png", "--gt-glob", "sync_depth_*"])
+    assert "no RGB image for frame '00000'" in err and "'rgb_*.png'" in err
+
+
+def test_a_pattern_folder_reads_what_a_depth_folder_reads(tmp_path):
+    from lightning_app.evaluate import _pattern_folder
+    from oasis_modules.data import DepthFolder
+
+    data = _with_maps(tmp_path / "data", frames=2)
+    plain = DepthFolder(data, crop_size=(32, 48))
+    patterned = _pattern_folder(data, rgb_glob="*", sparse_glob="*.png", gt_glob="*", crop_size=(32, 48))
+    assert patterned.keys == plain.keys == ["f0", "f1"] and len(patterned) == 2
+    for i in range(2):
+        a, b = plain[i], patterned[i]
+        assert a.keys() == b.keys()
+        for k in ("image", "sparse", "gt", "relative"):
+            assert torch.equal(a[k], b[k]), k
+
+
+def test_files_by_frame_pairs_names_and_refuses_ambiguity(tmp_path):
+    from lightning_app.evaluate import _files_by_frame
+
+    for name in ("rgb_1.jpg", "rgb_2.png", "rgb_.png", "x_3.png", ".rgb_4.png"):
+        (tmp_path / name).touch()
+    (tmp_path / "seq").mkdir()
+    (tmp_path / "seq" / "rgb_5.jpg").touch()
+    found = _files_by_frame(tmp_path, "rgb_*", (".jpg", ".png"))
+    assert sorted(found) == ["1", "2", "seq/5"]  # an empty name, another prefix and hidden files are left out
+    assert sorted(_files_by_frame(tmp_path, "rgb_*.jpg", (".jpg", ".png"))) == ["1", "seq/5"]
+    (tmp_path / "rgb_1.png").touch()
+    with pytest.raises(ValueError, match="both give the frame '1'"):
+        _files_by_frame(tmp_path, "rgb_*", (".jpg", ".png"))
+
+
+NYU_SAMPLE = Path(__file__).resolve().parents[2] / "shared" / "data" / "nyu_v2" / "metric3d_demo"
+
+
+@pytest.mark.skipif(not NYU_SAMPLE.is_dir(), reason="../shared/data/nyu_v2 is absent")
+def test_evaluate_on_the_shared_nyu_sample(tmp_path):
+    out = tmp_path / "eval"
+    argv = ["evaluate", "--data", str(NYU_SAMPLE), "--gt-dir", "depth", "--rgb-glob", "rgb_*", "--gt-glob",
+            "sync_depth_*", "--sample-points", "500", "--depth-scale", "1000", "--d-max", "10", "--frames", "3",
+            "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    per_frame = json.loads((out / "per_frame.json").read_text())
+    assert [row["key"] for row in per_frame] == ["00000", "00050", "00100"]
+    assert all(row["points"] == 500 for row in per_frame)
+    results = json.loads((out / "results.json").read_text())
+    assert list(results) == list(CLASSICAL_METHODS) and 0.1 < results["Laplace interpolation"]["rmse_m"] < 1.0
+
+
+# ---------------------------------------------------------------- complete: paths and non-finite results
+
+
+def _complete_inputs(tmp_path: Path) -> list[str]:
+    rgb, _, sparse = _scene(16, 20, seed=0)
+    cv2.imwrite(str(tmp_path / "rgb.png"), rgb)
+    _png(tmp_path / "sparse.png", sparse)
+    return ["complete", "--image", str(tmp_path / "rgb.png"), "--sparse", str(tmp_path / "sparse.png"),
+            "--method", "laplace"]  # fmt: skip
+
+
+def test_complete_names_the_option_of_a_folder_or_an_unwritable_output(tmp_path, capsys):
+    argv = _complete_inputs(tmp_path)
+    out = ["--out", str(tmp_path / "o.png")]
+    err = _one_line_error(capsys, [*argv, *out, "--image", str(tmp_path)])
+    assert err.startswith("oasis-dc complete: error: --image: expected an RGB image file, got the folder")
+    err = _one_line_error(capsys, [*argv, *out, "--sparse", str(tmp_path)])
+    assert "--sparse: expected a sparse-depth file" in err and "got the folder" in err
+    assert "--image: expected an RGB image file, but" in _one_line_error(capsys, [*argv, *out, "--image", "nope.png"])
+    err = _one_line_error(capsys, [*argv, "--out", str(tmp_path)])
+    assert "--out: expected the output PNG's file name, got the folder" in err
+    err = _one_line_error(capsys, [*argv, "--out", str(tmp_path / "rgb.png" / "o.png")])
+    assert "--out: cannot write" in err and "is a file, not a folder" in err
+    assert not list(tmp_path.glob("**/.*.tmp"))
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs /proc, a place no file can be created in")
+def test_complete_names_out_not_the_hidden_temporary_when_the_write_fails(tmp_path, capsys):
+    err = _one_line_error(capsys, [*_complete_inputs(tmp_path), "--out", "/proc/oasis_dc_test.png"])
+    assert "--out" in err and "'/proc/oasis_dc_test.png'" in err and ".tmp" not in err
+
+
+def test_complete_refuses_a_non_finite_result_and_writes_nothing(tmp_path, capsys, monkeypatch):
+    import lightning_app.complete as complete
+
+    def nan_model(image, sparse, relative, **kwargs):  # what a checkpoint with NaN weights gives
+        return torch.full_like(sparse, float("nan"))
+
+    monkeypatch.setattr(complete, "complete_frame", nan_model)
+    out = tmp_path / "o.png"
+    err = _one_line_error(capsys, [*_complete_inputs(tmp_path), "--out", str(out)])
+    assert str(out) in err and "320 NaN or infinite value(s) of 320 pixels" in err
+    assert not out.exists() and not out.with_name("o_preview.png").exists()

@@ -142,3 +142,42 @@ def test_predict_help_lists_the_writer_options(capsys):
     assert exit_.value.code == 0
     out = capsys.readouterr().out
     assert "--writer.output_dir" in out and "--writer.overwrite" in out
+
+
+# ---------------------------------------------------------------- issue 13: never a silent all-zero map
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_write_depth_png_refuses_a_non_finite_depth_naming_the_file_and_the_count(tmp_path, bad):
+    import numpy as np
+
+    from lightning_app.writer import write_depth_png
+
+    depth = np.full((4, 5), 2.0, np.float32)
+    depth[1, 2] = depth[3, 4] = bad
+    target = tmp_path / "d.png"
+    with pytest.raises(ValueError, match=r"d\.png'.* 2 NaN or infinite value\(s\) of 20 pixels"):
+        write_depth_png(target, depth)
+    assert not target.exists() and not list(tmp_path.iterdir())  # no file, no temporary
+
+
+def test_write_depth_png_writes_negative_and_zero_depths_as_missing(tmp_path):
+    import cv2
+    import numpy as np
+
+    from lightning_app.writer import write_depth_png
+
+    path = write_depth_png(tmp_path / "d.png", np.array([[-1.0, 0.0, 1.5], [-1e-3, 2.0, 0.0]], np.float32))
+    assert cv2.imread(str(path), cv2.IMREAD_UNCHANGED).tolist() == [[0, 0, 384], [0, 512, 0]]
+
+
+def test_the_prediction_writer_refuses_a_nan_prediction(tmp_path):
+    import torch
+
+    from lightning_app.writer import DepthPredictionWriter
+
+    writer = DepthPredictionWriter(output_dir=str(tmp_path))
+    prediction = {"depth": torch.full((1, 1, 4, 5), float("nan")), "key": ["frame"]}
+    with pytest.raises(ValueError, match="frame.png'.* 20 NaN or infinite value"):
+        writer.write_on_batch_end(None, None, prediction, None, None, 0, 0)
+    assert not list(tmp_path.rglob("*.png"))

@@ -147,7 +147,8 @@ def test_split_file_errors(tmp_path):
     with pytest.raises(ValueError, match=r"needs split_file: the official 795/654 split is the splits.mat"):
         NYUv2DepthCompletion(tmp_path, "train")
     savemat(tmp_path / "zero.mat", {"trainNdxs": np.array([[0], [1]]), "testNdxs": np.array([[2]])})
-    with pytest.raises(ValueError, match=r"trainNdxs .* must be MATLAB 1-based indices in 1..3, got range \[0, 1\]"):
+    zero = r"trainNdxs .* must be MATLAB 1-based indices in 1..3, but 1 of its 2 values are not: \[0\]"
+    with pytest.raises(ValueError, match=zero):
         NYUv2DepthCompletion(tmp_path, "train", split_file=tmp_path / "zero.mat")
     savemat(tmp_path / "overlap.mat", {"trainNdxs": np.array([[1], [2]]), "testNdxs": np.array([[2]])})
     with pytest.raises(ValueError, match="overlap"):

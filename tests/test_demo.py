@@ -106,3 +106,41 @@ def test_demo_seeds_give_mean_and_std(tmp_path, capsys):
     assert row["rmse_m_std"] == pytest.approx(np.std(row["rmse_m_per_seed"], ddof=1))
     with pytest.raises(SystemExit):
         demo.main(["--fast", "--seed", "0", "--seeds", "1", "2", "--out", str(tmp_path)])
+
+
+def test_demo_fine_tuning_prints_a_flushed_step_counter(fast_run):
+    _, text, flushes = fast_run
+    assert flushes and all(flushes)  # the counter's lines are flushed as the phase lines
+    for total in (10, 20):  # --fast: 10 steps at 1 shot, 20 at 10 shots; a line every 10 % of them
+        steps = [int(k) for k in re.findall(rf"^ +step (\d+)/{total} \(\d+ %\), \d+ s$", text, flags=re.M)]
+        assert steps == list(range(total // 10, total + 1, total // 10)), text
+
+
+def test_step_counter_prints_every_tenth_and_stops_with_its_block():
+    import torch
+
+    lines = []
+    model = torch.nn.Linear(2, 1)
+    optimizer = torch.optim.SGD(model.parameters(), lr=0.1)
+    with demo._StepCounter(600, lines.append).counting():
+        for _ in range(600):
+            optimizer.step()
+    assert [line.split()[1] for line in lines] == [f"{k}/600" for k in range(60, 601, 60)]
+    assert lines[-1].startswith("      step 600/600 (100 %), ")
+    optimizer.step()  # the hook is gone with the block
+    assert len(lines) == 10
+    short = []
+    with demo._StepCounter(3, short.append).counting():
+        for _ in range(5):  # more steps than announced: no line past the total
+            optimizer.step()
+    assert [line.split()[1] for line in short] == ["1/3", "2/3", "3/3"]
+
+
+def test_demo_out_must_be_a_folder(tmp_path, capsys):
+    from lightning_app.cli import main
+
+    (tmp_path / "r.npy").write_bytes(b"x")
+    assert main(["demo", "--fast", "--out", str(tmp_path / "r.npy")]) == 2
+    (err,) = capsys.readouterr().err.strip().splitlines()
+    assert err.startswith("oasis-dc demo: error: --out: expected a folder") and "got the file" in err
+    assert "Errno" not in err

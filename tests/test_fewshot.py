@@ -175,9 +175,107 @@ def test_fewshot_table_says_n_a_for_one_seed_and_resume_is_keyed_on_overrides(tm
 
     monkeypatch.setattr(fewshot, "_run_one", fake_run)
     monkeypatch.setattr(fewshot, "_config_for", lambda prefix, regime: Path("x.yaml"))
+    monkeypatch.setattr(fewshot, "_check_overrides", lambda configs, overrides: None)
     args = ["--config", "synthetic_street", "--seeds", "1", "--shots", "1", "--out", str(tmp_path)]
     assert fewshot.fewshot_main(args) == 0 and len(calls) == 1
     assert fewshot.fewshot_main(args) == 0 and len(calls) == 1  # resumed: same overrides, nothing to run
-    with pytest.raises(SystemExit):
+    with pytest.raises(ValueError, match=r"--out .* holds runs made with other overrides"):
         fewshot.fewshot_main([*args, "--model.lr=0.1"])  # other overrides would silently keep the old rows
-    assert "holds runs made with other overrides" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------------------- pass-through options
+def _fewshot_without_runs(monkeypatch):
+    """``lightning_app.fewshot`` whose runs are recorded instead of trained (the option checks stay real)."""
+    import lightning_app.fewshot as fewshot
+
+    calls = []
+
+    def fake_run(config, regime, seed, out, overrides):
+        calls.append(list(overrides))
+        return {"regime": regime, "seed": str(seed), "test/rmse_mm": "1000"}
+
+    monkeypatch.setattr(fewshot, "_run_one", fake_run)
+    return fewshot, calls
+
+
+@pytest.mark.parametrize(
+    ("option", "named"),
+    [
+        ("--trainer.max_stepz=2", "did you mean --trainer.max_steps?"),
+        ("--model.schedule=linear", "'onecycle', 'cosine', 'constant'"),
+        ("--data.dataset_args={hieght: 3}", "did you mean 'height'?"),
+    ],
+)
+def test_fewshot_checks_the_pass_through_options_before_the_first_run(tmp_path, monkeypatch, capsys, option, named):
+    from lightning_app.cli import main
+
+    _, calls = _fewshot_without_runs(monkeypatch)
+    argv = ["fewshot", "--config", "synthetic_street", "--seeds", "0", "--shots", "1", "10", "--out", str(tmp_path),
+            "--trainer.max_steps", "2", option]  # fmt: skip
+    assert main(argv) == 2
+    out, err = capsys.readouterr()
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("oasis-dc fewshot: error: pass-through option "), err
+    assert option in lines[0] and named in lines[0] and "`oasis-dc fit --help`" in lines[0]
+    assert "usage:" not in err and "[fewshot]" not in out and not calls  # before the first run
+    assert not (tmp_path / "results.csv").exists()
+
+
+def test_fewshot_refuses_a_stray_value_and_the_options_that_print_and_exit(tmp_path, monkeypatch, capsys):
+    from lightning_app.cli import main
+
+    _, calls = _fewshot_without_runs(monkeypatch)
+    base = ["fewshot", "--config", "synthetic_street", "--seeds", "0", "--shots", "1", "--out", str(tmp_path)]
+    for extra, named in ((["--sequence", "stray"], "unrecognised argument 'stray'"),
+                         (["--print_config"], "--print_config does not pass through"),
+                         (["--model.model.help", "OASISDC"], "--model.model.help does not pass through")):  # fmt: skip
+        assert main([*base, *extra]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and named in err[0], err
+    assert not calls
+
+
+def test_fewshot_takes_the_space_form_and_resumes_whatever_the_order(tmp_path, monkeypatch, capsys):
+    from lightning_app.cli import main
+
+    fewshot, calls = _fewshot_without_runs(monkeypatch)
+    base = ["fewshot", "--config", "synthetic_street", "--seeds", "0", "--shots", "1", "--out", str(tmp_path)]
+    # the README's form: --data.root /data/kitti (a value after a space), beside --key=value
+    assert main([*base, "--data.root", "/data/kitti", "--trainer.max_steps=2", "--model.lr", "0.001"]) == 0
+    assert calls == [["--data.root=/data/kitti", "--trainer.max_steps=2", "--model.lr=0.001"]]
+    capsys.readouterr()
+    # the same overrides in another order and form: resumed, nothing runs
+    assert main([*base, "--model.lr=0.001", "--trainer.max_steps", "2", "--data.root=/data/kitti"]) == 0
+    assert len(calls) == 1 and "done already, skipped" in capsys.readouterr().out
+    # other overrides: refused, naming --out
+    assert main([*base, "--model.lr=0.002", "--trainer.max_steps=2", "--data.root=/data/kitti"]) == 2
+    err = capsys.readouterr().err
+    assert "--out" in err and "holds runs made with other overrides" in err and len(calls) == 1
+
+
+def test_normalised_overrides_and_their_order_free_key():
+    from lightning_app.fewshot import normalise_overrides, overrides_key
+
+    assert normalise_overrides(["--data.root", "/d", "--model.lr", "-1e-3", "--x=1", "--data.relative"]) == [
+        "--data.root=/d", "--model.lr=-1e-3", "--x=1", "--data.relative"]  # fmt: skip
+    a = ["--trainer.max_steps=9", "--model.lr=1", "--data.root=/d"]
+    assert overrides_key(a) == overrides_key(a[::-1]) == "--data.root=/d --model.lr=1 --trainer.max_steps=9"
+    # the order of options on one key, or on a key and one inside it, is what fit gets: it stays
+    assert overrides_key(["--model.lr=2", "--model.lr=1"]) != overrides_key(["--model.lr=1", "--model.lr=2"])
+    nested = ["--data.dataset_args={size: 3}", "--data.dataset_args.height=48"]
+    assert overrides_key(nested) != overrides_key(nested[::-1])
+    assert overrides_key([*nested, "--model.lr=1"]) == overrides_key(["--model.lr=1", *nested])
+
+
+def test_fewshot_help_imports_neither_torch_nor_lightning():
+    code = (
+        "import sys\n"
+        "from lightning_app.fewshot import build_parser\n"
+        "text = ' '.join(build_parser().format_help().split())\n"
+        "assert 'pass through' in text and 'oasis-dc fit --help' in text, text\n"
+        "heavy = sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'lightning', 'jsonargparse'))\n"
+        "assert not heavy, heavy\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(HERE.parent)}
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]

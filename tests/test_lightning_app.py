@@ -1,5 +1,6 @@
 import csv
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -324,3 +325,127 @@ def test_evaluate_oracle_surrogate_is_labelled(tmp_path, capsys):
     assert "| 1.00 |" in table  # the ratio column still refers to the (oracle) prior
     with pytest.raises(SystemExit):
         main(["evaluate", "--data", str(tmp_path / "data"), "--surrogate-source", "gt", "--out", str(out)])
+
+
+# --------------------------------------------------------------------------------------- the user's first hour
+@pytest.fixture
+def not_checkpoints(tmp_path):
+    """A Depth Anything-style state dict, random bytes, and a missing file: none is a checkpoint of oasis-dc fit."""
+    torch.save({"pretrained.blocks.0.weight": torch.zeros(2), "depth_head.bias": torch.zeros(1)}, tmp_path / "da.pth")
+    (tmp_path / "garbage.ckpt").write_bytes(np.random.default_rng(0).bytes(4096))
+    return {
+        "da.pth": "a state dict of 2 tensors in the layout of Depth Anything V2 weights",
+        "garbage.ckpt": "could not be read as a PyTorch checkpoint",
+        "missing.ckpt": "does not exist or is not a file",
+    }
+
+
+@pytest.mark.parametrize("command", ["fit", "validate", "test", "predict"])
+def test_a_ckpt_path_that_is_no_fit_checkpoint_is_one_line_before_any_trainer(tmp_path, capsys, command,
+                                                                               not_checkpoints):  # fmt: skip
+    runs = tmp_path / "runs"
+    lines = {}
+    for name, what in not_checkpoints.items():
+        code = main([command, "--config", "synthetic_street_1shot", TINY, f"--ckpt_path={tmp_path / name}",
+                     f"--trainer.default_root_dir={runs}"])  # fmt: skip
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1, err
+        assert err[0].startswith(f"oasis-dc {command}: error: --ckpt_path") and name in err[0] and what in err[0]
+        assert "weights_only" not in err[0] and "KeyError" not in err[0]
+        lines[name] = err[0]
+    assert "not a checkpoint of `oasis-dc fit`" in lines["da.pth"] and "precompute-mde --weights" in lines["da.pth"]
+    assert not runs.exists()  # no lightning_logs/version_N, no config.yaml: refused before the Trainer
+    with pytest.raises(ValueError, match="--ckpt_path"):
+        main([command, "--config", "synthetic_street_1shot", TINY, f"--ckpt_path={tmp_path / 'da.pth'}", "--debug"])
+
+
+def test_a_ckpt_path_of_oasis_dc_fit_still_passes(fitted):
+    from lightning_app.train_cli import check_ckpt_path
+
+    check_ckpt_path(next(p for p in _ckpts(fitted) if p.name == "last.ckpt"))
+    for name in (None, "last", "best"):  # Lightning resolves these itself
+        check_ckpt_path(name)
+
+
+_ROLES = re.compile(r":(class|func|data|meth|attr|mod|obj|ref|paramref|exc):`")
+
+
+@pytest.mark.parametrize("command", ["fit", "validate", "test", "predict"])
+def test_the_help_of_the_lightning_commands_has_no_rest_markup(capsys, command):
+    with pytest.raises(SystemExit) as exit_info:
+        main([command, "--help"])
+    text = capsys.readouterr().out
+    assert exit_info.value.code == 0 and "--model.anchor_filter" in text and "--trainer.max_steps" in text
+    assert "``" not in text and not _ROLES.search(text), [line for line in text.splitlines() if "`" in line][:5]
+    # the docstrings' words are kept
+    flat = " ".join(text.split())
+    assert "None builds OASISDC(d_max=d_max)" in flat and "give the model a TrustedAnchors" in flat
+
+
+def test_plain_text_of_rest_markup():
+    from lightning_app.train_cli import plain_text
+
+    assert (
+        plain_text(":class:`~oasis_modules.TrustedAnchors` and :func:`model_spec`") == "TrustedAnchors and model_spec"
+    )
+    assert plain_text("after :data:`MAX_SKIPPED_IN_A_ROW` steps, ``None``") == "after MAX_SKIPPED_IN_A_ROW steps, None"
+    assert plain_text(":paramref:`~lightning.pytorch.trainer.trainer.Trainer.callbacks`") == "callbacks"
+    assert plain_text(":ref:`the CLI docs <lightning-cli>`, :py:meth:`a.b`") == "the CLI docs, a.b"
+    assert (
+        plain_text("`Semantics <https://x.org/a.html#id3>`_ and `N`") == "Semantics (https://x.org/a.html#id3) and `N`"
+    )
+
+
+_NOISE = ("litlogger", "LeafSpec", "Total length of `list` across ranks is zero", "The dirpath has changed")
+
+
+def test_a_tiny_run_is_free_of_harmless_lightning_noise(tmp_path):
+    # fit a 1-shot (an empty validation list), then validate and predict from its checkpoint in another folder
+    script = (
+        "import sys\n"
+        "from lightning_app.cli import main\n"
+        "tiny, root = sys.argv[1], sys.argv[2]\n"
+        "q = ['--trainer.enable_progress_bar=false', '--trainer.enable_model_summary=false']\n"
+        "base = ['--config', 'synthetic_street_1shot', tiny, *q]\n"
+        "assert main(['fit', *base, '--trainer.max_steps=2', '--data.steps_per_epoch=2',\n"
+        "             '--trainer.log_every_n_steps=1', f'--trainer.default_root_dir={root}/fit']) == 0\n"
+        "ckpt = f'{root}/fit/lightning_logs/version_0/checkpoints/last.ckpt'\n"
+        "for command in ('validate', 'predict'):\n"
+        "    assert main([command, *base, f'--ckpt_path={ckpt}', f'--trainer.default_root_dir={root}/eval']) == 0\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-c", script, TINY, str(tmp_path)], capture_output=True, text=True,
+                          timeout=600, env=env, cwd=tmp_path)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "Restoring states from the checkpoint" in proc.stderr  # Lightning's own lines are still there
+    assert not [n for n in _NOISE if n in proc.stderr], proc.stderr[-3000:]
+
+
+@pytest.mark.parametrize(
+    ("options", "expected"),
+    [
+        (["--config", "synthetic_street_1shot", "--data.dataset_args={hieght: 3}"],
+         "--data.dataset_args of dataset 'synthetic' has 'hieght', which SyntheticDepthCompletion does not take "
+         "(did you mean 'height'?)"),
+        (["--config", "synthetic_street_1shot", "--data.dataset_args.widht=3"], "(did you mean 'width'?)"),
+        (["--config", "kitti_1shot", "--data.dataset_args={raw_rot: /x}"],
+         "--data.dataset_args of dataset 'kitti' has 'raw_rot', which KITTIDepthCompletion does not take "
+         "(did you mean 'raw_root'?)"),
+        (["--config", "synthetic_street_1shot", "--data.dataset_args={height: abc}"],
+         "--data.dataset_args of dataset 'synthetic': height='abc' is not a valid height (expected int | None)"),
+    ],
+)  # fmt: skip
+def test_a_dataset_args_typo_is_one_short_line_naming_the_dataset(capsys, options, expected):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["fit", *options, "--print_config"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exit_info.value.code == 2 and len(err) == 1 and expected in err[0], err
+    assert "Subtypes" not in err[0] and "NoneType" not in err[0] and len(err[0]) < 400
+
+
+def test_a_dataset_args_typo_in_a_yaml_config_names_the_dataset(tmp_path, capsys):
+    (tmp_path / "mine.yaml").write_text("data:\n  dataset: nyu\n  root: /data/nyu\n  dataset_args: {num_sample: 3}\n")
+    with pytest.raises(SystemExit):
+        main(["fit", "--config", "synthetic_street_1shot", "--config", str(tmp_path / "mine.yaml"), "--print_config"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "dataset 'nyu'" in err[0] and "did you mean 'num_samples'?" in err[0], err

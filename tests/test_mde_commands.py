@@ -10,6 +10,7 @@ from _mde_helpers import random_model
 
 import lightning_app.mde_commands as commands
 from lightning_app.cli import main
+from oasis_modules import mde
 from oasis_modules.mde import MANIFEST_NAME, PrecomputedSource, load_depth_anything_v2, read_map
 
 KITTI_IMAGE = pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "kitti_dc" / "image"
@@ -50,10 +51,10 @@ def test_convert_weights_writes_a_loadable_file_and_keeps_an_existing_one(weight
     assert "encoder vits, kind relative" in capsys.readouterr().out
     assert load_depth_anything_v2(dst).encoder == "vits"
     before = dst.read_bytes()
-    assert _run("convert-weights", weights, dst) == 1
+    assert _run("convert-weights", weights, dst) == 2  # a user error: exit status 2, as every command
     assert "exists; pass overwrite=True (--overwrite)" in capsys.readouterr().err
     assert dst.read_bytes() == before
-    assert _run("convert-weights", tmp_path / "missing.pth", tmp_path / "x.safetensors") == 1
+    assert _run("convert-weights", tmp_path / "missing.pth", tmp_path / "x.safetensors") == 2
     assert "does not exist" in capsys.readouterr().err
 
 
@@ -88,13 +89,13 @@ def test_resuming_with_other_settings_is_refused(weights, images, tmp_path, caps
     assert _run("precompute-mde", "--weights", weights, "--images", images, "--out", out, *FAST) == 0
     capsys.readouterr()
     args = ("--weights", weights, "--images", images, "--out", out, "--input-size", "42", "--no-progress")
-    assert _run("precompute-mde", *args) == 1
+    assert _run("precompute-mde", *args) == 2
     assert "holds maps made with other settings (input_size: 28 there, 42 now)" in capsys.readouterr().err
 
 
 def test_an_interrupted_run_leaves_only_whole_maps_and_finishes_later(weights, images, tmp_path, monkeypatch):
     out = tmp_path / "maps"
-    real_write, calls = commands.write_map, []
+    real_write, calls = mde.write_map, []
 
     def write_then_die(path, array, **kw):
         if calls:
@@ -102,11 +103,11 @@ def test_an_interrupted_run_leaves_only_whole_maps_and_finishes_later(weights, i
         calls.append(path)
         return real_write(path, array, **kw)
 
-    monkeypatch.setattr(commands, "write_map", write_then_die)
+    monkeypatch.setattr(mde, "write_map", write_then_die)
     with pytest.raises(KeyboardInterrupt):
         _run("precompute-mde", "--weights", weights, "--images", images, "--out", out, *FAST)
     assert sorted(p.name for p in out.iterdir()) == ["a.npy", MANIFEST_NAME]  # no partial or temporary file
-    monkeypatch.setattr(commands, "write_map", real_write)
+    monkeypatch.setattr(mde, "write_map", real_write)
     assert _run("precompute-mde", "--weights", weights, "--images", images, "--out", out, *FAST) == 0
     assert sorted(p.name for p in out.glob("*.npy")) == ["a.npy", "b.npy", "c.npy"]
 
@@ -132,7 +133,7 @@ def test_progress_bar_and_argument_errors(weights, images, tmp_path, capsys):
     with pytest.raises(SystemExit):
         _run("precompute-mde", "--weights", weights, "--images", images, "--out", tmp_path / "n", "--format", "png")
     assert "--format png needs a positive --png-scale" in capsys.readouterr().err
-    assert _run("precompute-mde", "--weights", weights, "--images", tmp_path / "none", "--out", tmp_path / "o") == 1
+    assert _run("precompute-mde", "--weights", weights, "--images", tmp_path / "none", "--out", tmp_path / "o") == 2
     assert "image folder" in capsys.readouterr().err and not (tmp_path / "o").exists()
 
 
@@ -145,3 +146,74 @@ def test_precompute_on_real_kitti_frames(weights, tmp_path):
     for path in maps:
         m = read_map(path)
         assert m.shape == (375, 1242) and np.isfinite(m).all() and m.min() >= 0
+
+
+# ---------------------------------------------------------------- issues 13 and 14: convert-weights, --out
+
+
+@pytest.fixture(scope="module")
+def metric_named(weights, tmp_path_factory):
+    """The random relative weights under an official metric file name: the name suggests a kind the file does not."""
+    path = tmp_path_factory.mktemp("named") / "depth_anything_v2_metric_hypersim_vits.safetensors"
+    path.write_bytes(weights.read_bytes())
+    return path
+
+
+def _recorded(path: pathlib.Path) -> dict:
+    with safetensors.safe_open(str(path), "pt") as f:
+        return f.metadata()
+
+
+def test_convert_weights_warns_in_one_clean_line_of_a_kind_guessed_from_the_name(metric_named, tmp_path, capsys):
+    dst = tmp_path / "guessed.safetensors"
+    assert _run("convert-weights", metric_named, dst) == 0
+    captured = capsys.readouterr()
+    (line,) = captured.err.strip().splitlines()
+    assert line.startswith("oasis-dc convert-weights: warning: ") and "the name suggests a metric model" in line
+    assert "--kind metric" in line and "UserWarning" not in line and ".py:" not in line
+    assert "kind unrecorded" in captured.out and "kind" not in _recorded(dst)
+
+
+def test_convert_weights_records_the_kind_the_user_states(metric_named, tmp_path, capsys):
+    dst = tmp_path / "stated.safetensors"
+    assert _run("convert-weights", metric_named, dst, "--kind", "metric") == 0
+    captured = capsys.readouterr()
+    assert "warning" not in captured.err and "kind metric" in captured.out
+    meta = _recorded(dst)
+    assert meta["kind"] == "metric" and float(meta["max_depth"]) == 20.0  # hypersim's range, from the name
+    with pytest.raises(ValueError, match="holds a metric model"):  # now a fact of the file, checked on loading
+        load_depth_anything_v2(dst, kind="relative")
+
+
+def test_the_cli_kinds_are_the_packages(capsys):
+    from oasis_modules.mde import KINDS
+
+    assert commands._KINDS == KINDS
+
+
+@pytest.mark.skipif(not pathlib.Path("/proc/self").is_dir(), reason="needs /proc, where no file can be created")
+def test_convert_weights_names_the_destination_not_the_hidden_temporary(weights, capsys):
+    assert _run("convert-weights", weights, "/proc/oasis_dc_test.safetensors") == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "dst: cannot write '/proc/oasis_dc_test.safetensors'" in line and ".tmp" not in line
+
+
+def test_precompute_out_must_be_a_folder(weights, images, tmp_path, capsys):
+    (tmp_path / "r.npy").write_bytes(b"x")
+    assert _run("precompute-mde", "--weights", weights, "--images", images, "--out", tmp_path / "r.npy", *FAST) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Errno" not in err
+    assert "--out: expected a folder for the maps" in err and "got the file" in err
+    assert _run("precompute-mde", "--weights", weights, "--images", tmp_path / "r.npy", "--out", tmp_path / "m") == 2
+    assert "--images: expected a folder of images, got the file" in capsys.readouterr().err
+    assert _run("precompute-mde", "--weights", tmp_path, "--images", images, "--out", tmp_path / "m") == 2
+    assert "--weights: expected a checkpoint file" in capsys.readouterr().err and not (tmp_path / "m").exists()
+    assert _run("convert-weights", weights, tmp_path) == 2
+    assert "dst: expected the .safetensors file to write, got the folder" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not pathlib.Path("/proc/self").is_dir(), reason="needs /proc, where no folder can be created")
+def test_precompute_names_out_when_it_cannot_be_created(weights, images, capsys):
+    assert _run("precompute-mde", "--weights", weights, "--images", images, "--out", "/proc/oasis_dc_maps", *FAST) == 2
+    err = capsys.readouterr().err
+    assert "--out: cannot write the maps in '/proc/oasis_dc_maps'" in err and ".tmp" not in err

@@ -179,9 +179,9 @@ def test_d_max_is_shared_and_checked():
     with pytest.raises(ValueError, match=r"prior.d_max \(80.0\) must equal"):
         OASISDC(prior=PoissonPrior(d_max=80.0), d_max=10.0)
     assert OASISDC(prior=PoissonPrior(d_max=None), d_max=10.0).prior.d_max is None
-    with pytest.raises(ValueError, match="d_max must be a positive finite number"):
+    with pytest.raises(ValueError, match="d_max must be a finite number above 0.001, got 0.0"):
         OASISDC(d_max=0.0)
-    with pytest.raises(ValueError, match="d_max must be a positive finite number"):
+    with pytest.raises(ValueError, match="d_max must be a finite number above 0.001, got -10.0"):
         OASISDC(d_max=-10.0)
 
 

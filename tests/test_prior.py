@@ -76,7 +76,7 @@ def test_scripted_use_inside_a_model():
 def test_bad_configuration():
     with pytest.raises(ValueError, match="space must be one of"):
         PoissonPrior(space="inverse")
-    with pytest.raises(ValueError, match="d_max must be a positive number, got 0"):
+    with pytest.raises(ValueError, match="d_max must be None or a finite number above 0.001, got 0"):
         PoissonPrior(d_max=0)
     with pytest.raises(ValueError, match="tol must be a number in"):
         PoissonPrior(tol=2.0)

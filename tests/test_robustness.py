@@ -6,6 +6,7 @@ checkpoints in tests/test_robustness_weights.py); docs/robustness.md lists the c
 
 from __future__ import annotations
 
+import re
 import warnings
 
 import lightning.pytorch as pl
@@ -35,6 +36,66 @@ def test_non_finite_image_is_named(value):
         OASISDC(d_max=20.0)(image, sparse, 1 / depth)
     with pytest.raises(ValueError, match=r"image must be finite everywhere"):
         ResidualHead(3, d_max=20.0)(image, depth, depth, sparse > 0)
+
+
+def test_the_public_stages_check_their_inputs_as_forward_does():
+    depth, sparse = _scene()
+    model = OASISDC(d_max=20.0)
+    prior, guide = model.compute_prior(model.filter_anchors(sparse), 1 / depth)
+    image = torch.rand(1, 3, 16, 20)
+    bad = image.clone()
+    bad[0, 2, 5, 5] = float("nan")
+    with pytest.raises(ValueError, match=r"^image must be finite everywhere, but it holds 1 NaN"):
+        model.refine_prior(bad, sparse, prior, guide)
+    for name in ("prior", "guide"):
+        maps = {"prior": prior.clone(), "guide": guide.clone()}
+        maps[name][0, 0, 3, 3] = float("inf")
+        with pytest.raises(ValueError, match=f"^{name} must be finite everywhere"):
+            model.refine_prior(image, sparse, maps["prior"], maps["guide"])
+    with pytest.raises(ValueError, match=r"guide must have the batch size and spatial size of image"):
+        model.refine_prior(image, sparse, prior, guide[..., :-1])
+    # compute_prior without the alignment: the user's relative is named, never the internal guide
+    nan_relative = (1 / depth).clone()
+    nan_relative[0, 0, 7, 7] = float("nan")
+    with pytest.raises(ValueError, match=r"^relative must be finite everywhere, but it holds 1 NaN"):
+        OASISDC(d_max=20.0, use_scale=False).compute_prior(sparse, nan_relative)
+    with pytest.raises(ValueError, match=r"^relative must be finite"):
+        model.compute_prior(sparse, nan_relative)
+    assert torch.isfinite(model.refine_prior(image, sparse, prior, guide).depth).all()
+
+
+def test_the_refiner_alone_refuses_non_finite_features():
+    from oasis_modules import HyperbolicAffinityRefiner
+
+    refiner = HyperbolicAffinityRefiner(4, kernel_sizes=(3,), iterations=2, d_max=20.0)
+    features, init = torch.randn(1, 4, 8, 8), torch.full((1, 1, 8, 8), 5.0)
+    features[0, 1, 2, 2] = float("nan")
+    with pytest.raises(ValueError, match=r"^features must be finite everywhere, but it holds 1 NaN"):
+        refiner(features, init, torch.zeros_like(init))
+
+
+def test_an_image_outside_0_1_is_refused(monkeypatch):
+    from oasis_modules import alignment, poisson
+
+    depth, sparse = _scene()
+    image = torch.rand(1, 3, 16, 20)
+    model = OASISDC(d_max=20.0)
+    prior, guide = model.compute_prior(model.filter_anchors(sparse), 1 / depth)
+    eight_bit = r"^image must be in \[0, 1\], but \d+ value\(s\) lie outside it .*it looks like 8-bit values"
+    for run in (
+        lambda x: model(x, sparse, 1 / depth),
+        lambda x: model.refine_prior(x, sparse, prior, guide),
+        lambda x: ResidualHead(3, d_max=20.0)(x, depth, depth, sparse > 0),
+    ):
+        with pytest.raises(ValueError, match=eight_bit):
+            run(image * 255)
+        with pytest.raises(ValueError, match=r"^image must be in \[0, 1\], but 3 value\(s\) lie outside it"):
+            run(torch.where(torch.arange(320).view(1, 1, 16, 20) == 7, -0.5, image))  # one pixel, 3 channels
+        run(image.clamp(0, 1) * 1.0005)  # the rounding of a resize: within the slack
+    # while compiling or capturing (sync_free), no host read runs: the check is skipped, not a graph break
+    monkeypatch.setattr(poisson, "_host_reads_allowed", lambda device: False)
+    monkeypatch.setattr(alignment, "_host_reads_allowed", lambda device: False)
+    OASISDC(d_max=20.0, sync_free=True)(image * 255, sparse, 1 / depth)
 
 
 class _Frames(torch.utils.data.Dataset):
@@ -76,7 +137,7 @@ def test_training_skips_a_non_finite_frame_and_never_writes_nan_weights():
         warnings.simplefilter("always")
         _fit(module, _Frames("f1"))
     skipped = [str(w.message) for w in caught if "the step is skipped" in str(w.message)]
-    assert len(skipped) == 1 and "frame(s) ['f1']" in skipped[0] and "the loss is nan" in skipped[0]
+    assert len(skipped) == 1 and "frame(s) ['f1']" in skipped[0] and "image must be finite" in skipped[0]
     state = module.model.state_dict()
     assert all(bool(torch.isfinite(v).all()) for v in state.values() if v.is_floating_point())
     assert any(not torch.equal(before[k], v) for k, v in state.items())  # the good frames did train
@@ -86,7 +147,7 @@ def test_training_stops_on_a_bad_frame_when_asked():
     from lightning_app.module import OASISLitModule
 
     module = OASISLitModule(d_max=20.0, schedule="constant", hflip=False, bad_frames="stop")
-    with pytest.raises(ValueError, match=r"frame\(s\) \['f1'\]: the loss is nan \(bad_frames='stop'"):
+    with pytest.raises(ValueError, match=r"frame\(s\) \['f1'\]: image must be finite.* \(bad_frames='stop'"):
         _fit(module, _Frames("f1"))
     with pytest.raises(ValueError, match="bad_frames must be one of"):
         OASISLitModule(d_max=20.0, bad_frames="ignore")
@@ -127,6 +188,40 @@ def test_a_run_of_skipped_steps_stops():
         _fit(module, _AllBad(None), steps=MAX_SKIPPED_IN_A_ROW + 2)
 
 
+def test_a_gradient_that_is_never_finite_stops_the_run():
+    from lightning_app.module import MAX_SKIPPED_IN_A_ROW, OASISLitModule
+
+    module = OASISLitModule(d_max=20.0, hflip=False)
+    weight = module.model.head.encoder[0][0].weight
+    weight.register_hook(lambda grad: torch.full_like(grad, float("nan")))  # every step: a NaN gradient, finite loss
+    before = weight.detach().clone()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        with pytest.raises(RuntimeError, match=rf"{MAX_SKIPPED_IN_A_ROW} training steps in a row were skipped, the "
+                           r"last: training step \d+, frame\(s\) \['f\d'\]: the gradient is not finite"):  # fmt: skip
+            _fit(module, _Frames(None), steps=MAX_SKIPPED_IN_A_ROW + 5)
+    skipped = [w for w in caught if "the gradient is not finite" in str(w.message)]
+    assert len(skipped) == MAX_SKIPPED_IN_A_ROW - 1
+    assert torch.equal(weight.detach(), before)  # no step was taken
+
+
+def test_a_good_step_ends_a_run_of_skipped_steps():
+    from lightning_app.module import MAX_SKIPPED_IN_A_ROW, OASISLitModule
+
+    module = OASISLitModule(d_max=20.0, hflip=False)
+    calls = {"n": 0}
+
+    def every_other(grad):  # NaN on odd steps: never 10 in a row, so the run finishes
+        calls["n"] += 1
+        return torch.full_like(grad, float("nan")) if calls["n"] % 2 else grad
+
+    module.model.head.encoder[0][0].weight.register_hook(every_other)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        _fit(module, _Frames(None), steps=2 * MAX_SKIPPED_IN_A_ROW + 2)
+    assert calls["n"] == 2 * MAX_SKIPPED_IN_A_ROW + 2
+
+
 # ---------------------------------------------------------------- 2: any finite scale of the relative map
 
 
@@ -146,11 +241,38 @@ def test_constant_relative_map_is_degenerate():
 # ---------------------------------------------------------------- 3: a residual that overflows is never "converged"
 
 
-def test_a_huge_guide_converges_or_says_so():
-    depth, sparse = _scene()
-    out, info = poisson_prior(depth * 1e20, sparse * 1e20, return_info=True)
-    assert bool(info.converged.all()) and bool(torch.isfinite(info.residual).all())
-    torch.testing.assert_close(out / 1e20, poisson_prior(depth, sparse))
+def _disagreeing(h: int = 16, w: int = 20):
+    """A guide and anchors that disagree (a tilted plane against a bumpy one): the solve has a real correction."""
+    depth, sparse = _scene(1, h, w)
+    guide = 3.0 + torch.linspace(0.0, 4.0, w).expand(1, 1, h, w)
+    return guide.contiguous(), sparse
+
+
+@pytest.mark.parametrize("factor", [1e20, 1e30])
+def test_a_huge_guide_converges_or_says_so(factor):
+    guide, sparse = _disagreeing()
+    ref, ref_info = poisson_prior(guide, sparse, return_info=True)
+    assert float((ref - guide).abs().max()) > 1.0  # far from the guide: without the unit scaling, no fit at 1e20
+    assert int(ref_info.iterations) > 0
+    for sync_free in (False, True):
+        kwargs = {"max_iter": 40} if sync_free else {}
+        out, info = poisson_prior(guide * factor, sparse * factor, return_info=True, sync_free=sync_free, **kwargs)
+        assert bool(info.converged.all()) and bool(torch.isfinite(info.residual).all())
+        assert int(info.iterations) > 0
+        torch.testing.assert_close(out / factor, ref, rtol=1e-4, atol=1e-4)
+
+
+def test_an_anchor_of_1e30_is_solved_at_unit_scale():
+    guide, sparse = _disagreeing()
+    sparse[0, 0, 7, 7] = 1e30  # without d_max an anchor: the prior passes through it
+    ref = poisson_prior(guide.double(), sparse.double())  # the same problem where no norm can overflow
+    for sync_free in (False, True):
+        kwargs = {"max_iter": 40} if sync_free else {}
+        out, info = poisson_prior(guide, sparse, return_info=True, sync_free=sync_free, **kwargs)
+        assert bool(torch.isfinite(out).all()) and bool(torch.isfinite(info.residual).all())
+        assert bool(info.converged.all()) and int(info.iterations) > 0
+        assert out[0, 0, 7, 7] == sparse[0, 0, 7, 7]  # exactly the anchor (1e30 in float32)
+        torch.testing.assert_close(out.double(), ref, rtol=1e-4, atol=1e-3)
 
 
 # ---------------------------------------------------------------- 4: anchors outside (MIN_DEPTH, d_max]
@@ -167,6 +289,52 @@ def test_anchors_out_of_range_are_missing_and_the_prior_stays_in_range():
             out = PoissonPrior(d_max=20.0)(1 / depth, bad, m)
             assert float(out.min()) >= 0.0 and float(out.max()) <= 20.0
             torch.testing.assert_close(out, ref)
+
+
+@pytest.mark.parametrize("d_max", [-1.0, 0.0, 5e-4, float("nan"), float("inf"), "x", True])
+def test_d_max_is_checked_by_every_function_that_takes_it(d_max):
+    from oasis_modules import anchor_mask
+    from oasis_modules.synthetic.mde import fitted_absrel
+
+    depth, sparse = _scene()
+    message = rf"^d_max must be (None or )?a finite number above 0.001, got {re.escape(repr(d_max))}"
+    for call in (
+        lambda: poisson_prior(depth, sparse, d_max=d_max),
+        lambda: poisson_prior(depth, sparse, d_max=d_max, sync_free=True),
+        lambda: anchor_mask(sparse, d_max=d_max),
+        lambda: align_scale_shift(1 / depth, sparse, d_max=d_max),
+        lambda: PoissonPrior(d_max=d_max),
+        lambda: OASISDC(d_max=d_max),
+        lambda: fitted_absrel(1 / depth, depth, d_max=d_max),
+    ):
+        with pytest.raises(ValueError, match=message):
+            call()
+
+
+def test_the_functional_prior_stays_within_d_max():
+    depth, sparse = _scene()
+    guide = depth * 20.0  # a guide far beyond d_max (up to 200 m)
+    for sync_free in (False, True):
+        out = poisson_prior(guide, sparse, d_max=80.0, sync_free=sync_free)
+        assert float(out.min()) >= 0.0 and float(out.max()) == 80.0
+        free = poisson_prior(guide, sparse, sync_free=sync_free)  # without d_max: the solution as it is
+        torch.testing.assert_close(out, free.clamp(0.0, 80.0))
+        assert float(free.max()) > 80.0
+    no_anchor = poisson_prior(guide, torch.zeros_like(sparse), d_max=80.0)  # nothing to solve: the guide, clamped
+    torch.testing.assert_close(no_anchor, guide.clamp(0.0, 80.0))
+
+
+def test_a_map_under_3x3_names_relative():
+    image, tiny = torch.rand(1, 3, 2, 2), torch.full((1, 1, 2, 2), 0.5)
+    sparse = torch.full((1, 1, 2, 2), 3.0)
+    too_small = r"^relative must be at least 3x3 pixels \(H, W >= 3\), got shape \(1, 1, 2, 2\)"
+    with pytest.raises(ValueError, match=too_small):
+        PoissonPrior()(tiny, sparse)
+    for model in (OASISDC(d_max=20.0), OASISDC(d_max=20.0, use_scale=False)):
+        with pytest.raises(ValueError, match=too_small):
+            model(image, sparse, tiny)
+        with pytest.raises(ValueError, match=too_small):
+            model.compute_prior(sparse, tiny)
 
 
 # ---------------------------------------------------------------- 16: small things

@@ -324,3 +324,54 @@ def test_a_corrupt_h5_frame_and_splits_file_name_the_file(tmp_path):
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])
     _assert_named_error(_raises_within(read_nyu_splits, path, 3), ValueError, path, "HDF5")
+
+
+def test_a_pgm_with_more_bytes_than_its_header_says_is_refused(tmp_path):
+    path = tmp_path / "d.pgm"
+    path.write_bytes(_pgm() + b"\0\0extra")  # 24 bytes of pixels, then 7 more
+    err = _raises_within(read_nyu_raw_depth, path)
+    _assert_named_error(err, ValueError, path, r"holds 31 bytes of pixel data, 7 more than its header's 4 x 3", "24")
+    path.write_bytes(_pgm())
+    assert read_nyu_raw_depth(path).shape == (3, 4)
+
+
+@pytest.mark.parametrize(
+    ("train", "pattern"),
+    [
+        ([[1.5], [2]], r"trainNdxs .* must hold whole numbers .* 1 of its 2 values are not: \[1\.5\]"),
+        ([[1.0], [np.nan]], r"trainNdxs .* must hold whole numbers .* 1 of its 2 values are not: \[nan\]"),
+        ([[0], [2]], r"trainNdxs .* must be MATLAB 1-based indices in 1\.\.3, but 1 of its 2 values are not: \[0\]"),
+        ([[1], [7]], r"trainNdxs .* must be MATLAB 1-based indices in 1\.\.3, but 1 of its 2 values are not: \[7\]"),
+        ([[-1.0], [2.0]], r"1-based indices in 1\.\.3, but 1 of its 2 values are not: \[-1\]"),
+    ],
+)
+def test_a_splits_file_with_indices_that_are_not_frames_is_refused(tmp_path, train, pattern):
+    scipy_io = pytest.importorskip("scipy.io")
+    path = tmp_path / "splits.mat"
+    scipy_io.savemat(path, {"trainNdxs": np.array(train), "testNdxs": np.array([[3]])})
+    _assert_named_error(_raises_within(read_nyu_splits, path, 3), ValueError, path, pattern)
+    scipy_io.savemat(path, {"trainNdxs": np.array([[1.0], [2.0]]), "testNdxs": np.array([[3]])})  # whole floats: fine
+    assert read_nyu_splits(path, 3)["train"].tolist() == [0, 1]
+
+
+def test_project_lidar_refuses_a_bad_calibration_naming_the_argument():
+    from oasis_modules.data.formats import project_lidar
+
+    pts = np.array([[10.0, 0.0, 0.0], [5.0, 0.5, 0.2]])
+    to_cam = np.array([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1.0]])
+    P = np.array([[100.0, 0, 16, 0], [0, 100.0, 8, 0], [0, 0, 1, 0]])
+    assert int((project_lidar(pts, P, (16, 32), to_cam) > 0).sum()) == 2
+    nan_p = P.copy()
+    nan_p[0, 0] = np.nan
+    cases = [
+        ((pts, nan_p, (16, 32), to_cam), r"^projection must be finite, but it holds 1 NaN or infinite value\(s\)"),
+        ((pts, P[:2], (16, 32), to_cam), r"^projection must have shape \(3, 4\), got \(2, 4\)"),
+        ((pts, P, (16, 32), to_cam[:2]), r"^to_camera must have shape \(4, 4\) or \(3, 4\), got \(2, 4\)"),
+        ((pts, P, (16, 32), np.where(to_cam == 1, np.inf, to_cam)), r"^to_camera must be finite"),
+        ((pts[:, :2], P, (16, 32), to_cam), r"^points must have shape \(N, 3\) or \(N, 3\+\)"),
+        ((pts, P, (16,), to_cam), r"^size must be \(H, W\), two positive integers, got \(16,\)"),
+        ((pts, P, (0, 32), to_cam), r"^size must be \(H, W\)"),
+    ]
+    for args, pattern in cases:
+        with pytest.raises(ValueError, match=pattern):
+            project_lidar(*args)

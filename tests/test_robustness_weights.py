@@ -13,6 +13,7 @@ import re
 import struct
 import subprocess
 import sys
+import time
 import zipfile
 from pathlib import Path
 
@@ -388,3 +389,111 @@ def test_a_full_disk_keeps_the_previous_checkpoint(tiny_tmpfs):
     assert info.value.errno == errno.ENOSPC and str(last) in str(info.value)
     assert sorted(p.name for p in tiny_tmpfs.iterdir()) == ["last.ckpt"] and last.read_bytes() == good
     assert torch.load(last, weights_only=True)["global_step"] == 1
+
+
+# OASIS-DC checkpoints: finite weights, keys that fit, one checker for every command -----------------------------------
+
+
+@pytest.fixture
+def oasis_ckpt(tmp_path):
+    """A checkpoint as ``oasis-dc fit`` saves one (its state dict and hyper-parameters), and a writer of variants."""
+    from lightning_app.module import OASISLitModule
+
+    module = OASISLitModule(d_max=20.0)
+    ckpt = {"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams),
+            "pytorch-lightning_version": "2.5.0", "global_step": 3}  # fmt: skip
+
+    def write(name, edit=None):
+        state = {k: v.clone() for k, v in ckpt["state_dict"].items()}
+        if edit is not None:
+            edit(state)
+        path = tmp_path / name
+        torch.save({**ckpt, "state_dict": state}, path)
+        return path
+
+    return write
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), 1e36])
+def test_an_oasis_checkpoint_with_a_bad_weight_is_refused_naming_the_file_and_the_key(oasis_ckpt, value):
+    from lightning_app.module import check_checkpoint, load_checkpoint
+
+    key = "model.head.encoder.0.0.weight"
+    path = oasis_ckpt("bad.ckpt", lambda sd: sd[key].view(-1).__setitem__(3, value))
+    for read in (load_checkpoint, check_checkpoint):
+        with pytest.raises(CheckpointError, match=rf"checkpoint {re.escape(repr(str(path)))} is corrupt: 1 of \d+ "
+                           rf"tensors .*{re.escape(key)}"):  # fmt: skip
+            read(path)
+
+
+def test_an_oasis_checkpoint_that_does_not_fit_names_the_keys(oasis_ckpt):
+    from lightning_app.module import check_checkpoint, load_checkpoint
+
+    missing = oasis_ckpt("missing.ckpt", lambda sd: sd.pop("model.head.residual.weight"))
+    with pytest.raises(ValueError, match=r"does not fit this oasis-dc: 1 missing key\(s\): 'model\.head\.residual\."
+                       r"weight'") as info:  # fmt: skip
+        load_checkpoint(missing)
+    assert str(missing) in str(info.value) and "Error(s) in loading" not in str(info.value)
+
+    def extra(sd):
+        sd["model.head.extra"] = torch.zeros(2)
+
+    with pytest.raises(ValueError, match=r"1 unexpected key\(s\): 'model\.head\.extra'"):
+        check_checkpoint(oasis_ckpt("extra.ckpt", extra))
+
+    def reshaped(sd):
+        sd["model.head.residual.bias"] = torch.zeros(2)
+
+    with pytest.raises(ValueError, match=r"1 tensor\(s\) of another shape: 'model\.head\.residual\.bias' \(the "
+                       r"checkpoint's \(2,\), this model's \(1,\)\)"):  # fmt: skip
+        check_checkpoint(oasis_ckpt("reshaped.ckpt", reshaped))
+
+
+def test_check_checkpoint_returns_the_checkpoint_it_checked(oasis_ckpt):
+    from lightning_app.module import check_checkpoint, load_checkpoint
+
+    path = oasis_ckpt("good.ckpt")
+    ckpt = check_checkpoint(path)
+    assert ckpt["global_step"] == 3 and "model_spec" in ckpt["hyper_parameters"]
+    module = load_checkpoint(path)
+    assert not module.training
+    for k, v in module.state_dict().items():
+        assert torch.equal(v, ckpt["state_dict"][k])
+
+
+def test_a_checkpoint_save_removes_stale_temporaries_of_our_own(tmp_path):
+    folder = tmp_path / "checkpoints"
+    folder.mkdir()
+    stale = folder / ".last.ckpt.abcd1234.tmp"  # a save killed two hours ago
+    young = folder / ".step=2.ckpt.0123abcd.tmp"  # a save that may still be running
+    other = folder / "notes.tmp"  # not ours
+    for p in (stale, young, other):
+        p.write_bytes(b"PK\x03\x04 part")
+    old = time.time() - 2 * 3600
+    os.utime(stale, (old, old))
+    os.utime(other, (old, old))
+    AtomicCheckpointIO().save_checkpoint({"global_step": 1}, folder / "last.ckpt")
+    assert sorted(p.name for p in folder.iterdir()) == sorted([young.name, other.name, "last.ckpt"])
+
+
+def test_the_recipe_saves_its_selection_checkpoints_atomically(tmp_path, monkeypatch):
+    from lightning_app.recipe import finetune
+
+    saved = []
+    original = AtomicCheckpointIO.save_checkpoint
+
+    def spy(self, checkpoint, path, storage_options=None):
+        saved.append(Path(path).name)
+        return original(self, checkpoint, path, storage_options)
+
+    monkeypatch.setattr(AtomicCheckpointIO, "save_checkpoint", spy)
+    folder = tmp_path / "checkpoints"
+    folder.mkdir()
+    stale = folder / ".epoch=0-step=1.ckpt.abcd1234.tmp"
+    stale.write_bytes(b"PK\x03\x04 part")
+    old = time.time() - 2 * 3600
+    os.utime(stale, (old, old))
+    pool = {"kind": "indoor", "height": 32, "width": 48, "size": 6, "seed": 1}
+    finetune(4, pool, 1, tmp_path, steps=2, crop=(16, 16), validations=1)
+    assert saved and all(name.endswith(".ckpt") for name in saved)
+    assert not stale.exists() and list(folder.glob("*.ckpt"))

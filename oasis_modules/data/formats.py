@@ -95,6 +95,25 @@ def read_kitti_object_calib(path: str | os.PathLike) -> dict[str, np.ndarray]:
     return out
 
 
+def _matrix(value: object, name: str, shapes: tuple[tuple[int, int], ...] | None) -> np.ndarray:
+    """``value`` as a float64 array; with ``shapes``, one of those shapes and finite, else a ``ValueError``."""
+    try:
+        out = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{name} must be an array of numbers, got {type(value).__name__}: {err}") from None
+    if shapes is None:
+        return out
+    if out.shape not in shapes:
+        expected = " or ".join(str(s) for s in shapes)
+        raise ValueError(f"{name} must have shape {expected}, got {out.shape}.")
+    if not np.isfinite(out).all():
+        raise ValueError(
+            f"{name} must be finite, but it holds {int((~np.isfinite(out)).sum())} NaN or infinite value(s): "
+            f"{out.tolist()}."
+        )
+    return out
+
+
 def project_lidar(
     points: np.ndarray, projection: np.ndarray, size: tuple[int, int], to_camera: np.ndarray | None = None
 ) -> np.ndarray:
@@ -108,7 +127,13 @@ def project_lidar(
             ``[R0_rect | 0] @ [Tr_velo_to_cam; 0 0 0 1]``.
 
     Returns:
-        ``(H, W)`` float32 depth (the third projective coordinate, metres), 0 where no point lands.
+        ``(H, W)`` float32 depth (the third projective coordinate, metres), 0 where no point lands. A point with a
+        non-finite coordinate lands nowhere.
+
+    Raises:
+        ValueError: naming the argument, if ``points`` is not ``(N, 3+)``, ``projection`` not a finite ``(3, 4)``
+            matrix, ``to_camera`` not a finite ``(4, 4)`` or ``(3, 4)`` one, or ``size`` not two positive integers
+            (a NaN calibration would project no point at all, silently).
 
     Examples:
         >>> pts = np.array([[10.0, 0.0, 0.0], [5.0, 0.0, 0.0], [-3.0, 0.0, 0.0]])  # x forward
@@ -119,16 +144,26 @@ def project_lidar(
         (5.0, 1)
 
     """
-    pts = np.asarray(points, dtype=np.float64)[:, :3]
+    pts = _matrix(points, "points", None)
+    if pts.ndim != 2 or pts.shape[1] < 3:
+        raise ValueError(f"points must have shape (N, 3) or (N, 3+) (x, y, z, ...), got {pts.shape}.")
+    p = _matrix(projection, "projection", ((3, 4),))
+    if (
+        not isinstance(size, (tuple, list))
+        or len(size) != 2
+        or not all(isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n > 0 for n in size)
+    ):
+        raise ValueError(f"size must be (H, W), two positive integers, got {size!r}.")
+    pts = pts[:, :3]
     hom = np.concatenate([pts, np.ones((pts.shape[0], 1))], 1)
     if to_camera is not None:
-        t = np.asarray(to_camera, dtype=np.float64)
+        t = _matrix(to_camera, "to_camera", ((4, 4), (3, 4)))
         if t.shape == (3, 4):
             t = np.vstack([t, [0, 0, 0, 1.0]])
         hom = hom @ t.T
-    uvw = hom @ np.asarray(projection, dtype=np.float64).T
+    uvw = hom @ p.T
     z = uvw[:, 2]
-    front = z > 1e-3
+    front = (z > 1e-3) & np.isfinite(uvw).all(1)
     u = np.floor(uvw[front, 0] / z[front]).astype(np.int64)
     v = np.floor(uvw[front, 1] / z[front]).astype(np.int64)
     z = z[front]
@@ -206,7 +241,7 @@ def read_nyu_raw_depth(path: str | os.PathLike) -> np.ndarray:
     Raises:
         FileNotFoundError: if the file does not exist.
         ValueError: naming the file, if it is empty, its header is cut or not a 16-bit binary PGM, or its pixel
-            data is shorter than the header says.
+            data is shorter or longer than the header says (both sizes in the message).
 
     """
     p = _existing(path)
@@ -227,6 +262,11 @@ def read_nyu_raw_depth(path: str | os.PathLike) -> np.ndarray:
     if size < 2 * w * h:
         raise ValueError(
             f"{str(p)!r} is truncated: {size} bytes of pixel data for a {w} x {h} 16-bit image (expected {2 * w * h})."
+        )
+    if size > 2 * w * h:  # another size than the header says: a wrong header, or two files in one
+        raise ValueError(
+            f"{str(p)!r} holds {size} bytes of pixel data, {size - 2 * w * h} more than its header's {w} x {h} 16-bit "
+            f"image (expected {2 * w * h}): the header does not describe the file."
         )
     raw = np.frombuffer(data, dtype="<u2", count=w * h, offset=pos).reshape(h, w).astype(np.float64)
     depth = np.where(raw < 2047, 351.3 / (1092.5 - raw), 0.0)

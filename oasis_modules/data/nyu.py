@@ -55,6 +55,33 @@ def _read_h5_frame(path: Path) -> tuple[np.ndarray, np.ndarray]:
             raise _file_error(path, what, err) from err
 
 
+def _split_indices(value: object, name: str, p: Path, count: int) -> np.ndarray:
+    """The sorted 0-based indices of one variable of ``splits.mat``: whole numbers in ``1..count``, else an error.
+
+    A float index is never truncated (1.5 is not frame 1), a NaN never becomes a huge integer.
+    """
+    raw = np.asarray(value).reshape(-1)
+    if raw.dtype.kind not in "iuf":
+        raise ValueError(f"{name} in {str(p)!r} must hold numbers (MATLAB 1-based indices), got dtype {raw.dtype}.")
+    if raw.size == 0:
+        raise ValueError(f"{name} in {str(p)!r} must hold MATLAB 1-based indices in 1..{count}, got none.")
+    whole = np.isfinite(raw) & (raw == np.round(raw)) if raw.dtype.kind == "f" else np.ones(raw.shape, bool)
+    if not whole.all():
+        bad = raw[~whole]
+        raise ValueError(
+            f"{name} in {str(p)!r} must hold whole numbers (MATLAB 1-based indices), but {bad.size} of its "
+            f"{raw.size} values are not: {bad[:5].tolist()}."
+        )
+    outside = (raw < 1) | (raw > count)
+    if outside.any():
+        bad = raw[outside]
+        raise ValueError(
+            f"{name} in {str(p)!r} must be MATLAB 1-based indices in 1..{count}, but {bad.size} of its {raw.size} "
+            f"values are not: {bad[:5].astype(np.int64).tolist()} (range [{raw.min():.0f}, {raw.max():.0f}])."
+        )
+    return np.unique(raw.astype(np.int64) - 1)
+
+
 def read_nyu_splits(path: str | os.PathLike, count: int = 1449) -> dict[str, np.ndarray]:
     """The official train / test split of the labelled set: ``splits.mat`` of the NYU Depth v2 toolbox.
 
@@ -70,7 +97,8 @@ def read_nyu_splits(path: str | os.PathLike, count: int = 1449) -> dict[str, np.
 
     Raises:
         FileNotFoundError: if the file is missing.
-        ValueError: if a variable is missing, an index is outside ``1..count`` or the two sets overlap.
+        ValueError: naming the file, if a variable is missing or empty, an index is not a whole number (1.5, NaN)
+            or is outside ``1..count``, or the two sets overlap.
 
     Examples:
         >>> import tempfile, pathlib
@@ -109,13 +137,7 @@ def read_nyu_splits(path: str | os.PathLike, count: int = 1449) -> dict[str, np.
     for split, name in (("train", "trainNdxs"), ("test", "testNdxs")):
         if name not in raw:
             raise ValueError(f"split_file {str(p)!r} must hold {name!r} (the NYU toolbox's splits.mat), not found.")
-        idx = np.asarray(raw[name]).reshape(-1).astype(np.int64)
-        if idx.size == 0 or idx.min() < 1 or idx.max() > count:
-            raise ValueError(
-                f"{name} in {str(p)!r} must be MATLAB 1-based indices in 1..{count}, got range "
-                f"[{idx.min() if idx.size else None}, {idx.max() if idx.size else None}]."
-            )
-        out[split] = np.unique(idx - 1)
+        out[split] = _split_indices(raw[name], name, p, count)
     if np.intersect1d(out["train"], out["test"]).size:
         raise ValueError(f"trainNdxs and testNdxs of {str(p)!r} overlap.")
     return out

@@ -103,10 +103,12 @@ def fitted_absrel(relative: torch.Tensor, depth: torch.Tensor, d_max: float | No
     """AbsRel of ``relative`` against ``depth`` after a least-squares scale and shift in disparity on all valid pixels.
 
     Valid pixels are ``0 < depth <= d_max``. This is the zero-shot relative-depth protocol the surrogate is
-    calibrated with.
+    calibrated with. ``d_max``: ``None`` or a finite number above :data:`~oasis_modules.MIN_DEPTH`.
     """
     from oasis_modules.alignment import align_scale_shift
+    from oasis_modules.poisson import _check_d_max
 
+    d_max = _check_d_max(d_max)
     valid = (depth > 0) & torch.isfinite(depth)
     if d_max is not None:
         valid &= depth <= d_max
