@@ -96,6 +96,31 @@ class _StepCounter:
             handle.remove()
 
 
+@contextlib.contextmanager
+def _quiet_trainer() -> Iterator[None]:
+    """Keep the Trainer's own chatter out of the demo's progress lines.
+
+    The demo prints its phases and a step counter; Lightning would add, per fine-tuning, its accelerator lines ("GPU
+    available: False ..."), "`Trainer.fit` stopped: `max_steps=...` reached." (info messages: the counter already
+    says both) and the messages the command line silences too (:func:`~lightning_app.train_cli.quiet_lightning`).
+    Warnings Lightning raises at warning level and above still show.
+    """
+    import logging
+
+    from lightning_app.train_cli import _RANK_ZERO_LOGGERS, quiet_lightning
+
+    loggers = [logging.getLogger(name) for name in (*_RANK_ZERO_LOGGERS, "lightning.pytorch.accelerators.cuda")]
+    levels = [logger.level for logger in loggers]
+    for logger in loggers:
+        logger.setLevel(logging.WARNING)
+    try:
+        with quiet_lightning(None):
+            yield
+    finally:
+        for logger, level in zip(loggers, levels, strict=True):
+            logger.setLevel(level)
+
+
 def one_shot_note() -> str:
     """The sentence under the table on why OASIS-DC 1-shot can trail the training-free prior."""
     from lightning_app.recipe import recipe_trains_residual
@@ -242,7 +267,7 @@ def _finetune_and_score(seed: int, args, settings: dict, progress: _Progress) ->
     for shots in (1, 10):
         steps = settings["steps"][shots]
         progress.phase(f"seed {seed}: fine-tuning OASIS-DC on {shots} frame(s), {steps} steps ...")
-        with _StepCounter(steps, progress.line).counting():
+        with _StepCounter(steps, progress.line).counting(), _quiet_trainer():
             model, seconds = finetune(
                 shots, train_args, seed, where / f"{shots}shot", steps=steps, crop=settings["crop"]
             )

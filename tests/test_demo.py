@@ -116,6 +116,27 @@ def test_demo_fine_tuning_prints_a_flushed_step_counter(fast_run):
         assert steps == list(range(total // 10, total + 1, total // 10)), text
 
 
+def test_demo_output_is_free_of_the_trainers_chatter(tmp_path):
+    """The phases and the step counter only: no accelerator lines, no litlogger tip, no stop notice.
+
+    In a subprocess: pytest's log capture would hide Lightning's log lines from the test either way.
+    """
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    run = subprocess.run(
+        [sys.executable, "-m", "lightning_app.cli", "demo", "--fast", "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=300, env=env,
+    )  # fmt: skip
+    out, err = run.stdout, run.stderr
+    assert run.returncode == 0, err
+    assert "step 10/10 (100 %)" in out
+    for noise in ("GPU available", "TPU available", "litlogger", "`Trainer.fit` stopped", "LeafSpec"):
+        assert noise not in out + err, noise
+
+
 def test_step_counter_prints_every_tenth_and_stops_with_its_block():
     import torch
 
