@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import warnings
 from pathlib import Path
 
 
@@ -150,19 +151,79 @@ def check_output_path(option: str, path: Path, what: str, *, folder: bool = Fals
         raise PermissionError(f"{option}: cannot write {str(path)!r}: the folder {str(ancestor)!r} is not writable.")
 
 
-def _one_line(err: BaseException) -> str:
+_OPTION_NAMES = {"kind": "--kind", "encoder": "--encoder", "max_depth": "--max-depth"}
+"""The library's argument names that the commands with Depth Anything weights take as options."""
+
+_MAP_COMMANDS = ("complete", "evaluate", "convert-weights", "precompute-mde")
+"""The commands whose messages :func:`cli_names` rewrites (those that load Depth Anything weights)."""
+
+_NO_GUIDE = "use oasis_modules.baselines.laplace_fill for a completion without a guide"
+"""The library's advice for a constant relative map (``oasis_modules.alignment``), in Python terms."""
+
+_NO_GUIDE_CLI = {
+    "complete": "use --method laplace for a completion without a monocular map",
+    "evaluate": "its Laplace interpolation row needs no map; --on-error skip leaves such frames out",
+}
+
+
+def cli_names(text: str, command: str | None = None) -> str:
+    """``text`` with the library's argument names written as the options of ``oasis-dc <command>``.
+
+    The loader of Depth Anything weights (:mod:`oasis_modules.mde`) names its Python arguments (``kind='metric'``,
+    ``encoder='vits'``, ``max_depth=20``, ``encoder=None`` to detect it); the commands take them as ``--kind metric``,
+    ``--encoder vits``, ``--max-depth 20`` (and omit ``--encoder`` to detect it). The advice for a constant relative
+    map (``oasis_modules.baselines.laplace_fill``) becomes the command's own (``--method laplace``). Other commands'
+    text is returned as it is.
+
+    Args:
+        text: a message of the library.
+        command: the ``oasis-dc`` command it is printed by; ``None`` maps as ``complete`` does.
+
+    Examples:
+        >>> cli_names("pass kind='metric' with max_depth=20.0, or encoder=None to detect it", "complete")
+        'pass --kind metric with --max-depth 20.0, or omit --encoder to detect it'
+
+    """
+    import re
+
+    if command is not None and command not in _MAP_COMMANDS:
+        return text
+    text = text.replace(_NO_GUIDE, _NO_GUIDE_CLI.get(command or "complete", _NO_GUIDE))
+    text = re.sub(r"\bencoder=None\b", "omit --encoder", text)
+    names = "|".join(_OPTION_NAMES)
+    text = re.sub(rf"\b({names})=('?)([^\s,;:()']+)\2", lambda m: f"{_OPTION_NAMES[m.group(1)]} {m.group(3)}", text)
+    return re.sub(rf"(?<![\w-])({names})\b", lambda m: _OPTION_NAMES[m.group(1)], text)
+
+
+def _one_line(err: BaseException | warnings.WarningMessage | Warning | str, command: str | None = None) -> str:
     text = " ".join(str(err).split()) or type(err).__name__
+    text = cli_names(text, command) if command is not None else text
     return text if len(text) <= 600 else text[:597] + "..."
 
 
 def _names_an_extra(err: ImportError) -> bool:
-    """Whether ``err`` is the package's own message for a missing optional dependency (``pip install 'oasis-dc[x]'``).
+    """Whether ``err`` is the user's set-up rather than a bug: one line and exit status 2.
 
-    Such a message names the extra to install (e.g. ``"... needs h5py, in the 'nyu' extra: pip install
-    'oasis-dc[nyu]'"``): a missing extra is the user's set-up, not a bug, so it gets one line and exit status 2. Any
-    other ``ImportError`` keeps its traceback.
+    That is a :class:`~oasis_modules.mde.MissingDependencyError` (the package raises it for a missing optional
+    dependency, the ``nyu`` extra's h5py and scipy, or a kornia without the DINOv2 it builds on; its message says what
+    to install), found without importing the package: if the error is one, its module is loaded. Any other
+    ``ImportError`` keeps its traceback.
     """
-    return "oasis-dc[" in str(err) and "pip install" in str(err)
+    errors = sys.modules.get("oasis_modules.mde.errors")
+    return errors is not None and isinstance(err, errors.MissingDependencyError)
+
+
+def _warn_in_one_line(command: str):
+    """A ``warnings.showwarning`` that prints ``oasis-dc <command>: warning: <message>`` in one line on stderr.
+
+    Python's form (``file.py:270: UserWarning: ...`` and the source line) names the package's code, not what the
+    user typed; the message is rewritten with the command's option names (:func:`cli_names`).
+    """
+
+    def show(message, category, filename, lineno, file=None, line=None) -> None:
+        print(f"oasis-dc {command}: warning: {_one_line(message, command)}", file=file or sys.stderr)
+
+    return show
 
 
 def _asks_for_help(argv: list[str]) -> bool:
@@ -220,9 +281,12 @@ def main(argv: list[str] | None = None) -> int:
 
     A user error (a bad option value, a missing or malformed file: the exceptions of ``_USER_ERRORS``) prints one
     line, ``oasis-dc <command>: error: <what>``, and exits with status 2; ``--debug`` anywhere on the line shows the
-    traceback instead. So does a missing optional dependency whose message names the extra to install (the ``nyu``
-    extra, h5py and scipy, for NYUv2: ``pip install 'oasis-dc[nyu]'``). Anything else is a bug and keeps its
-    traceback. ``--version`` and ``<command> --help`` import neither torch nor the package.
+    traceback instead. So does a dependency missing or unusable, whose message says what to install (a
+    :class:`~oasis_modules.mde.MissingDependencyError`: the ``nyu`` extra, h5py and scipy, for NYUv2, or a kornia
+    without the DINOv2 that Depth Anything V2 is built on). Anything else is a bug and keeps its traceback. A warning
+    prints as one ``oasis-dc <command>: warning: ...`` line, not in Python's ``file.py:N: UserWarning`` form; the
+    library's argument names in messages of the commands that load Depth Anything weights are written as their
+    options (:func:`cli_names`). ``--version`` and ``<command> --help`` import neither torch nor the package.
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
@@ -252,16 +316,16 @@ def main(argv: list[str] | None = None) -> int:
     _one_line_usage_errors(command)
     if debug:
         return _COMMANDS[command][0](rest)
-    try:
-        return _COMMANDS[command][0](rest)
-    except _USER_ERRORS as err:
-        print(f"oasis-dc {command}: error: {_one_line(err)} (--debug shows the traceback)", file=sys.stderr)
-        return 2
-    except ImportError as err:
-        if not _names_an_extra(err):
-            raise
-        print(f"oasis-dc {command}: error: {_one_line(err)} (--debug shows the traceback)", file=sys.stderr)
-        return 2
+    with warnings.catch_warnings():  # restored on return: a caller's (or a test's) own handling is kept
+        warnings.showwarning = _warn_in_one_line(command)
+        try:
+            return _COMMANDS[command][0](rest)
+        except (*_USER_ERRORS, ImportError) as err:
+            if isinstance(err, ImportError) and not _names_an_extra(err):
+                raise  # a bug keeps its traceback
+            line = _one_line(err, command)
+            print(f"oasis-dc {command}: error: {line} (--debug shows the traceback)", file=sys.stderr)
+            return 2
 
 
 if __name__ == "__main__":

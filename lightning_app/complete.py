@@ -19,6 +19,8 @@ if TYPE_CHECKING:  # torch is imported where it is used: ``oasis-dc complete --h
 
 __all__ = ["METHODS", "complete_frame", "complete_main"]
 
+KINDS = ("relative", "metric")  # oasis_modules.mde.KINDS, without importing torch to build the parser
+
 METHODS = ("prior", "laplace", "nearest", "morphological")
 """The training-free methods of ``complete``: the Poisson prior (which reads a monocular map) and three classical
 fills of :mod:`oasis_modules.baselines` (which read none)."""
@@ -62,6 +64,43 @@ def _anchor_options(p: argparse.ArgumentParser) -> None:
         help="the LiDAR centre in the camera frame, metres (x right, y down, z forward); default KITTI's "
         "0.06 -0.08 -0.27",
     )
+
+
+def _weights_options(p: argparse.ArgumentParser) -> None:
+    """``--kind`` and ``--max-depth`` of the ``--weights`` model, shared by ``complete`` and ``evaluate``."""
+    p.add_argument(
+        "--kind",
+        choices=KINDS,
+        default="relative",
+        help="with --weights: what the model predicts, relative (disparity up to scale and shift, the official "
+        "depth_anything_v2_vit*.pth) or metric (metres, the ..._metric_hypersim_/_metric_vkitti_ files)",
+    )
+    p.add_argument(
+        "--max-depth",
+        type=float,
+        default=None,
+        help="with --weights and --kind metric: the model's range in metres, 20 indoor, 80 outdoor (default: the "
+        "file's metadata or config; an official file name's range is used with a warning that it is a guess)",
+    )
+
+
+def _check_weights_options(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Refuse ``--kind metric`` or ``--max-depth`` without ``--weights``, and a range for a relative model."""
+    if args.weights is None and (args.kind != "relative" or args.max_depth is not None):
+        given = "--max-depth" if args.max_depth is not None else f"--kind {args.kind}"
+        p.error(f"{given} describes the --weights model; pass --weights FILE (or drop {given})")
+    if args.max_depth is not None:
+        if args.kind != "metric":
+            p.error(f"--max-depth applies to --kind metric only, got --kind {args.kind}")
+        if not (math.isfinite(args.max_depth) and args.max_depth > 0):
+            p.error(f"--max-depth must be a positive number (metres), got {args.max_depth}")
+
+
+def _load_weights(args: argparse.Namespace):
+    """The frozen Depth Anything V2 model of ``--weights``, of ``--kind`` with ``--max-depth``."""
+    from oasis_modules.mde import load_depth_anything_v2
+
+    return load_depth_anything_v2(args.weights, kind=args.kind, max_depth=args.max_depth)
 
 
 def _anchor_filter(p: argparse.ArgumentParser, args: argparse.Namespace):
@@ -200,7 +239,8 @@ def complete_main(argv: list[str]) -> int:
         "--png-scale",
         type=float,
         default=None,
-        help="for a 16-bit PNG --relative map: the PNG value per unit of the map (its maps_io png_scale)",
+        help="for a 16-bit PNG --relative map, and then required: the PNG value per unit of the map, as "
+        "precompute-mde --png-scale wrote it (default: none)",
     )
     p.add_argument("--d-max", type=float, default=80.0, help="largest depth in metres")
     p.add_argument("--out", required=True, type=Path, help="output 16-bit PNG (KITTI scale), plus <out>_preview.png")
@@ -212,8 +252,10 @@ def complete_main(argv: list[str]) -> int:
         default=True,
         help="on a GPU, run the checkpoint's model as one CUDA-graph replay (sync-free path); --no-cuda-graph: eager",
     )
+    _weights_options(p)
     _anchor_options(p)
     args = p.parse_args(argv)
+    _check_weights_options(p, args)
     has_map = args.relative is not None or args.weights is not None
     if args.method == "prior" and not has_map:
         what = "OASIS-DC (--checkpoint)" if args.checkpoint else "--method prior (the default)"
@@ -234,6 +276,8 @@ def complete_main(argv: list[str]) -> int:
     check_input_file("--image", args.image, "an RGB image file")
     check_input_file("--sparse", args.sparse, "a sparse-depth file (16-bit PNG or .npy)")
     check_input_file("--relative", args.relative, "a monocular map file (.npy, .pfm, 16-bit .png)")
+    if args.relative is not None and args.relative.suffix.lower() == ".png" and args.png_scale is None:
+        p.error(f"--relative {args.relative} is a 16-bit PNG map: pass --png-scale (the PNG value per unit of the map)")
     check_input_file("--weights", args.weights, "a Depth Anything V2 checkpoint file")
     check_input_file("--checkpoint", None if args.checkpoint is None else Path(args.checkpoint), "a checkpoint file")
     check_output_path("--out", args.out, "the output PNG's file name")
@@ -265,9 +309,7 @@ def complete_main(argv: list[str]) -> int:
         relative = torch.from_numpy(np.ascontiguousarray(relative)).float()[None, None]
         space = args.space or "disparity"
     elif args.weights is not None:
-        from oasis_modules.mde import load_depth_anything_v2
-
-        model = load_depth_anything_v2(args.weights)
+        model = _load_weights(args)
         with torch.no_grad():
             pred = model.infer(image)
         relative, space = pred.value, pred.space

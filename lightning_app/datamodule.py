@@ -18,7 +18,7 @@ from oasis_modules.data import (
 )
 from oasis_modules.synthetic import SyntheticDepthCompletion
 
-__all__ = ["DATASETS", "DepthCompletionDataModule"]
+__all__ = ["DATASETS", "DepthCompletionDataModule", "check_data_paths"]
 
 DATASETS = {
     "kitti": KITTIDepthCompletion,
@@ -84,6 +84,66 @@ class FolderArgs(TypedDict, total=False):
     anchor_filter: bool | dict | None
 
 
+_ARGS_OF = {"synthetic": SyntheticArgs, "kitti": KITTIArgs, "nyu": NYUArgs, "folder": FolderArgs}
+_DEFAULT_NOTES = {("synthetic", "size"): "20 for training, 5 for validation, test and predict"}
+"""Defaults that the DataModule sets itself instead of the dataset's signature."""
+
+
+def _shown_default(value: Any) -> str:
+    """A default as the help of jsonargparse shows values: ``null``, ``true``, ``[352, 1216]``, ``street``."""
+    import json
+
+    if isinstance(value, str):
+        return value
+    try:
+        return json.dumps(list(value) if isinstance(value, tuple) else value)
+    except TypeError:
+        return repr(value)
+
+
+def _key_docs(cls: type) -> dict[str, str]:
+    """The descriptions of ``cls``'s ``Args:`` (its class docstring and its ``__init__``'s), one line each."""
+    try:
+        import docstring_parser
+    except ImportError:  # jsonargparse[signatures] brings it; without it the help has no descriptions anyway
+        return {}
+    docs: dict[str, str] = {}
+    for text in (cls.__doc__, cls.__init__.__doc__):
+        if text:
+            parsed = docstring_parser.parse(text, style=docstring_parser.DocstringStyle.GOOGLE)
+            docs.update({p.arg_name: " ".join((p.description or "").split()) for p in parsed.params})
+    return docs
+
+
+def _document_keys(name: str) -> None:
+    """Give the typed dict of dataset ``name`` an ``Attributes:`` section: every key's description and default.
+
+    They are read from the dataset class (its docstring's ``Args:`` and its signature's defaults; a description
+    that states its default already keeps its words), so the help of ``--data.dataset_args.help KITTIArgs`` says
+    what each key does and what it is when left out, and stays in step with the dataset classes.
+    """
+    import inspect
+
+    typed_dict, cls = _ARGS_OF[name], DATASETS[name]
+    docs = _key_docs(cls)
+    params = inspect.signature(cls.__init__).parameters
+    lines = []
+    for key in typed_dict.__annotations__:
+        default = _DEFAULT_NOTES.get((name, key))
+        if default is None and key in params and params[key].default is not inspect.Parameter.empty:
+            default = _shown_default(params[key].default)
+        text = (docs.get(key) or f"the {key} argument of {cls.__name__}").rstrip()
+        if default is not None and "default" not in text.lower():  # "image height (default 352 street, ...)"
+            text += f" Default: {default}."
+        lines.append(f"    {key}: {text}")
+    summary = (typed_dict.__doc__ or "").strip().splitlines()[0]
+    typed_dict.__doc__ = f"{summary}\n\nAttributes:\n" + "\n".join(lines) + "\n"
+
+
+for _name in _ARGS_OF:
+    _document_keys(_name)
+
+
 DatasetArgs = Union[SyntheticArgs, KITTIArgs, NYUArgs, FolderArgs]  # noqa: UP007 - jsonargparse reads the Union
 """What ``dataset_args`` may hold: the CLI refuses a key none of the datasets takes (``hieght``) while it parses,
 before anything is built; the DataModule then checks the keys against the chosen dataset."""
@@ -107,6 +167,71 @@ def _check_dataset_args(cls: type, args: dict[str, Any]) -> None:
             )
 
 
+_ROOTS = {
+    "kitti": ("a folder", "the KITTI depth root, the folder holding data_depth_velodyne/, data_depth_annotated/ "
+              "and/or depth_selection/"),
+    "nyu": ("a path", "nyu_depth_v2_labeled.mat, a folder holding it, or the root of the .h5 layout"),
+    "folder": ("a folder", "a folder holding {rgb_dir}/ and {sparse_dir}/"),
+}  # fmt: skip
+"""What ``root`` must be per dataset: a folder or any existing path, and the words that say what it holds."""
+
+
+def _shown_path(value: Any) -> str:
+    return repr(os.fspath(value)) if isinstance(value, str | os.PathLike) else repr(value)
+
+
+def check_data_paths(
+    dataset: str,
+    root: str | os.PathLike | None,
+    relative: str | os.PathLike | None = None,
+    dataset_args: dict[str, Any] | None = None,
+    splits: dict[str, str] | None = None,
+    prefix: str = "--data.",
+) -> None:
+    """Refuse a missing dataset root or relative-map folder before anything is built, naming the option.
+
+    The datasets check their paths only when a stage is set up, which under a Trainer is after its run folder
+    (``lightning_logs/version_N``) exists; ``oasis-dc fit``, ``validate``, ``test``, ``predict`` and ``fewshot`` call
+    this once their options are parsed. Checked: ``root`` (required and present for every dataset but
+    ``synthetic``, a folder but for ``nyu``'s ``.mat`` file), ``relative`` (a folder of maps), KITTI's
+    ``dataset_args.raw_root`` and the per-stage folders of ``dataset: folder`` (``splits``).
+
+    Args:
+        dataset: ``data.dataset``.
+        root: ``data.root``.
+        relative: ``data.relative``.
+        dataset_args: ``data.dataset_args``.
+        splits: ``data.splits``.
+        prefix: how the options are spelt in the message (``"--data."`` on the command line, ``""`` in Python).
+
+    Raises:
+        FileNotFoundError: for a path that does not exist, or is not a folder where one is expected; the message
+            names the option, what it should hold and the value given.
+
+    """
+    if dataset == "synthetic" or dataset not in _ROOTS:
+        return
+    args = dict(dataset_args or {})
+    kind, holds = _ROOTS[dataset]
+    holds = holds.format(rgb_dir=args.get("rgb_dir", "rgb"), sparse_dir=args.get("sparse_dir", "sparse"))
+    if root is None:
+        raise FileNotFoundError(f"{prefix}root is required for dataset {dataset!r}: expected {holds}; got none.")
+    paths = [(f"{prefix}root", root, kind, holds)]
+    if relative is not None:
+        paths.append((f"{prefix}relative", relative, "a folder", "a folder of relative maps (oasis-dc precompute-mde)"))
+    if dataset == "kitti" and args.get("raw_root") is not None:
+        paths.append((f"{prefix}dataset_args.raw_root", args["raw_root"], "a folder", "the folder of the raw <date>/"))
+    if dataset == "folder":
+        for stage, folder in (splits or {}).items():
+            paths.append((f"{prefix}splits.{stage}", folder, "a folder", f"the {stage} folder, as {prefix}root"))
+    for option, value, kind, holds in paths:
+        path = Path(os.fspath(value)).expanduser()
+        if not path.exists():
+            raise FileNotFoundError(f"{option} {_shown_path(value)} does not exist; expected {holds}.")
+        if kind == "a folder" and not path.is_dir():
+            raise FileNotFoundError(f"{option} {_shown_path(value)} is a file, not a folder; expected {holds}.")
+
+
 class DepthCompletionDataModule(pl.LightningDataModule):
     """Few-shot training, validation, test and prediction loaders over one of the package's datasets.
 
@@ -120,7 +245,8 @@ class DepthCompletionDataModule(pl.LightningDataModule):
     Args:
         dataset: ``"kitti"``, ``"nyu"``, ``"folder"`` or ``"synthetic"``.
         root: the dataset root (``DepthFolder``: the training folder; unused for ``"synthetic"``).
-        dataset_args: keyword arguments for the dataset class (crop, raw_root, depth_scale, kind, size, ...).
+        dataset_args: keyword arguments for the dataset class (crop_size, raw_root, depth_scale, kind, size, ...;
+            ``--data.dataset_args.help KITTIArgs`` and the others list each dataset's keys).
         relative: the relative-map source every split reads: a folder of precomputed maps or ``None`` (the
             dataset's own, e.g. the synthetic surrogate); see :func:`~oasis_modules.mde.as_relative_source`.
         relative_space: the space of ``relative``'s maps when they do not say it.

@@ -584,7 +584,9 @@ def evaluate_main(argv: list[str]) -> int:
         "--seed", type=int, default=None, help="with --sample-points: the seed of the draw (default 0; per frame key)"
     )
     p.add_argument("--depth-scale", type=float, default=256.0, help="PNG value per metre of sparse/ (and gt/)")
-    p.add_argument("--gt-depth-scale", type=float, default=None, help="the same for gt/ if it differs")
+    p.add_argument(
+        "--gt-depth-scale", type=float, default=None, help="the same for gt/ if it differs (default: --depth-scale)"
+    )
     src = p.add_mutually_exclusive_group()
     src.add_argument(
         "--relative",
@@ -607,7 +609,12 @@ def evaluate_main(argv: list[str]) -> int:
         help="what the surrogate is made from: the sparse input (default, leak-free) or the ground truth (an oracle: "
         "the scene's true structure, an upper bound; its rows are labelled [oracle structure])",
     )
-    p.add_argument("--space", choices=("disparity", "depth"), default=None, help="the maps' space")
+    p.add_argument(
+        "--space",
+        choices=("disparity", "depth"),
+        default=None,
+        help="the maps' space (default: the --weights model's output, else disparity)",
+    )
     p.add_argument(
         "--checkpoint", action="append", default=[], help="a fitted OASIS-DC checkpoint (repeatable; needs maps)"
     )
@@ -629,10 +636,18 @@ def evaluate_main(argv: list[str]) -> int:
         "stop naming it and its file (default), or skip it for every method and list it",
     )
     p.add_argument("--out", type=Path, default=Path("outputs/evaluate"), help="where table.md and results.json go")
-    from lightning_app.complete import _anchor_filter, _anchor_options
+    from lightning_app.complete import (
+        _anchor_filter,
+        _anchor_options,
+        _check_weights_options,
+        _load_weights,
+        _weights_options,
+    )
 
+    _weights_options(p)
     _anchor_options(p)
     args = p.parse_args(argv)
+    _check_weights_options(p, args)
     for option, value in (("--frames", args.frames), ("--limit", args.limit), ("--sample-points", args.sample_points)):
         if value is not None and value < 1:
             p.error(f"{option} must be at least 1, got {value}")
@@ -664,14 +679,18 @@ def evaluate_main(argv: list[str]) -> int:
             p.error(f"--sample-points draws from the ground truth, but {args.data / args.gt_dir} is not a folder")
     elif args.seed is not None:
         p.error("--seed seeds the draw of --sample-points N; it needs --sample-points")
+    elif (args.data / args.rgb_dir).is_dir() and not (args.data / (args.sparse_dir or "sparse")).is_dir():
+        name = args.sparse_dir or "sparse"
+        p.error(
+            f"--data {args.data} has no {name}/ folder of sparse depth: name its sub-folder with --sparse-dir DIR "
+            "(KITTI: velodyne_raw), or draw the sparse input from the ground truth with --sample-points N (NYUv2: 500)"
+        )
     from oasis_modules.data import DepthFolder
     from oasis_modules.data.crop import KITTI_CROP
 
     relative = args.relative
     if args.weights is not None:
-        from oasis_modules.mde import load_depth_anything_v2
-
-        relative = load_depth_anything_v2(args.weights)
+        relative = _load_weights(args)
     gt_scale = args.gt_depth_scale or args.depth_scale
     folder_args = {
         "depth_scale": gt_scale if sampling else args.depth_scale,

@@ -178,8 +178,12 @@ def _stored_key(text: str) -> str:
 def _check_overrides(configs: dict[str, Path], overrides: list[str]) -> None:
     """Parse every regime's config with the pass-through options as ``oasis-dc fit`` will, before the first run.
 
+    Then the dataset's paths of every regime are checked (``--data.root``, ``--data.relative``, ...), so a missing
+    one is refused before any folder of the protocol (``<out>/<regime>/seed<N>/lightning_logs``) is made.
+
     Raises:
         ValueError: naming the option (or the config) that ``oasis-dc fit`` refuses, and why, in one line.
+        FileNotFoundError: naming the path option (``--data.root``) whose file or folder is missing, in one line.
 
     """
     from lightning_app.train_cli import fit_options_error
@@ -195,6 +199,10 @@ def _check_overrides(configs: dict[str, Path], overrides: list[str]) -> None:
         bad = [o for o in overrides if fit_options_error([*base, o]) is not None]
         which = f"option {bad[0]}" if len(bad) == 1 else f"options {' '.join(bad or overrides)}"
         raise ValueError(f"pass-through {which} (regime {regime}): {message.rstrip('.')}; {_FIT_HELP}.")
+    for regime, config in configs.items():
+        message = fit_options_error(["--config", str(config), *overrides], paths=True)
+        if message is not None:
+            raise FileNotFoundError(f"{message.rstrip('.')} (regime {regime}, config {str(config)!r}).")
 
 
 def _run_one(config: Path, regime: str, seed: int, out: Path, overrides: list[str]) -> dict[str, str]:
@@ -247,7 +255,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--shots", nargs="+", default=["1", "10", "100"], choices=sorted(REGIMES), help="regimes (default 1 10 100)"
     )
     parser.add_argument("--sequence", action="store_true", help="also run the one-sequence regime")
-    parser.add_argument("--out", default="outputs/fewshot", help="output folder (runs, subsets, results)")
+    parser.add_argument(
+        "--out", default="outputs/fewshot", help="output folder (runs, subsets, results; default: %(default)s)"
+    )
     return parser
 
 

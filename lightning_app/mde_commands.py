@@ -26,7 +26,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from lightning_app.cli import DefaultsHelpFormatter, check_input_file, check_output_path
+from lightning_app.cli import DefaultsHelpFormatter, check_input_file, check_output_path, cli_names
 
 if TYPE_CHECKING:  # torch and the package are imported where they are used: ``--help`` does not wait for them
     import torch
@@ -51,8 +51,13 @@ def _errors() -> tuple[type[BaseException], ...]:
 
 
 def _fail(prog: str, err: BaseException | str) -> int:
-    """Print ``err`` as one ``<prog>: error: ...`` line on stderr; return 2, the status of a user error."""
-    print(f"{prog}: error: {_one_line(err) if isinstance(err, BaseException) else err}", file=sys.stderr)
+    """Print ``err`` as one ``<prog>: error: ...`` line on stderr; return 2, the status of a user error.
+
+    The library's argument names (``kind='metric'``, ``max_depth``) are written as the options (``--kind metric``,
+    ``--max-depth``): :func:`~lightning_app.cli.cli_names`.
+    """
+    text = _one_line(err) if isinstance(err, BaseException) else err
+    print(f"{prog}: error: {cli_names(text, prog.split()[-1])}", file=sys.stderr)
     return 2
 
 
@@ -71,15 +76,21 @@ def convert_weights_main(argv: list[str]) -> int:
     )
     parser.add_argument("src", type=Path, help="the checkpoint to convert")
     parser.add_argument("dst", type=Path, help="the .safetensors file to write")
-    parser.add_argument("--encoder", choices=_ENCODERS, help="expected encoder (detected)")
+    parser.add_argument("--encoder", choices=_ENCODERS, help="expected encoder (default: detected from the shapes)")
     parser.add_argument(
         "--kind",
         choices=_KINDS,
         help="record the kind (default: what the file's metadata or config says, if anything; a guess from the "
         "file name alone is only a warning)",
     )
-    parser.add_argument("--max-depth", type=float, help="record the range of a metric model, metres")
-    parser.add_argument("--sha256", help="expected SHA-256 of the source file")
+    parser.add_argument(
+        "--max-depth",
+        type=float,
+        help="record the range of a metric model, metres (default: what the file's metadata or config says; with "
+        "--kind metric and an official file name, its range, hypersim 20 or vkitti 80, recorded with a warning that "
+        "it is a guess from the name)",
+    )
+    parser.add_argument("--sha256", help="expected SHA-256 of the source file (default: not checked)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing destination")
     args = parser.parse_args(argv)
     caught: list[warnings.WarningMessage] = []
@@ -108,7 +119,7 @@ def convert_weights_main(argv: list[str]) -> int:
     except _errors() as err:
         error = err
     for w in caught:  # one clean line each, not Python's "file:line: UserWarning" and its source line
-        print(f"{parser.prog}: warning: {_one_line(w.message)}", file=sys.stderr)
+        print(f"{parser.prog}: warning: {cli_names(_one_line(w.message), 'convert-weights')}", file=sys.stderr)
     if error is not None:
         return _fail(parser.prog, error)
     kind = meta.get("kind", "unrecorded")
@@ -237,17 +248,26 @@ def precompute_mde_main(argv: list[str]) -> int:
     parser.add_argument("--weights", type=Path, required=True, help="the checkpoint (.pth/.pt/.safetensors)")
     parser.add_argument("--images", type=Path, required=True, help="the folder of images")
     parser.add_argument("--out", type=Path, required=True, help="the folder of maps (created)")
-    parser.add_argument("--encoder", choices=_ENCODERS, help="expected encoder (detected)")
+    parser.add_argument("--encoder", choices=_ENCODERS, help="expected encoder (default: detected from the shapes)")
     parser.add_argument("--kind", choices=_KINDS, default="relative", help="relative (default) or metric")
-    parser.add_argument("--max-depth", type=float, help="range of a metric model in metres (20 indoor, 80 outdoor)")
+    parser.add_argument(
+        "--max-depth",
+        type=float,
+        help="range of a metric model in metres, 20 indoor, 80 outdoor (default: the file's metadata or config; an "
+        "official file name's range is used with a warning that it is a guess)",
+    )
     parser.add_argument("--format", choices=sorted(_FORMATS), default="npy", help="map format (default npy)")
-    parser.add_argument("--png-scale", type=float, help="png only: stored uint16 = map * scale (e.g. 256)")
-    parser.add_argument("--input-size", type=int, default=518, help="lower bound of the network sides (518)")
+    parser.add_argument(
+        "--png-scale",
+        type=float,
+        help="png only, and then required: stored uint16 = map * scale, e.g. 256 (default: none)",
+    )
+    parser.add_argument("--input-size", type=int, default=518, help="lower bound of the network sides")
     parser.add_argument("--batch-size", type=int, default=1, help="images per forward pass (same-size runs)")
     parser.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda:0")
     parser.add_argument("--dtype", choices=_DTYPES, default="float32", help="parameter dtype")
     parser.add_argument("--recursive", action="store_true", help="also images in subfolders (mirrored in --out)")
-    parser.add_argument("--sha256", help="expected SHA-256 of the weights file")
+    parser.add_argument("--sha256", help="expected SHA-256 of the weights file (default: not checked)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     if args.batch_size < 1:

@@ -14,9 +14,9 @@ from typing import Any
 
 from jsonargparse import DefaultHelpFormatter
 from lightning.pytorch.callbacks import BasePredictionWriter, ModelCheckpoint, ProgressBar, TQDMProgressBar
-from lightning.pytorch.cli import LightningCLI
+from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
-from lightning_app.datamodule import DepthCompletionDataModule
+from lightning_app.datamodule import DepthCompletionDataModule, check_data_paths
 from lightning_app.module import OASISLitModule
 from lightning_app.writer import DepthPredictionWriter
 
@@ -24,14 +24,17 @@ __all__ = [
     "CONFIG_DIR",
     "MetricsProgressBar",
     "OASISCLI",
+    "PlainArgumentParser",
     "PlainHelpFormatter",
     "check_ckpt_path",
     "checkpoint_summary",
     "fit_options_error",
     "lightning_main",
+    "metrics_table",
     "plain_text",
     "quiet_lightning",
     "resolve_config",
+    "untrained_warning",
 ]
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
@@ -87,6 +90,19 @@ class PlainHelpFormatter(DefaultHelpFormatter):
 
     def start_section(self, heading: str | None) -> None:
         super().start_section(plain_text(heading) if heading else heading)
+
+
+class PlainArgumentParser(LightningArgumentParser):
+    """Lightning's argument parser, with :class:`PlainHelpFormatter` unless another ``formatter_class`` is given.
+
+    The ``--*.help CLASS`` screens (``--data.dataset_args.help SyntheticArgs``, ``--model.model.help OASISDC``,
+    ``--trainer.callbacks.help MetricsProgressBar``) are printed by a new parser that jsonargparse builds as
+    ``type(parser)(description=...)``, without the formatter of the command's parser: being that type, they show
+    their docstrings as plain text too.
+    """
+
+    def __init__(self, *args: Any, formatter_class: type = PlainHelpFormatter, **kwargs: Any) -> None:
+        super().__init__(*args, formatter_class=formatter_class, **kwargs)
 
 
 # ------------------------------------------------------------------------------------------------ quiet runs
@@ -284,17 +300,46 @@ class MetricsProgressBar(TQDMProgressBar):
         return shown
 
 
+def _saved_best_score(callback: ModelCheckpoint) -> float | None:
+    """The score of ``callback.best_model_path`` as its own file recorded it, or ``None`` if it cannot be read.
+
+    A fit resumed in another folder (``--ckpt_path`` of an earlier run) reloads only the best checkpoint's path,
+    not its score (Lightning's "The dirpath has changed" case): the checkpoint callback state saved in that file,
+    when it was the best one, holds the score.
+    """
+    from oasis_modules.mde.reading import _check_declared_size, _load_torch
+
+    try:
+        _check_declared_size(Path(callback.best_model_path))
+        ckpt = _load_torch(Path(callback.best_model_path))
+    except (OSError, ValueError, RuntimeError):
+        return None
+    states = ckpt.get("callbacks", {}) if isinstance(ckpt, dict) else {}
+    for state in states.values() if isinstance(states, dict) else ():
+        if (
+            isinstance(state, dict)
+            and state.get("monitor") == callback.monitor
+            and os.fspath(state.get("best_model_path", "")) == os.fspath(callback.best_model_path)
+            and state.get("best_model_score") is not None
+        ):
+            return float(state["best_model_score"])
+    return None
+
+
 def checkpoint_summary(trainer) -> list[str]:
     """Two lines: the best checkpoint (with its monitored metric) and the last one, or ``none`` for either.
 
     "Best" is only said of a checkpoint chosen on a monitored metric: a ``ModelCheckpoint`` without ``monitor``
-    (the 1-shot configs, which hold no frames out) keeps the latest steps, so such a run has no best checkpoint.
+    (the 1-shot configs, which hold no frames out) keeps the latest steps, so such a run has no best checkpoint. The
+    score of a best checkpoint that a resumed run inherited from its ``--ckpt_path`` (Lightning reloads its path
+    only) is read from that checkpoint's file; where the file does not hold it, the line says so.
     """
     callbacks = [c for c in trainer.checkpoint_callbacks if isinstance(c, ModelCheckpoint)]
     best = next((c for c in callbacks if c.monitor and c.best_model_path), None)
     last = next((c.last_model_path for c in callbacks if c.last_model_path), None)
     if best is not None:
-        score = "" if best.best_model_score is None else f" = {float(best.best_model_score):.6g}"
+        value = best.best_model_score if best.best_model_score is not None else _saved_best_score(best)
+        score = " = (not recorded in the checkpoint)" if value is None else f" = {float(value):.6g}"
         best_line = f"best checkpoint ({best.monitor}{score}): {best.best_model_path}"
     elif any(c.monitor for c in callbacks):
         best_line = "best checkpoint: none (no checkpoint was saved on the monitored metric)"
@@ -303,9 +348,74 @@ def checkpoint_summary(trainer) -> list[str]:
     return [best_line, f"last checkpoint: {last or 'none'}"]
 
 
+def _rounded(name: str, value: float) -> str:
+    """``1537.6`` for a ``*_mm`` metric (0.1 mm), ``12.35`` for ``*_1km``, 4 significant digits for anything else."""
+    if name.endswith("_mm"):
+        return f"{value:.1f}"
+    if name.endswith("_1km"):
+        return f"{value:.2f}"
+    return f"{value:.4g}"
+
+
+def metrics_table(metrics: dict[str, Any], stage: str) -> str:
+    """The metrics of ``validate`` or ``test`` as a short table, rounded (lengths in mm to 0.1 mm, also in metres).
+
+    Args:
+        metrics: the logged metrics (``trainer.callback_metrics``); those of other stages are left out.
+        stage: ``"val"`` or ``"test"``.
+
+    Examples:
+        >>> print(metrics_table({"val/rmse_mm": 1537.6268, "val/irmse_1km": 3.14159, "train/loss": 1.0}, "val"))
+        val metric      value
+        val/irmse_1km    3.14
+        val/rmse_mm    1537.6  (1.538 m)
+
+    """
+    rows = []
+    for name in sorted(k for k in metrics if k.startswith(f"{stage}/")):
+        value = float(metrics[name])
+        metres = f"  ({value / 1000.0:.3f} m)" if name.endswith("_mm") else ""
+        rows.append((name, _rounded(name, value), metres))
+    if not rows:
+        return f"{stage}: no metrics were logged"
+    width = max(len(f"{stage} metric"), *(len(n) for n, _, _ in rows))
+    digits = max(len("value"), *(len(v) for _, v, _ in rows))
+    lines = [f"{f'{stage} metric':<{width}}  {'value':>{digits}}"]
+    lines += [f"{n:<{width}}  {v:>{digits}}{m}" for n, v, m in rows]
+    return "\n".join(lines)
+
+
+def untrained_warning(ckpt_path: Any) -> str | None:
+    """The one-line warning of ``oasis-dc predict`` without ``--ckpt_path``, or ``None`` when one is given."""
+    if ckpt_path is not None and os.fspath(ckpt_path) != "":
+        return None
+    return (
+        "oasis-dc predict: warning: no --ckpt_path: the maps come from an untrained model (a randomly initialised "
+        "refiner and head over the prior); pass --ckpt_path <run>/lightning_logs/version_N/checkpoints/last.ckpt "
+        "(or best-*.ckpt) of `oasis-dc fit` for trained ones"
+    )
+
+
 def _run_folder(default_root_dir: str | os.PathLike | None) -> str:
     """The logger's ``save_dir``: ``trainer.default_root_dir``, or (as the Trainer has it) the working directory."""
     return os.fspath(default_root_dir) if default_root_dir is not None else os.getcwd()
+
+
+_UNTRAINED_HELP = (
+    "Without it, predict runs the untrained model (a randomly initialised refiner and head: a smoke test, not "
+    "depth to use) and warns so in one line."
+)
+_VERBOSE_HELP = (
+    "oasis-dc's default is false: a short table of the metrics, rounded (mm to 0.1, also in metres), is printed "
+    "after the run; true prints Lightning's table at full precision instead."
+)
+
+
+def _amend_help(parser, dest: str, text: str) -> None:
+    """Append ``text`` to the help of the option ``dest`` of ``parser`` (a method argument Lightning documents)."""
+    for action in parser._actions:
+        if action.dest == dest:
+            action.help = f"{action.help.rstrip()} {text}" if action.help else text
 
 
 class OASISCLI(LightningCLI):
@@ -327,14 +437,26 @@ class OASISCLI(LightningCLI):
       ``--trainer.plugins`` replaces that default, so a run that passes its own plugins should list it among them.
     * ``--ckpt_path`` is checked when the options are parsed (:func:`check_ckpt_path`): a file that is no checkpoint
       of ``oasis-dc fit`` is refused in one line, before a Trainer or a run folder exists.
-    * The help shows the docstrings it is built from as plain text (:class:`PlainHelpFormatter`).
+    * The dataset's paths (``--data.root``, ``--data.relative``, ...) are checked when the options are parsed
+      (:func:`~lightning_app.datamodule.check_data_paths`): a missing one is refused in one line that names the
+      option, before a Trainer or a run folder exists.
+    * ``predict`` without ``--ckpt_path`` runs the untrained model (useful as a smoke test); it warns in one line on
+      stderr before anything is built (:func:`untrained_warning`).
+    * ``validate`` and ``test`` print a short table of their metrics, rounded (:func:`metrics_table`), instead of
+      Lightning's table at full precision; ``--verbose=true`` prints Lightning's table instead.
+    * The help, and the ``--*.help CLASS`` screens, show the docstrings they are built from as plain text
+      (:class:`PlainHelpFormatter`, :class:`PlainArgumentParser`).
     """
+
+    check_paths = True
+    """Whether parsing checks the dataset's paths (:func:`fit_options_error` parses without, unless asked)."""
 
     def __init__(self, *args, **kwargs) -> None:
         given = kwargs.get("args")
         if given is None:
             given = sys.argv[1:]
         self._argv = [str(a) for a in given] if isinstance(given, list | tuple) else []
+        kwargs.setdefault("parser_class", PlainArgumentParser)  # the `--*.help CLASS` screens are of its type
         super().__init__(*args, **kwargs)
 
     def init_parser(self, **kwargs):
@@ -344,8 +466,17 @@ class OASISCLI(LightningCLI):
     def parse_arguments(self, parser, args) -> None:
         super().parse_arguments(parser, args)
         subcommand = self.config.get("subcommand")
+        section = self.config[subcommand] if subcommand else self.config  # run=False (fewshot): no subcommand
         if subcommand:  # before LightningCLI reads the file for its hyper-parameters, and before any Trainer
-            check_ckpt_path(self.config[subcommand].get("ckpt_path"))
+            check_ckpt_path(section.get("ckpt_path"))
+        data = section.get("data")
+        if self.check_paths and data is not None:  # before the Trainer makes lightning_logs/version_N
+            keys = ("dataset", "root", "relative", "dataset_args", "splits")
+            check_data_paths(*(data.get(key) for key in keys))
+        if subcommand == "predict":
+            warning = untrained_warning(section.get("ckpt_path"))
+            if warning is not None:
+                print(warning, file=sys.stderr, flush=True)
 
     def add_arguments_to_parser(self, parser) -> None:
         parser.set_defaults(
@@ -368,6 +499,10 @@ class OASISCLI(LightningCLI):
         parser = super()._prepare_subcommand_parser(klass, subcommand, **kwargs)
         if subcommand == "predict":  # a forced callback of predict only: --writer.output_dir, --writer.overwrite, ...
             parser.add_lightning_class_args(DepthPredictionWriter, "writer")
+            _amend_help(parser, "ckpt_path", _UNTRAINED_HELP)
+        if subcommand in ("validate", "test"):  # our rounded table instead of Lightning's full-precision one
+            parser.set_defaults(verbose=False)
+            _amend_help(parser, "verbose", _VERBOSE_HELP)
         return parser
 
     def _logger_on_command_line(self) -> bool:
@@ -394,6 +529,16 @@ class OASISCLI(LightningCLI):
     def after_fit(self) -> None:
         if self.trainer.is_global_zero:
             print("\n".join(checkpoint_summary(self.trainer)), flush=True)
+
+    def _print_metrics(self, stage: str) -> None:
+        if self.trainer.is_global_zero and not self.config[self.subcommand].get("verbose"):
+            print(metrics_table(dict(self.trainer.callback_metrics), stage), flush=True)
+
+    def after_validate(self) -> None:
+        self._print_metrics("val")
+
+    def after_test(self) -> None:
+        self._print_metrics("test")
 
     def after_predict(self) -> None:
         if self.trainer.is_global_zero:
@@ -585,8 +730,13 @@ def _one_line_parser_errors(command: str, argv: Sequence[str]) -> None:
 class _ParseOnlyCLI(OASISCLI):
     """The parser of one ``oasis-dc fewshot`` run (``run=False``), raising on a bad option; it builds nothing."""
 
+    check_paths = False
+
     def _set_seed(self) -> None:  # a LightningCLI internal (2.x): seeding is the run's business, not the check's
         pass
+
+    def _add_instantiators(self) -> None:  # a LightningCLI internal (2.x): nothing is instantiated here (and
+        pass  # jsonargparse >= 4.49 warns that add_instantiator is deprecated, a warning no user can act on)
 
     def before_instantiate_classes(self) -> None:
         pass
@@ -595,7 +745,7 @@ class _ParseOnlyCLI(OASISCLI):
         pass
 
 
-def fit_options_error(args: Sequence[str]) -> str | None:
+def fit_options_error(args: Sequence[str], paths: bool = False) -> str | None:
     """``None`` if ``args`` parse as the options of one ``oasis-dc fewshot`` run, else what is wrong, in one line.
 
     The options are parsed as ``oasis-dc fit`` parses them (config files read, types and choices checked), nothing is
@@ -603,12 +753,15 @@ def fit_options_error(args: Sequence[str]) -> str | None:
 
     Args:
         args: ``--config FILE`` and ``--section.key=value`` options, as passed to :class:`OASISCLI` with ``run=False``.
+        paths: also check the dataset's paths (:func:`~lightning_app.datamodule.check_data_paths`): a missing
+            ``--data.root`` or ``--data.relative`` is then what is wrong.
 
     """
     import jsonargparse
 
     args = [str(a) for a in args]
     cli = _ParseOnlyCLI.__new__(_ParseOnlyCLI)  # kept when __init__ raises: its parser suggests the closest option
+    cli.check_paths = paths
     try:
         with quiet_lightning(None):
             cli.__init__(
@@ -621,6 +774,8 @@ def fit_options_error(args: Sequence[str]) -> str | None:
             )
     except jsonargparse.ArgumentError as err:
         return one_line_parse_error(str(err), args, getattr(cli, "parser", None))
+    except FileNotFoundError as err:  # check_data_paths: already one line naming the option
+        return str(err)
     return None
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import sys
 import warnings
 
 import torch
@@ -20,6 +22,22 @@ from oasis_modules.poisson import (
 )
 
 __all__ = ["PoissonPrior"]
+
+_TORCH_MODULES = os.path.dirname(nn.Module.__call__.__code__.co_filename)  # torch/nn/modules: Module.__call__
+
+
+def _caller_stacklevel() -> int:
+    """The ``stacklevel`` of ``warnings.warn`` in the caller of this function that names the user's line.
+
+    It skips the frames of this file and of ``torch.nn.modules`` (``Module.__call__`` and its helpers), so a warning
+    of ``forward`` points at the line that called the module (``prior(relative, sparse)``), however it was called.
+    """
+    level, frame = 1, sys._getframe(1)
+    while frame is not None and (
+        frame.f_code.co_filename == __file__ or os.path.dirname(frame.f_code.co_filename) == _TORCH_MODULES
+    ):
+        frame, level = frame.f_back, level + 1
+    return level
 
 
 class PoissonPrior(nn.Module):
@@ -46,7 +64,8 @@ class PoissonPrior(nn.Module):
             alignment and the Poisson constraints (LiDAR points seen through foreground edges are dropped, our
             addition: the paper keeps every point). ``None`` (default, as the paper): every valid point is an anchor.
         few_anchors: a sample with fewer than 2 anchors (a random crop above the top LiDAR beam) cannot be aligned:
-            ``"error"`` (default) raises for the batch, naming the sample; ``"batch"`` aligns it with the median
+            ``"error"`` (default) raises for the batch, naming the sample (and ``few_anchors="batch"`` when other
+            samples could lend their fit); ``"batch"`` aligns it with the median
             scale and shift of the other samples of the batch and warns (a ``RuntimeWarning`` naming it; an error
             still if no sample has 2 anchors). Its Poisson solve keeps whatever anchor it has. Not in the
             ``sync_free`` path, which has no host read to find such samples (there they come out NaN).
@@ -119,11 +138,11 @@ class PoissonPrior(nn.Module):
     def _align(self, relative: torch.Tensor, sparse: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         kwargs = {"space": self.space, "robust": self.robust, "d_max": self.d_max, "sync_free": self.sync_free}
         if self.few_anchors == "error" or self.sync_free:
-            return align_scale_shift(relative, sparse, mask, **kwargs)[0]
+            return self._align_all(relative, sparse, mask, kwargs)
         counts = _anchors(sparse, mask, self.d_max).flatten(1).sum(1)
         few = counts < 2
         if not bool(few.any()) or bool(few.all()):  # all fine, or nothing to borrow from: the usual path (or error)
-            return align_scale_shift(relative, sparse, mask, **kwargs)[0]
+            return self._align_all(relative, sparse, mask, kwargs)
         good = ~few
         aligned_good, scale, shift = align_scale_shift(
             relative[good], sparse[good], None if mask is None else mask[good], **kwargs
@@ -137,12 +156,33 @@ class PoissonPrior(nn.Module):
             f"({counts[few].tolist()}): aligned with the median scale and shift of the other samples "
             "(few_anchors='batch').",
             RuntimeWarning,
-            stacklevel=3,
+            stacklevel=_caller_stacklevel(),
         )
         out = aligned_good.new_empty((relative.shape[0], *aligned_good.shape[1:]))
         out[good] = aligned_good
         out[few] = borrowed
         return out
+
+    def _align_all(
+        self, relative: torch.Tensor, sparse: torch.Tensor, mask: torch.Tensor | None, kwargs: dict
+    ) -> torch.Tensor:
+        """:func:`~oasis_modules.align_scale_shift` of the whole batch; a sample with < 2 anchors names the option."""
+        try:
+            return align_scale_shift(relative, sparse, mask, **kwargs)[0]
+        except ValueError as err:
+            few = _anchors(sparse, mask, self.d_max).flatten(1).sum(1) < 2
+            if self.sync_free or not bool(few.any()):
+                raise
+            if bool(few.all()):  # no sample to borrow from: few_anchors="batch" would not help either
+                if self.few_anchors == "error":
+                    raise
+                hint = "few_anchors='batch' borrows the other samples' scale and shift, but no sample has 2 anchors"
+            else:
+                hint = (
+                    "PoissonPrior(few_anchors='batch') aligns such a sample with the median scale and shift of the "
+                    "other samples of the batch instead (and warns)"
+                )
+            raise ValueError(f"PoissonPrior: {err} {hint}.") from err
 
     def extra_repr(self) -> str:
         default = DEFAULT_SYNC_FREE_ITER if self.sync_free else DEFAULT_MAX_ITER

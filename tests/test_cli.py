@@ -107,9 +107,10 @@ def test_a_missing_extra_is_one_line_naming_it_and_exit_2(tmp_path):
 
 def test_only_an_import_error_that_names_an_extra_is_a_user_error(monkeypatch, capsys):
     from lightning_app import cli
+    from oasis_modules.mde import MissingDependencyError
 
     def extra(argv):
-        raise ImportError("reading X needs h5py, in the 'nyu' extra: pip install 'oasis-dc[nyu]'")
+        raise MissingDependencyError("reading X needs h5py, in the 'nyu' extra: pip install 'oasis-dc[nyu]'")
 
     def bug(argv):
         raise ImportError("cannot import name 'foo' from 'oasis_modules'")
@@ -145,3 +146,57 @@ def test_help_shows_the_defaults(capsys):
     assert "(default: 80.0)" in evaluate
     assert "output folder (created) (default: outputs/demo)" in help_of("demo")
     assert "--input-size" in help_of("precompute-mde")
+
+
+# ---------------------------------------------------------------- second audit: set-up errors, warnings, option names
+
+
+def test_a_missing_dependency_error_is_a_set_up_error_without_string_matching(monkeypatch, capsys):
+    from lightning_app import cli
+    from oasis_modules.mde import MissingDependencyError
+
+    def missing(argv):
+        raise MissingDependencyError("this needs foo: pip install foo")  # names no extra: the class alone decides
+
+    monkeypatch.setitem(cli._COMMANDS, "complete", (missing, ""))
+    assert cli.main(["complete"]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line == "oasis-dc complete: error: this needs foo: pip install foo (--debug shows the traceback)"
+    with pytest.raises(MissingDependencyError):
+        cli.main(["complete", "--debug"])
+
+
+def test_a_warning_prints_as_one_clean_line_and_the_handler_is_restored(monkeypatch, capsys):
+    import warnings
+
+    from lightning_app import cli
+
+    def warns(argv):
+        message = "'x.pth' holds a metric model, but kind='relative' was asked; pass kind='metric'"
+        warnings.warn(message, UserWarning, stacklevel=1)
+        return 0
+
+    before = warnings.showwarning
+    monkeypatch.setitem(cli._COMMANDS, "complete", (warns, ""))
+    assert cli.main(["complete"]) == 0
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert (
+        line
+        == "oasis-dc complete: warning: 'x.pth' holds a metric model, but --kind relative was asked; pass --kind metric"
+    )
+    assert warnings.showwarning is before
+
+
+def test_cli_names_writes_the_loader_arguments_as_options():
+    from lightning_app.cli import cli_names
+
+    text = "max_depth applies to kind='metric' only; kind='relative' got max_depth=5.0."
+    assert (
+        cli_names(text, "convert-weights")
+        == "--max-depth applies to --kind metric only; --kind relative got --max-depth 5.0."
+    )
+    text = "pass encoder='vits', or encoder=None to detect it; (its name ('hypersim' models use max_depth=20))"
+    assert cli_names(text, "precompute-mde") == (
+        "pass --encoder vits, or omit --encoder to detect it; (its name ('hypersim' models use --max-depth 20))"
+    )
+    assert cli_names("kind='metric'", "fit") == "kind='metric'"  # a command without these options: unchanged

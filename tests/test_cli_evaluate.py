@@ -414,3 +414,38 @@ def test_complete_refuses_a_non_finite_result_and_writes_nothing(tmp_path, capsy
     err = _one_line_error(capsys, [*_complete_inputs(tmp_path), "--out", str(out)])
     assert str(out) in err and "320 NaN or infinite value(s) of 320 pixels" in err
     assert not out.exists() and not out.with_name("o_preview.png").exists()
+
+
+# ---------------------------------------------------------------- second audit: the options a message suggests
+
+
+def test_evaluate_on_a_folder_without_sparse_suggests_sparse_dir_or_sample_points(tmp_path, capsys):
+    data = _folder(tmp_path / "d", dirs=("rgb", None, "gt"))
+    line = _one_line_error(capsys, ["evaluate", "--data", str(data), "--out", str(tmp_path / "o")])
+    assert "has no sparse/ folder" in line and "--sparse-dir" in line and "--sample-points" in line
+    line = _one_line_error(capsys, ["evaluate", "--data", str(data), "--sparse-dir", "lidar"])
+    assert "has no lidar/ folder" in line and "--sparse-dir" in line
+
+
+def test_evaluate_and_complete_refuse_kind_and_max_depth_without_weights(tmp_path, capsys):
+    data = _folder(tmp_path / "d")
+    line = _one_line_error(capsys, ["evaluate", "--data", str(data), "--kind", "metric"])
+    assert "--kind metric describes the --weights model" in line
+    args = ["complete", "--image", str(data / "rgb/f0.png"), "--sparse", str(data / "sparse/f0.png")]
+    line = _one_line_error(
+        capsys, [*args, "--method", "laplace", "--max-depth", "20", "--out", str(tmp_path / "x.png")]
+    )
+    assert "--max-depth describes the --weights model" in line
+
+
+def test_a_constant_relative_map_suggests_the_commands_own_option(tmp_path, capsys):
+    data = _folder(tmp_path / "d")
+    np.save(tmp_path / "const.npy", np.ones((40, 56), np.float32))
+    args = ["complete", "--image", str(data / "rgb/f0.png"), "--sparse", str(data / "sparse/f0.png")]
+    line = _one_line_error(capsys, [*args, "--relative", str(tmp_path / "const.npy"), "--out", str(tmp_path / "x.png")])
+    assert "relative is constant" in line and "--method laplace" in line and "oasis_modules" not in line
+    (data / "relative").mkdir()
+    for i in range(2):
+        np.save(data / "relative" / f"f{i}.npy", np.ones((40, 56), np.float32))
+    line = _one_line_error(capsys, ["evaluate", "--data", str(data), "--out", str(tmp_path / "o")])
+    assert "relative is constant" in line and "--on-error skip" in line and "oasis_modules" not in line

@@ -279,3 +279,36 @@ def test_fewshot_help_imports_neither_torch_nor_lightning():
     env = {**os.environ, "PYTHONPATH": str(HERE.parent)}
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+@pytest.mark.parametrize(
+    ("extra", "named"),
+    [
+        (["--data.root", "{missing}"], "--data.root '{missing}' does not exist; expected the KITTI depth root"),
+        (["--data.root", "{folder}", "--data.relative", "rel"], "--data.relative 'rel' does not exist"),
+    ],
+)
+def test_fewshot_refuses_a_missing_data_path_before_any_run_folder(tmp_path, monkeypatch, capsys, extra, named):
+    from lightning_app.cli import main
+
+    _, calls = _fewshot_without_runs(monkeypatch)
+    monkeypatch.chdir(tmp_path)
+    places = {"missing": str(tmp_path / "no_kitti"), "folder": str(tmp_path)}
+    out = tmp_path / "outputs" / "fewshot"
+    argv = ["fewshot", "--config", "kitti", "--seeds", "1", "--shots", "1", "--out", str(out),
+            *[e.format(**places) for e in extra]]  # fmt: skip
+    assert main(argv) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"oasis-dc fewshot: error: {named.format(**places)}"), lines
+    assert "regime 1shot" in lines[0] and not calls
+    assert not out.exists() and not list(tmp_path.rglob("lightning_logs"))  # no <out>/1shot/seed1/lightning_logs
+
+
+def test_a_fewshot_run_checks_its_data_paths_before_its_trainer(tmp_path, monkeypatch):
+    import lightning_app.fewshot as fewshot
+
+    monkeypatch.chdir(tmp_path)  # the run itself, without the protocol's up-front check: still no version_N
+    config = fewshot._config_for("kitti", "1shot")
+    with pytest.raises(FileNotFoundError, match=r"^--data\.root '/nonexistent/kitti' does not exist"):
+        fewshot._run_one(config, "1shot", 1, tmp_path / "out", ["--data.root=/nonexistent/kitti"])
+    assert not list(tmp_path.rglob("lightning_logs")) and not (tmp_path / "out" / "1shot").exists()

@@ -449,3 +449,164 @@ def test_a_dataset_args_typo_in_a_yaml_config_names_the_dataset(tmp_path, capsys
         main(["fit", "--config", "synthetic_street_1shot", "--config", str(tmp_path / "mine.yaml"), "--print_config"])
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "dataset 'nyu'" in err[0] and "did you mean 'num_samples'?" in err[0], err
+
+
+# --------------------------------------------------------------------------------------- issue 14, second audit
+def _class_help(capsys, option: str, name: str) -> str:
+    with pytest.raises(SystemExit) as exit_info:
+        main(["fit", option, name])
+    assert exit_info.value.code == 0
+    return capsys.readouterr().out
+
+
+def _option_helps(text: str, prefix: str) -> dict[str, str]:
+    """``{key: its help}`` of the options ``--<prefix>.<key>`` of a help screen (help lines joined)."""
+    helps: dict[str, str] = {}
+    key = None
+    for line in text.splitlines():
+        match = re.match(rf"  --{re.escape(prefix)}\.(\w+)\b", line)
+        if match:
+            key = match[1]
+            rest = line[match.end() :].split("  ", 1)  # a help that starts on the option's line
+            helps[key] = rest[1].strip() if len(rest) > 1 else ""
+        elif key is not None and line.startswith(" " * 10):
+            helps[key] = f"{helps[key]} {line.strip()}".strip()
+        else:
+            key = None
+    return helps
+
+
+@pytest.mark.parametrize(
+    ("option", "name"),
+    [
+        ("--data.dataset_args.help", "SyntheticArgs"),
+        ("--data.dataset_args.help", "KITTIArgs"),
+        ("--data.dataset_args.help", "NYUArgs"),
+        ("--data.dataset_args.help", "FolderArgs"),
+        ("--model.model.help", "OASISDC"),
+        ("--trainer.callbacks.help", "MetricsProgressBar"),
+        ("--trainer.callbacks.help", "DepthPredictionWriter"),
+    ],
+)
+def test_the_class_help_screens_have_no_rest_markup(capsys, option, name):
+    text = _class_help(capsys, option, name)
+    assert f"Help for {option}=" in text and name in text
+    assert "``" not in text and not _ROLES.search(text), [line for line in text.splitlines() if "`" in line][:5]
+
+
+@pytest.mark.parametrize("name", ["SyntheticArgs", "KITTIArgs", "NYUArgs", "FolderArgs"])
+def test_every_dataset_args_key_has_help_and_its_default(capsys, name):
+    import lightning_app.datamodule as datamodule
+
+    typed_dict = getattr(datamodule, name)
+    helps = _option_helps(_class_help(capsys, "--data.dataset_args.help", name), "data.dataset_args")
+    assert sorted(helps) == sorted(typed_dict.__annotations__)
+    for key, text in helps.items():  # words before jsonargparse's "(type: ...)"
+        assert not text.startswith("(type:") and len(text.split("(type:")[0].split()) >= 2, (key, text)
+    flat = {k: " ".join(v.split()) for k, v in helps.items()}
+    expected = {
+        "SyntheticArgs": ("size", "Default: 20 for training, 5 for validation, test and predict."),
+        "KITTIArgs": ("crop_size", "Default: [352, 1216]."),
+        "NYUArgs": ("num_samples", "Default: 500."),
+        "FolderArgs": ("rgb_dir", "Default: rgb."),
+    }[name]
+    assert expected[1] in flat[expected[0]], flat[expected[0]]
+
+
+def test_the_dataset_args_help_names_only_keys_a_dataset_takes(capsys):
+    from lightning_app.datamodule import FolderArgs, KITTIArgs, NYUArgs, SyntheticArgs
+
+    with pytest.raises(SystemExit):
+        main(["fit", "--help"])
+    flat = " ".join(capsys.readouterr().out.split())
+    listed = re.search(r"keyword arguments for the dataset class \(([^;)]*)", flat)
+    assert listed is not None, flat[:500]
+    known = set().union(*(t.__annotations__ for t in (SyntheticArgs, KITTIArgs, NYUArgs, FolderArgs)))
+    names = [n.strip() for n in listed[1].split(",") if n.strip() not in ("...", "")]
+    assert "crop_size" in names and not set(names) - known, names
+
+
+@pytest.mark.parametrize(
+    ("options", "named"),
+    [
+        (["--data.root", "{missing}"], "--data.root '{missing}' does not exist; expected the KITTI depth root"),
+        (["--data.root", "{folder}", "--data.relative", "rel"], "--data.relative 'rel' does not exist; expected a "
+         "folder of relative maps"),
+        (["--data.root", "{folder}", "--data.relative", "{folder}", "--data.dataset_args.raw_root", "{missing}"],
+         "--data.dataset_args.raw_root '{missing}' does not exist"),
+        (["--data.root", "{file}"], "--data.root '{file}' is a file, not a folder"),
+    ],
+)  # fmt: skip
+@pytest.mark.parametrize("command", ["fit", "validate"])
+def test_a_missing_data_path_is_one_line_naming_the_option_before_any_trainer(tmp_path, capsys, monkeypatch,
+                                                                              command, options, named):  # fmt: skip
+    monkeypatch.chdir(tmp_path)
+    places = {"missing": str(tmp_path / "no_kitti"), "folder": str(tmp_path), "file": str(tmp_path / "a.txt")}
+    (tmp_path / "a.txt").write_text("x")
+    runs = tmp_path / "runs"
+    argv = [command, "--config", "kitti_1shot", *[o.format(**places) for o in options],
+            f"--trainer.default_root_dir={runs}"]  # fmt: skip
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"oasis-dc {command}: error: {named.format(**places)}"), err
+    assert not runs.exists() and not (tmp_path / "lightning_logs").exists()  # no version_N: before the Trainer
+
+
+def test_predict_without_a_ckpt_path_warns_in_one_line_first(fitted, tmp_path, capsys):
+    from lightning_app.train_cli import untrained_warning
+
+    base = ["predict", "--config", "synthetic_street_1shot", TINY, "--trainer.limit_predict_batches=1",
+            "--writer.preview=false"]  # fmt: skip
+    assert _cli(*base, f"--trainer.default_root_dir={tmp_path / 'untrained'}") == 0
+    err = [line for line in capsys.readouterr().err.splitlines() if "--ckpt_path" in line]
+    assert err == [untrained_warning(None)] and err[0].startswith("oasis-dc predict: warning: no --ckpt_path: ")
+    assert "untrained model" in err[0]
+    ckpt = next(p for p in _ckpts(fitted) if p.name == "last.ckpt")
+    assert _cli(*base, f"--ckpt_path={ckpt}", f"--trainer.default_root_dir={tmp_path / 'trained'}") == 0
+    assert "no --ckpt_path" not in capsys.readouterr().err and untrained_warning(ckpt) is None
+    with pytest.raises(SystemExit):
+        main(["predict", "--help"])
+    assert "predict runs the untrained model" in " ".join(capsys.readouterr().out.split())
+
+
+def test_a_resumed_fit_reports_the_score_of_the_best_checkpoint_it_inherited(fitted, tmp_path):
+    from types import SimpleNamespace
+
+    from lightning.pytorch.callbacks import ModelCheckpoint
+
+    from lightning_app.train_cli import checkpoint_summary
+
+    best = next(p for p in _ckpts(fitted) if p.name.startswith("best-"))
+    state = next(v for k, v in torch.load(best, map_location="cpu", weights_only=False)["callbacks"].items()
+                 if k.startswith("ModelCheckpoint") and v.get("monitor") == "val/rmse_mm")  # fmt: skip
+    inherited = ModelCheckpoint(monitor="val/rmse_mm")
+    inherited.best_model_path = str(best)  # what Lightning reloads when the run folder changed: no score
+    line = checkpoint_summary(SimpleNamespace(checkpoint_callbacks=[inherited]))[0]
+    assert line == f"best checkpoint (val/rmse_mm = {float(state['best_model_score']):.6g}): {best}"
+    torch.save({"state_dict": {}}, tmp_path / "bare.ckpt")
+    inherited.best_model_path = str(tmp_path / "bare.ckpt")
+    line = checkpoint_summary(SimpleNamespace(checkpoint_callbacks=[inherited]))[0]
+    assert line == f"best checkpoint (val/rmse_mm = (not recorded in the checkpoint)): {tmp_path / 'bare.ckpt'}"
+
+
+def test_validate_and_test_print_their_metrics_rounded(fitted, tmp_path, capsys):
+    from lightning_app.train_cli import metrics_table
+
+    assert metrics_table({"test/rmse_mm": 1537.6268310546875, "test/imae_1km": 3.14159}, "test").splitlines() == [
+        "test metric     value",
+        "test/imae_1km    3.14",
+        "test/rmse_mm   1537.6  (1.538 m)",
+    ]
+    ckpt = next(p for p in _ckpts(fitted) if p.name == "last.ckpt")
+    base = ["--config", "synthetic_street_10shot", TINY, f"--ckpt_path={ckpt}",
+            f"--trainer.default_root_dir={tmp_path}", f"--data.subset_dir={fitted / 'subsets'}",
+            "--trainer.limit_val_batches=1", "--trainer.limit_test_batches=1"]  # fmt: skip
+    for command, stage in (("validate", "val"), ("test", "test")):
+        assert _cli(command, *base) == 0
+        out = capsys.readouterr().out
+        rmse = re.search(rf"^{stage}/rmse_mm +(\d+\.\d) +\((\d+\.\d{{3}}) m\)$", out, re.MULTILINE)
+        assert rmse is not None and f"{stage} metric" in out, out
+        assert "DataLoader 0" not in out and not re.search(r"\d{3,}\.\d{3,}", out), out  # no 1537.6268...
+        assert float(rmse[2]) == pytest.approx(float(rmse[1]) / 1000, abs=5e-4)
+    assert _cli("test", *base, "--verbose=true") == 0
+    assert "DataLoader 0" in capsys.readouterr().out  # Lightning's own table when asked for

@@ -1,5 +1,7 @@
 import json
 import pathlib
+import re
+import sys
 
 import cv2
 import numpy as np
@@ -176,11 +178,11 @@ def test_convert_weights_warns_in_one_clean_line_of_a_kind_guessed_from_the_name
 
 def test_convert_weights_records_the_kind_the_user_states(metric_named, tmp_path, capsys):
     dst = tmp_path / "stated.safetensors"
-    assert _run("convert-weights", metric_named, dst, "--kind", "metric") == 0
+    assert _run("convert-weights", metric_named, dst, "--kind", "metric", "--max-depth", "20") == 0
     captured = capsys.readouterr()
     assert "warning" not in captured.err and "kind metric" in captured.out
     meta = _recorded(dst)
-    assert meta["kind"] == "metric" and float(meta["max_depth"]) == 20.0  # hypersim's range, from the name
+    assert meta["kind"] == "metric" and float(meta["max_depth"]) == 20.0
     with pytest.raises(ValueError, match="holds a metric model"):  # now a fact of the file, checked on loading
         load_depth_anything_v2(dst, kind="relative")
 
@@ -217,3 +219,82 @@ def test_precompute_names_out_when_it_cannot_be_created(weights, images, capsys)
     assert _run("precompute-mde", "--weights", weights, "--images", images, "--out", "/proc/oasis_dc_maps", *FAST) == 2
     err = capsys.readouterr().err
     assert "--out: cannot write the maps in '/proc/oasis_dc_maps'" in err and ".tmp" not in err
+
+
+# ---------------------------------------------------------------- second audit: guesses, option names, set-up errors
+
+
+def test_convert_weights_warns_that_a_range_from_the_name_is_a_guess(metric_named, tmp_path, capsys):
+    dst = tmp_path / "guessed_range.safetensors"
+    assert _run("convert-weights", metric_named, dst, "--kind", "metric") == 0
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("oasis-dc convert-weights: warning: ") and "--max-depth 20 is a guess from its name" in line
+    assert "max_depth" not in line and ".py:" not in line
+    assert float(_recorded(dst)["max_depth"]) == 20.0
+
+
+def test_convert_weights_messages_name_the_options(weights, tmp_path, capsys):
+    assert _run("convert-weights", weights, tmp_path / "a.safetensors", "--encoder", "vitb") == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "--encoder vitb does not match" in line and "pass --encoder vits, or omit --encoder" in line
+    assert "encoder=" not in line
+    assert _run("convert-weights", weights, tmp_path / "b.safetensors", "--max-depth", "5") == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "--max-depth applies to --kind metric only; pass --kind metric with --max-depth 5.0" in line
+    assert "kind=" not in line and "max_depth" not in line
+
+
+def test_convert_weights_key_mismatch_is_one_short_line(weights, tmp_path, capsys):
+    sd = safetensors.torch.load_file(weights)
+    renamed = {k.replace("depth_head.", "head.", 1): v for k, v in sd.items()}
+    safetensors.torch.save_file(renamed, tmp_path / "renamed.safetensors")
+    assert _run("convert-weights", tmp_path / "renamed.safetensors", tmp_path / "c.safetensors") == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "64 missing, 64 unexpected" in line and "more key(s) in" in line and len(line) < 800, len(line)
+
+
+def _frame(tmp_path: pathlib.Path) -> list[str]:
+    cv2.imwrite(str(tmp_path / "img.png"), np.full((20, 30, 3), 128, np.uint8))
+    sparse = np.zeros((20, 30), np.uint16)
+    sparse[::3, ::3] = np.arange(70, dtype=np.uint16).reshape(7, 10) * 40 + 512
+    cv2.imwrite(str(tmp_path / "sparse.png"), sparse)
+    return ["--image", str(tmp_path / "img.png"), "--sparse", str(tmp_path / "sparse.png")]
+
+
+def test_complete_warns_in_one_clean_line_of_a_metric_named_file_and_takes_kind(metric_named, tmp_path, capsys):
+    frame = [*_frame(tmp_path), "--weights", str(metric_named)]
+    assert _run("complete", *frame, "--out", tmp_path / "a.png") == 0
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("oasis-dc complete: warning: ") and "holds a metric model" in line
+    assert "pass --kind metric if the name is right" in line and ".py:" not in line and "kind=" not in line
+    assert _run("complete", *frame, "--kind", "metric", "--max-depth", "20", "--out", tmp_path / "b.png") == 0
+    assert capsys.readouterr().err == ""
+
+
+def test_a_kornia_without_dinov2_is_one_line_naming_the_versions(weights, tmp_path, capsys, monkeypatch):
+    import kornia
+
+    monkeypatch.setitem(sys.modules, "kornia.feature.dedode.transformer.dinov2", None)
+    argv = ["complete", *_frame(tmp_path), "--weights", str(weights), "--out", str(tmp_path / "o.png")]
+    assert main(argv) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("oasis-dc complete: error: ") and "Traceback" not in line
+    assert f"could not be imported from this kornia ({kornia.__version__})" in line
+    assert "tested with 0.9.2" in line and "'kornia>=0.8,<0.10'" in line and "None in sys.modules" in line
+    assert "does not have" not in line  # 0.9.2 is in the pinned range: the module is missing, not the release
+
+
+def test_help_shows_every_default_once(capsys):
+    for command in ("complete", "evaluate", "precompute-mde", "convert-weights"):
+        with pytest.raises(SystemExit):
+            main([command, "--help"])
+        text = capsys.readouterr().out.split("options:", 1)[1]
+        options = [" ".join(b.split()) for b in re.split(r"\n(?=  -)", text)]  # one block per option
+        for block in options:
+            assert block.count("default") <= 1, (command, block)
+        assert "(518) (default: 518)" not in text
+        for option in {"complete": ("--png-scale", "--kind", "--max-depth"), "evaluate": ("--space", "--kind"),
+                       "precompute-mde": ("--max-depth", "--png-scale", "--input-size"),
+                       "convert-weights": ("--max-depth",)}[command]:  # fmt: skip
+            (block,) = [b for b in options if b.startswith(option + " ")]
+            assert "default" in block, (command, block)

@@ -169,4 +169,26 @@ def test_a_kornia_without_dinov2_breaks_only_the_model_build():
     assert out.returncode == 0, out.stderr
     assert "IMPORT-ERROR" in out.stdout
     assert "kornia.feature.dedode.transformer.dinov2.vit_small" in out.stdout
-    assert "pip install 'kornia>=0.8,<0.10'" in out.stdout
+    assert "could not be imported from this kornia" in out.stdout and "None in sys.modules" in out.stdout
+    assert "'kornia>=0.8,<0.10'" in out.stdout and "tested with 0.9.2" in out.stdout
+
+
+@pytest.mark.parametrize(
+    ("version", "expected"),
+    [("0.9.2", "is within the range pyproject.toml pins"), ("0.10.1", "pip install 'kornia>=0.8,<0.10'")],
+)
+def test_the_kornia_message_is_right_inside_and_outside_the_pinned_range(monkeypatch, version, expected):
+    import sys
+
+    import kornia
+
+    from oasis_modules.mde import MissingDependencyError
+    from oasis_modules.mde.depth_anything import _dinov2_builder
+
+    monkeypatch.setitem(sys.modules, "kornia.feature.dedode.transformer.dinov2", None)
+    monkeypatch.setattr(kornia, "__version__", version)
+    with pytest.raises(MissingDependencyError) as info:
+        _dinov2_builder("vits")
+    message = str(info.value)
+    assert f"this kornia ({version})" in message and expected in message and "does not have" not in message
+    assert "ModuleNotFoundError: import of kornia.feature.dedode.transformer.dinov2 halted" in message

@@ -181,7 +181,8 @@ def test_unreadable_files_are_refused_with_their_reason(tmp_path):
 def test_official_metric_file_names_give_the_range_and_warn_on_a_relative_load(vits, tmp_path):
     path = tmp_path / "depth_anything_v2_metric_hypersim_vits.pth"
     torch.save(vits.state_dict(), path)
-    model = load_depth_anything_v2(path, kind="metric")
+    with pytest.warns(UserWarning, match=r"max_depth=20 is a guess from its name .*pass max_depth=20 to state it"):
+        model = load_depth_anything_v2(path, kind="metric")
     assert model.max_depth == 20.0 and model.output_space == "depth"
     with pytest.warns(UserWarning, match="max_depth=80.0 differs from the 20 that its name"):
         assert load_depth_anything_v2(path, kind="metric", max_depth=80.0).max_depth == 80.0

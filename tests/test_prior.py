@@ -1,3 +1,5 @@
+import sys
+
 import pytest
 import torch
 from _scenes import lidar_rows, smooth_depth
@@ -102,3 +104,34 @@ def test_few_anchors_batch_fallback():
     torch.testing.assert_close(prior[[0, 2]], ref)
     with pytest.raises(ValueError, match="few_anchors must be 'error' or 'batch'"):
         PoissonPrior(few_anchors="skip")
+
+
+def _one_point_batch():
+    g = torch.Generator().manual_seed(0)
+    depth = 2.0 + 8.0 * torch.rand(3, 1, 20, 24, generator=g)
+    sparse = torch.zeros_like(depth)
+    sparse[..., ::3, ::3] = depth[..., ::3, ::3]
+    sparse[1] = 0.0
+    sparse[1, 0, 5, 5] = depth[1, 0, 5, 5]
+    return 0.5 / depth + 0.1, sparse
+
+
+def test_few_anchors_error_names_the_batch_option():
+    relative, sparse = _one_point_batch()
+    with pytest.raises(ValueError, match=r"sample\(s\) \[1\] have \[1\]\. PoissonPrior\(few_anchors='batch'\) aligns"):
+        PoissonPrior(d_max=20.0)(relative, sparse)
+    with pytest.raises(ValueError, match=r"have \[1\]\.$"):  # one sample: nothing to borrow, no advice to borrow
+        PoissonPrior(d_max=20.0)(relative[1:2], sparse[1:2])
+    with pytest.raises(ValueError, match="few_anchors='batch' borrows .* but no sample has 2 anchors"):
+        PoissonPrior(d_max=20.0, few_anchors="batch")(relative, torch.zeros_like(sparse))
+
+
+def test_few_anchors_batch_warning_points_at_the_callers_line():
+    relative, sparse = _one_point_batch()
+    prior = PoissonPrior(d_max=20.0, few_anchors="batch")
+    with pytest.warns(RuntimeWarning, match="few_anchors='batch'") as caught:
+        line = sys._getframe().f_lineno + 1
+        prior(relative, sparse)  # through nn.Module.__call__: the warning names this line, not torch's module.py
+        prior.forward(relative, sparse)
+    records = [(r.filename, r.lineno) for r in caught]
+    assert records == [(__file__, line), (__file__, line + 1)], records

@@ -12,6 +12,7 @@ import torch
 from oasis_modules.data._base import DepthCompletionDataset, Frame
 from oasis_modules.data._io import _check_not_empty, _file_error, check_dir, check_root
 from oasis_modules.data.crop import NYU_CROP, NYU_SIZE
+from oasis_modules.mde.errors import MissingDependencyError
 
 __all__ = ["NYU_INTRINSICS", "NYU_SPLITS", "NYUv2DepthCompletion", "read_nyu_splits", "sample_sparse"]
 
@@ -27,7 +28,7 @@ def _h5py():
     try:
         import h5py
     except ImportError:  # pragma: no cover - h5py is in the "nyu" extra
-        raise ImportError(
+        raise MissingDependencyError(
             "reading NYUv2 (.h5 frames, v7.3 .mat) needs h5py, in the 'nyu' extra: pip install 'oasis-dc[nyu]'"
         ) from None
     return h5py
@@ -125,7 +126,7 @@ def read_nyu_splits(path: str | os.PathLike, count: int = 1449) -> dict[str, np.
         try:
             from scipy.io import loadmat
         except ImportError:  # pragma: no cover - scipy is a dev dependency
-            raise ImportError(
+            raise MissingDependencyError(
                 f"reading {str(p)!r} (a MATLAB v5 file) needs scipy, in the 'nyu' extra: pip install 'oasis-dc[nyu]'"
             ) from None
         try:

@@ -16,6 +16,7 @@ from oasis_modules.mde.depth_anything import (
     MonocularPrediction,
 )
 from oasis_modules.mde.dpt_head import DPTHead
+from oasis_modules.mde.errors import MissingDependencyError
 from oasis_modules.mde.hf_layout import from_transformers_layout, is_transformers_layout
 from oasis_modules.mde.loading import convert_checkpoint, detect_encoder, load_depth_anything_v2
 from oasis_modules.mde.maps_io import MAP_SUFFIXES, atomic_write, read_map, write_map
@@ -51,6 +52,7 @@ __all__ = [
     "DepthAnythingV2",
     "EncoderConfig",
     "ModelSource",
+    "MissingDependencyError",
     "MonocularPrediction",
     "PrecomputedSource",
     "RelativeDepthSource",

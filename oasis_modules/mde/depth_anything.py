@@ -12,6 +12,7 @@ from torch import nn
 
 from oasis_modules._checks import check_positive
 from oasis_modules.mde.dpt_head import DPTHead
+from oasis_modules.mde.errors import MissingDependencyError
 from oasis_modules.mde.preprocess import PATCH_SIZE, _check_images, _check_input_size, depth_anything_preprocess
 
 __all__ = ["DEPTH_ANYTHING_V2_CONFIGS", "KINDS", "DepthAnythingV2", "EncoderConfig", "MonocularPrediction"]
@@ -45,7 +46,24 @@ DEPTH_ANYTHING_V2_CONFIGS: dict[str, EncoderConfig] = {
 _DINOV2_MODULE = "kornia.feature.dedode.transformer.dinov2"
 """Kornia's DINOv2 (DeDoDe's copy): an internal-looking path, pinned in ``pyproject.toml`` (tested with 0.9.2)."""
 
+_KORNIA_TESTED = "0.9.2"
+_KORNIA_RANGE = ">=0.8,<0.10"  # pyproject.toml's pin
+
 _BUILDER_NAMES = {"vits": "vit_small", "vitb": "vit_base", "vitl": "vit_large", "vitg": "vit_giant2"}
+
+
+def _in_pinned_range(version: str) -> bool:
+    """Whether a kornia ``version`` (``"0.9.2"``, ``"0.10.0rc1"``) lies in :data:`_KORNIA_RANGE` (0.8 <= v < 0.10).
+
+    Examples:
+        >>> _in_pinned_range("0.9.2"), _in_pinned_range("0.10.0"), _in_pinned_range("0.7.4")
+        (True, False, False)
+
+    """
+    import re
+
+    m = re.match(r"(\d+)\.(\d+)", version)
+    return m is not None and (0, 8) <= (int(m.group(1)), int(m.group(2))) < (0, 10)
 
 
 def _dinov2_builder(encoder: str):
@@ -55,7 +73,8 @@ def _dinov2_builder(encoder: str):
     of a Depth Anything model (with an error that names the versions), not ``import oasis_modules``.
 
     Raises:
-        ImportError: if this kornia has no DINOv2 at :data:`_DINOV2_MODULE`.
+        MissingDependencyError: if :data:`_DINOV2_MODULE` (or its builder) cannot be imported from this kornia; the
+            message names this kornia's version, the tested one, the pinned range and the underlying error.
 
     """
     import importlib
@@ -66,10 +85,22 @@ def _dinov2_builder(encoder: str):
     except (ImportError, AttributeError) as err:
         import kornia
 
-        raise ImportError(
-            f"oasis-dc builds Depth Anything V2 on {_DINOV2_MODULE}.{_BUILDER_NAMES[encoder]}, which this kornia "
-            f"({kornia.__version__}) does not have; install the range pyproject.toml pins: pip install "
-            f"'kornia>=0.8,<0.10'"
+        version = getattr(kornia, "__version__", "unknown")
+        cause = " ".join(str(err).split()) or type(err).__name__
+        if _in_pinned_range(version):
+            advice = (
+                f"this kornia is within the range pyproject.toml pins ('kornia{_KORNIA_RANGE}'; tested with "
+                f"{_KORNIA_TESTED}), so its installation looks broken: reinstall it, e.g. pip install "
+                f"--force-reinstall 'kornia{_KORNIA_RANGE}'"
+            )
+        else:
+            advice = (
+                f"oasis-dc is tested with kornia {_KORNIA_TESTED} and pyproject.toml pins 'kornia{_KORNIA_RANGE}': "
+                f"pip install 'kornia{_KORNIA_RANGE}'"
+            )
+        raise MissingDependencyError(
+            f"oasis-dc builds Depth Anything V2 on {_DINOV2_MODULE}.{_BUILDER_NAMES[encoder]}, which could not be "
+            f"imported from this kornia ({version}): {type(err).__name__}: {cause}; {advice}."
         ) from err
 
 

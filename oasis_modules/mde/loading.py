@@ -24,7 +24,8 @@ from oasis_modules.mde.reading import _SAFETENSORS, _WIDTH_KEYS, CheckpointError
 __all__ = ["convert_checkpoint", "detect_encoder", "load_depth_anything_v2"]
 
 _BLOCK = re.compile(r"^(?:pretrained\.blocks|backbone\.encoder\.layer)\.(\d+)\.")
-_EXAMPLES = 3  # wrongly shaped keys shown per group
+_EXAMPLES = 2  # keys shown per group
+_GROUPS = 2  # groups of keys shown per kind of mismatch (missing, unexpected, wrong shape)
 
 
 def detect_encoder(state_dict: dict[str, torch.Tensor]) -> str:
@@ -73,8 +74,9 @@ def _mismatch_report(model: torch.nn.Module, sd: dict[str, torch.Tensor], source
     wrong = [k for k in expected if k in sd and tuple(sd[k].shape) != expected[k]]
     if not (missing or unexpected or wrong):
         return None
+    name = f"a Depth Anything V2 {getattr(model, 'encoder', '')} model".replace("  ", " ")
     lines = [
-        f"{source} does not fit {model!r}: {len(missing)} missing, {len(unexpected)} unexpected and "
+        f"{source} does not fit {name}: {len(missing)} missing, {len(unexpected)} unexpected and "
         f"{len(wrong)} wrongly shaped key(s)."
     ]
     for title, keys in (("missing", missing), ("unexpected", unexpected), ("wrong shape", wrong)):
@@ -84,14 +86,17 @@ def _mismatch_report(model: torch.nn.Module, sd: dict[str, torch.Tensor], source
         groups: dict[str, list[str]] = {}
         for k in keys:
             groups.setdefault(_group(k), []).append(k)
-        for prefix, members in groups.items():
+        for prefix, members in list(groups.items())[:_GROUPS]:
             if title == "wrong shape":
                 shown = "; ".join(
                     f"{k} expected {expected[k]}, found {tuple(sd[k].shape)}" for k in members[:_EXAMPLES]
                 )
             else:
                 shown = "e.g. " + ", ".join(members[:_EXAMPLES])
-            lines.append(f"    {prefix}: {len(members)} key(s), {shown}")
+            lines.append(f"    {prefix}: {len(members)} key(s), {shown};")
+        if len(groups) > _GROUPS:
+            rest = sum(len(m) for m in list(groups.values())[_GROUPS:])
+            lines.append(f"    ... and {rest} more key(s) in {len(groups) - _GROUPS} more group(s)")
     return "\n".join(lines)
 
 
@@ -104,6 +109,13 @@ def _resolve_kind(path: Path, hints: _Hints, kind: str, max_depth: float | None)
         warnings.warn(f"{message}; pass kind={hints.kind!r} if the name is right.", UserWarning, stacklevel=3)
     if kind == "metric" and max_depth is None and hints.kind == "metric":
         max_depth = hints.max_depth
+        if max_depth is not None and not hints.strong:  # a guess: say it, so that the user can state it
+            warnings.warn(
+                f"{str(path)!r}: max_depth={max_depth:g} is a guess from {hints.source}; the metric output scales "
+                f"with it: pass max_depth={max_depth:g} to state it, or the model's true range.",
+                UserWarning,
+                stacklevel=3,
+            )
     elif kind == "metric" and hints.max_depth is not None and max_depth != hints.max_depth:
         warnings.warn(
             f"max_depth={max_depth} differs from the {hints.max_depth:g} that {hints.source} gives for "
@@ -165,7 +177,7 @@ def load_depth_anything_v2(
     what it is (the metadata :func:`convert_checkpoint` writes, or the ``config.json`` beside a transformers file),
     a conflicting ``kind`` is an error; an official metric file name (``..._metric_hypersim_...``,
     ``..._metric_vkitti_...``) only warns. A metric model's ``max_depth`` comes from the same sources when it is
-    not given.
+    not given; from the file name (``hypersim`` 20, ``vkitti`` 80) it is a guess, and a warning says so.
 
     Args:
         path: ``.pth``, ``.pt``, ``.bin``, ``.ckpt`` or ``.safetensors`` file.
@@ -222,16 +234,19 @@ def convert_checkpoint(
 ) -> dict[str, str]:
     """Rewrite a checkpoint as a ``.safetensors`` file in the official layout, after checking it fits the model.
 
-    The metadata records the encoder, the kind and range when known (given here, or read from the source's hints),
-    the source file name and its SHA-256; :func:`load_depth_anything_v2` reads them back. The file is written to a
-    temporary file in the destination folder and moved into place, so an interrupted run leaves nothing half-written.
+    The metadata records the encoder, the kind and range when known (given here, or read from the source's metadata
+    or ``config.json``), the source file name and its SHA-256. The file name is only a guess: a kind it suggests is
+    not recorded (a warning says so) unless ``kind`` is given; with ``kind="metric"`` and no ``max_depth``, the
+    range of an official name is recorded with a warning that it is a guess. :func:`load_depth_anything_v2` reads
+    them back. The file is written to a temporary file in the destination folder and moved into place, so an
+    interrupted run leaves nothing half-written.
 
     Args:
         src: the checkpoint to convert (any format :func:`read_state_dict` reads).
         dst: the destination, ending in ``.safetensors``.
         encoder: the expected encoder, or ``None`` to detect it.
         kind: ``"relative"``, ``"metric"`` or ``None`` (from the source's hints, else unrecorded).
-        max_depth: range of a metric model.
+        max_depth: range of a metric model (with ``kind="metric"``: from the source's hints if ``None``).
         sha256: optional expected SHA-256 of ``src``.
         overwrite: replace an existing ``dst``.
 
@@ -260,7 +275,7 @@ def convert_checkpoint(
         # a guess from the file name is not a fact about the weights: say it, do not record it
         warnings.warn(
             f"{str(src_p)!r}: the name suggests a {hints.kind} model ({hints.source}), but nothing in the file says "
-            f"so; the kind is not recorded: pass kind={hints.kind!r} (convert-weights --kind {hints.kind}) if right.",
+            f"so; the kind is not recorded: pass kind={hints.kind!r} if right.",
             UserWarning,
             stacklevel=2,
         )
