@@ -166,7 +166,8 @@ def test_a_frame_the_prior_refuses_is_named_in_training_and_evaluation():
         warnings.simplefilter("always")
         assert module.training_step(batch, 0) is None
     assert any("['good', 'above_the_top_beam']" in str(w.message) for w in caught)
-    with pytest.raises(ValueError, match=r"val, frame\(s\) \['good', 'above_the_top_beam'\]: align_scale_shift"):
+    names = r"val, frame\(s\) \['good', 'above_the_top_beam'\]"
+    with pytest.raises(ValueError, match=names + ": PoissonPrior: align_scale_shift"):
         module.validation_step(batch, 0)
 
 
