@@ -18,7 +18,13 @@ from lightning.pytorch.callbacks import BasePredictionWriter
 
 from oasis_modules.mde.maps_io import atomic_write
 
-__all__ = ["DepthPredictionWriter", "colorize_depth", "write_depth_png", "write_png_atomic"]
+__all__ = [
+    "DepthPredictionWriter",
+    "colorize_depth",
+    "preview_with_ground_truth",
+    "write_depth_png",
+    "write_png_atomic",
+]
 
 KITTI_SCALE = 256.0
 _MAX_UINT16 = 65535
@@ -217,6 +223,63 @@ def colorize_depth(
     return np.concatenate([color, _depth_strip(color.shape[1], near, far)])
 
 
+def _title_strip(width: int, text: str) -> np.ndarray:
+    """A dark strip ``width`` pixels wide with ``text`` in white (cut with "..." to fit)."""
+    scale = _font_scale(width)
+    (_, text_h), _ = cv2.getTextSize("0", _FONT, scale, 1)
+    strip = np.full((text_h + 8, width, 3), 24, np.uint8)
+    while text and cv2.getTextSize(text, _FONT, scale, 1)[0][0] > width - 4:
+        text = text[:-4] + "..." if len(text) > 4 else ""
+    cv2.putText(strip, text, (2, text_h + 3), _FONT, scale, (255, 255, 255), 1, cv2.LINE_AA)
+    return strip
+
+
+def preview_with_ground_truth(
+    depth: torch.Tensor | np.ndarray, gt: torch.Tensor | np.ndarray | None, d_max: float | None = None
+) -> np.ndarray:
+    """The preview of a prediction: with a ground truth, the two side by side, coloured alike, with the RMSE.
+
+    Without a ground truth (``None``, or no valid pixel in it) this is :func:`colorize_depth` of ``depth``. With
+    one: the prediction titled with its RMSE in metres over the ground truth's valid pixels, the ground truth beside
+    it (grey where it has no value), one colour range for both (the ground truth's and the prediction's valid
+    depths, up to ``d_max`` when given) and one colour bar under both.
+
+    Args:
+        depth: ``(H, W)`` (or with leading ones) predicted depth in metres.
+        gt: the ground truth of the same size in metres, 0 = none; or ``None``.
+        d_max: the far end of the colour range.
+
+    Returns:
+        A BGR ``uint8`` image.
+
+    """
+
+    def as_array(x):
+        x = x.detach().float().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x, np.float32)
+        return np.squeeze(x)
+
+    d = as_array(depth)
+    g = None if gt is None else as_array(gt)
+    if g is None or g.shape != d.shape or not (np.isfinite(g) & (g > 0)).any():
+        return colorize_depth(d, d_max)
+    scored = np.isfinite(g) & (g > 0) & np.isfinite(d)
+    rmse = float(np.sqrt(np.mean((d[scored] - g[scored]) ** 2))) if scored.any() else float("nan")
+    both = np.concatenate([x[np.isfinite(x) & (x > 0)] for x in (d, g)])
+    far = float(d_max) if d_max else float(both.max())
+    near = min(float(both.min()), far)
+    width = d.shape[-1]
+    panels = []
+    for image, title in (
+        (d, f"prediction: RMSE {rmse:.3f} m ({int(scored.sum())} px)"),
+        (g, "ground truth (grey: none)"),
+    ):
+        panels.append(
+            np.concatenate([_title_strip(width, title), colorize_depth(image, far, d_min=near, colorbar=False)])
+        )
+    top = np.concatenate([panels[0], np.full((panels[0].shape[0], 2, 3), 24, np.uint8), panels[1]], axis=1)
+    return np.concatenate([top, _depth_strip(top.shape[1], near, far, missing="no value / no ground truth")])
+
+
 class DepthPredictionWriter(BasePredictionWriter):
     """Write every predicted frame to ``output_dir/<key>.png`` (16-bit, KITTI scale) and a colour preview.
 
@@ -226,7 +289,8 @@ class DepthPredictionWriter(BasePredictionWriter):
     Args:
         output_dir: the output folder; keys with / make sub-folders. None (the default): predictions/ in the run's
             folder (trainer.default_root_dir), resolved when prediction starts.
-        preview: also write <key>_preview.png beside each map.
+        preview: also write <key>_preview.png beside each map: the prediction with its colour bar, and beside it
+            the frame's ground truth with the prediction's RMSE when the batch holds one (preview_with_ground_truth).
         d_max: the preview colour range's far end.
         overwrite: replace existing files; otherwise an existing output raises before anything is written.
 
@@ -290,4 +354,6 @@ class DepthPredictionWriter(BasePredictionWriter):
             self._maps_here += 1
             if self.preview:
                 png = target.with_name(target.stem + "_preview.png")
-                self.written.append(write_png_atomic(png, colorize_depth(prediction["depth"][i], self.d_max)))
+                gt = batch.get("gt") if isinstance(batch, dict) else None
+                image = preview_with_ground_truth(prediction["depth"][i], None if gt is None else gt[i], self.d_max)
+                self.written.append(write_png_atomic(png, image))
