@@ -30,6 +30,26 @@ __all__ = ["AtomicCheckpointIO"]
 _TMP_SUFFIX = ".tmp"  # the temporary file of ``last.ckpt`` is ``.last.ckpt.<random>.tmp``, in the same folder
 
 
+def _sweep_stale(folder: Path, swept: set[Path]) -> None:
+    """Remove our stale temporaries in ``folder`` and, once per run root, in its sibling runs' checkpoint folders.
+
+    Lightning saves a new run into a new ``<root>/lightning_logs/version_N/checkpoints``; a save killed in an
+    earlier run left its temporary in ``version_M/checkpoints``, which no later save would visit. So the first save
+    into a ``checkpoints`` folder two levels under a root also sweeps ``<root>/*/checkpoints``. Only our own
+    temporaries older than the age limit go (:func:`~oasis_modules.mde.maps_io._remove_stale_temporaries`).
+    """
+    _remove_stale_temporaries(folder)  # left by a run killed during a save; never raises
+    if folder.name != "checkpoints":
+        return
+    root = folder.parent.parent
+    if root in swept:
+        return
+    swept.add(root)
+    for sibling in root.glob("*/checkpoints"):
+        if sibling != folder and sibling.is_dir():
+            _remove_stale_temporaries(sibling)
+
+
 def _create_beside(dest: Path) -> tuple[int, Path]:
     """Create a new hidden temporary file beside ``dest``, with the permissions ``open`` would give (umask)."""
     while True:
@@ -84,6 +104,10 @@ class AtomicCheckpointIO(TorchCheckpointIO):
 
     """
 
+    def __init__(self) -> None:
+        super().__init__()
+        self._swept: set[Path] = set()  # run roots whose sibling checkpoint folders were swept of stale temporaries
+
     def save_checkpoint(self, checkpoint: dict[str, Any], path: _PATH, storage_options: Any | None = None) -> None:
         """Save ``checkpoint`` to ``path`` atomically.
 
@@ -107,7 +131,7 @@ class AtomicCheckpointIO(TorchCheckpointIO):
             return
         dest = Path(os.fspath(path).removeprefix("file://"))
         dest.parent.mkdir(parents=True, exist_ok=True)
-        _remove_stale_temporaries(dest.parent)  # left by a run killed during a save; never raises
+        _sweep_stale(dest.parent, self._swept)
         fd, tmp = _create_beside(dest)
         try:
             with os.fdopen(fd, "wb") as f:

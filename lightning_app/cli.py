@@ -213,6 +213,55 @@ def _names_an_extra(err: ImportError) -> bool:
     return errors is not None and isinstance(err, errors.MissingDependencyError)
 
 
+_FULL_DISK = ("ENOSPC", "EDQUOT")
+"""The ``errno`` names of an :class:`OSError` that is the user's disk or quota, not a bug: one line, exit status 2."""
+
+
+def _is_user_exception(err: BaseException) -> bool:
+    """Whether ``err``, outside ``_USER_ERRORS``, is still the user's doing: one line and exit status 2.
+
+    That is Lightning's ``MisconfigurationException`` (``lightning.fabric`` or ``lightning.pytorch``: a ``--trainer.*``
+    value it refuses), recognised by its class name and module in the MRO so that lightning is not imported for it,
+    and an :class:`OSError` for a full disk or an exceeded quota (``ENOSPC``, ``EDQUOT``).
+
+    Examples:
+        >>> import errno
+        >>> _is_user_exception(OSError(errno.ENOSPC, "No space left on device"))
+        True
+        >>> _is_user_exception(RuntimeError("a bug"))
+        False
+
+    """
+    import errno
+
+    if isinstance(err, OSError):
+        codes = {getattr(errno, name) for name in _FULL_DISK if hasattr(errno, name)}
+        return err.errno in codes
+    packages = ("lightning", "pytorch_lightning", "lightning_fabric")
+    mro = type(err).__mro__
+    return any(cls.__name__ == "MisconfigurationException" and cls.__module__.split(".")[0] in packages for cls in mro)
+
+
+_TRAINER_COMMANDS = ("fit", "validate", "test", "predict", "fewshot")
+"""The commands whose ``--trainer.*`` options Lightning's messages name as its ``Trainer`` arguments."""
+
+
+def _trainer_options(text: str, command: str) -> str:
+    """``text`` (a Lightning message) with the ``Trainer`` arguments it quotes written as ``--trainer.<name>``.
+
+    Lightning quotes ``max_steps`` in backticks; ``oasis-dc fit`` takes it as ``--trainer.max_steps``. The
+    names are those of the ``Trainer`` already imported by the command (nothing is imported here).
+    """
+    import inspect
+    import re
+
+    module = sys.modules.get("lightning.pytorch")
+    if command not in _TRAINER_COMMANDS or module is None:
+        return text
+    names = set(inspect.signature(module.Trainer.__init__).parameters) - {"self"}
+    return re.sub(r"`(\w+)`", lambda m: f"--trainer.{m.group(1)}" if m.group(1) in names else m.group(0), text)
+
+
 def _warn_in_one_line(command: str):
     """A ``warnings.showwarning`` that prints ``oasis-dc <command>: warning: <message>`` in one line on stderr.
 
@@ -283,7 +332,9 @@ def main(argv: list[str] | None = None) -> int:
     line, ``oasis-dc <command>: error: <what>``, and exits with status 2; ``--debug`` anywhere on the line shows the
     traceback instead. So does a dependency missing or unusable, whose message says what to install (a
     :class:`~oasis_modules.mde.MissingDependencyError`: the ``nyu`` extra, h5py and scipy, for NYUv2, or a kornia
-    without the DINOv2 that Depth Anything V2 is built on). Anything else is a bug and keeps its traceback. A warning
+    without the DINOv2 that Depth Anything V2 is built on), a ``--trainer.*`` value that Lightning refuses (its
+    ``MisconfigurationException``) and a full disk or quota (``ENOSPC``, ``EDQUOT``). Anything else is a bug and keeps
+    its traceback. A warning
     prints as one ``oasis-dc <command>: warning: ...`` line, not in Python's ``file.py:N: UserWarning`` form; the
     library's argument names in messages of the commands that load Depth Anything weights are written as their
     options (:func:`cli_names`). ``--version`` and ``<command> --help`` import neither torch nor the package.
@@ -320,10 +371,15 @@ def main(argv: list[str] | None = None) -> int:
         warnings.showwarning = _warn_in_one_line(command)
         try:
             return _COMMANDS[command][0](rest)
-        except (*_USER_ERRORS, ImportError) as err:
-            if isinstance(err, ImportError) and not _names_an_extra(err):
-                raise  # a bug keeps its traceback
+        except Exception as err:
+            if isinstance(err, ImportError):
+                if not _names_an_extra(err):
+                    raise  # a bug keeps its traceback
+            elif not isinstance(err, _USER_ERRORS) and not _is_user_exception(err):
+                raise
             line = _one_line(err, command)
+            if not isinstance(err, OSError) and _is_user_exception(err):
+                line = _trainer_options(line, command)
             print(f"oasis-dc {command}: error: {line} (--debug shows the traceback)", file=sys.stderr)
             return 2
 

@@ -25,6 +25,9 @@ METHODS = ("prior", "laplace", "nearest", "morphological")
 """The training-free methods of ``complete``: the Poisson prior (which reads a monocular map) and three classical
 fills of :mod:`oasis_modules.baselines` (which read none)."""
 
+MIN_FRAME = 3
+"""The smallest frame side the package completes (its rule for a depth map: at least 3x3 pixels)."""
+
 
 def _read_image(path: Path) -> torch.Tensor:
     import numpy as np
@@ -284,6 +287,10 @@ def complete_main(argv: list[str]) -> int:
     preview = args.out.with_name(args.out.stem + "_preview.png")
     if args.out.exists() and not args.overwrite:
         p.error(f"--out {args.out} exists; pass --overwrite to replace it")
+    if preview.is_dir():
+        p.error(f"--out: its preview {str(preview)!r} is a folder; choose another --out")
+    if preview.exists() and not args.overwrite:
+        p.error(f"--out: its preview {preview} exists; pass --overwrite to replace it")
     anchor_filter = _anchor_filter(p, args)
     import numpy as np
     import torch
@@ -299,6 +306,10 @@ def complete_main(argv: list[str]) -> int:
         p.error(f"--device {args.device} asks for CUDA, but this torch sees no GPU")
     image = _read_image(args.image)
     sparse = _read_sparse(args.sparse, args.depth_scale)
+    for option, frame in (("--image", image), ("--sparse", sparse)):
+        if min(frame.shape[-2:]) < MIN_FRAME:
+            height, width = frame.shape[-2:]
+            p.error(f"{option}: the frame is {height}x{width} (H x W); at least {MIN_FRAME}x{MIN_FRAME} is needed")
     if image.shape[-2:] != sparse.shape[-2:]:
         p.error(f"the image is {tuple(image.shape[-2:])} but the sparse map is {tuple(sparse.shape[-2:])} (H, W)")
     relative, space = None, args.space or "disparity"

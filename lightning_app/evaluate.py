@@ -92,6 +92,7 @@ def evaluate_dataset(
     on_error: str = "stop",
     skipped: list | None = None,
     per_frame: list | None = None,
+    no_gt: list | None = None,
 ) -> dict[str, dict]:
     """Run every method on every frame (up to ``limit``); per method: RMSE, MAE (m, per-image mean), time (s).
 
@@ -101,7 +102,9 @@ def evaluate_dataset(
     too few sparse points, a constant or non-finite map) stops the run with an error naming the frame and its file or
     method (``on_error="stop"``), or, with ``on_error="skip"``, is left out for every method (so that all rows score
     the same frames) and its key and reason are appended to ``skipped``. Every frame needs ground truth, and a
-    relative map unless all the methods are :data:`CLASSICAL_METHODS`; a frame without either always stops the run.
+    relative map unless all the methods are :data:`CLASSICAL_METHODS`; a frame without either always stops the run. A
+    frame whose ground truth has no valid pixel (all zero) cannot be scored: it is left out, and its key appended to
+    ``no_gt``.
 
     Args:
         dataset: frames as :class:`~oasis_modules.data.DepthCompletionDataset` samples (``image``, ``sparse``,
@@ -112,6 +115,7 @@ def evaluate_dataset(
         skipped: a list that receives ``(key, reason)`` of each skipped frame.
         per_frame: a list that receives, for each scored frame, ``{"key", "points", "rmse_m", "mae_m"}`` (the last
             two by method; ``points`` is the number of valid sparse points).
+        no_gt: a list that receives the key of each frame left out for ground truth without a valid pixel.
 
     Returns:
         Per method: ``rmse_m``, ``mae_m``, ``seconds_per_frame`` (median) and ``frames``.
@@ -151,6 +155,8 @@ def evaluate_dataset(
             raise ValueError(f"frame {item.get('key', i)!r} needs {what} to be scored.")
         batch = {k: (v.unsqueeze(0) if isinstance(v, torch.Tensor) else v) for k, v in item.items()}
         if not bool(valid_depth_mask(batch["gt"]).any()):
+            if no_gt is not None:
+                no_gt.append(item.get("key", i))
             continue
         preds, spent = {}, {}
         try:
@@ -757,12 +763,16 @@ def evaluate_main(argv: list[str]) -> int:
     if args.surrogate is not None and args.surrogate_source == "gt":
         methods, reference = _label_oracle(methods), f"{reference} [oracle structure]"
     skipped: list = []
+    no_gt: list = []
     per_frame: list | None = [] if frames > 0 else None
-    results = evaluate_dataset(ds, methods, args.limit, on_error=args.on_error, skipped=skipped, per_frame=per_frame)
+    results = evaluate_dataset(
+        ds, methods, args.limit, on_error=args.on_error, skipped=skipped, per_frame=per_frame, no_gt=no_gt
+    )
     if not results:
         why = f"; skipped: {skipped[0][0]}: {skipped[0][1]}" + (", ..." if len(skipped) > 1 else "") if skipped else ""
+        empty = f", {len(no_gt)} without a valid ground-truth pixel" if no_gt else ""
         raise ValueError(
-            f"no frame of {str(args.data)!r} could be scored ({len(skipped)} skipped{why}); nothing was written."
+            f"no frame of {str(args.data)!r} could be scored ({len(skipped)} skipped{why}{empty}); nothing was written."
         )
     if anchor_filter:
         maps += f"; sparse points seen through foreground edges dropped ({anchor_filter!r})"
@@ -775,6 +785,9 @@ def evaluate_main(argv: list[str]) -> int:
         shown = ", ".join(unmatched[:10]) + (", ..." if len(unmatched) > 10 else "")
         header += f"Not scored: {len(unmatched)} ground-truth frame(s) without a sparse map in {sparse_dir}: {shown}"
         header += "\n\n"
+    if no_gt:
+        shown = ", ".join(map(str, no_gt[:10])) + (", ..." if len(no_gt) > 10 else "")
+        header += f"Not scored: {len(no_gt)} frame(s) whose ground truth has no valid pixel (all zero): {shown}\n\n"
     if skipped:
         header += f"Skipped {len(skipped)} frame(s) (--on-error skip): " + "; ".join(f"{k}: {r}" for k, r in skipped)
         header += "\n\n"

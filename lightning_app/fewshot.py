@@ -239,6 +239,26 @@ def _run_one(config: Path, regime: str, seed: int, out: Path, overrides: list[st
     return row
 
 
+_SEED_LIMIT = 2**32
+"""Seeds are numpy's: non-negative integers below ``2**32``."""
+
+
+def _seed(text: str) -> int:
+    """One ``--seeds`` value: a non-negative integer below ``2**32`` (numpy's seed range), checked at parse time.
+
+    Raises:
+        argparse.ArgumentTypeError: otherwise; argparse prints it in one line naming ``--seeds``, exit status 2.
+
+    """
+    try:
+        seed = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer seed, got {text!r}") from None
+    if not 0 <= seed < _SEED_LIMIT:
+        raise argparse.ArgumentTypeError(f"a seed must be an integer from 0 to 2**32 - 1, got {seed}")
+    return seed
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The parser of ``oasis-dc fewshot``'s own options (importing neither torch nor Lightning)."""
     parser = argparse.ArgumentParser(
@@ -250,7 +270,7 @@ def build_parser() -> argparse.ArgumentParser:
         "order): a rerun with the same ones resumes, other ones need another --out.",
     )
     parser.add_argument("--config", required=True, help="config family prefix, e.g. kitti or path/to/mine")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5], help="subset seeds (default 1-5)")
+    parser.add_argument("--seeds", type=_seed, nargs="+", default=[1, 2, 3, 4, 5], help="subset seeds (default 1-5)")
     parser.add_argument(
         "--shots", nargs="+", default=["1", "10", "100"], choices=sorted(REGIMES), help="regimes (default 1 10 100)"
     )

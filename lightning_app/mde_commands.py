@@ -291,6 +291,12 @@ def precompute_mde_main(argv: list[str]) -> int:
 
     try:
         images = list_images(args.images, args.recursive)
+        if not images:  # "0 map(s) written" with status 0 would pass for a finished run
+            deeper = "" if args.recursive else "; --recursive also reads its subfolders"
+            raise ValueError(
+                f"--images {str(args.images)!r} holds no image ({', '.join(IMAGE_SUFFIXES)}; hidden files are "
+                f"skipped){deeper}."
+            )
         model = mde.load_depth_anything_v2(
             args.weights,
             encoder=args.encoder,

@@ -479,6 +479,81 @@ def _check_fit(module: nn.Module, state_dict: dict, source: str) -> None:
         raise ValueError(f"{source} does not fit this oasis-dc: {'; '.join(problems)}.")
 
 
+def _tensor_bad(t: torch.Tensor) -> str | None:
+    """A short description of the non-finite values of a floating tensor, or None when all are finite."""
+    if not t.is_floating_point() or t.numel() == 0:
+        return None
+    wide = t if t.element_size() > 1 else t.float()  # float8 lacks some kernels
+    if bool(torch.isfinite(wide).all()):
+        return None
+    nan, inf = int(torch.isnan(wide).sum()), int(torch.isinf(wide).sum())
+    return f"{t.numel()} values: " + ", ".join([f"{nan} NaN"] * bool(nan) + [f"{inf} inf"] * bool(inf))
+
+
+def _float_bad(v: float) -> str | None:
+    return None if math.isfinite(v) else f"the value {v!r}"
+
+
+def _walk_bad(obj, where: str, bad: list[str], floats: bool) -> None:
+    """Collect ``where`` names of non-finite tensors (and Python floats when ``floats``) inside ``obj``."""
+    if isinstance(obj, torch.Tensor):
+        why = _tensor_bad(obj)
+    elif floats and isinstance(obj, float):
+        why = _float_bad(obj)
+    elif isinstance(obj, dict):
+        for k, v in obj.items():
+            _walk_bad(v, f"{where}, {k}" if where else str(k), bad, floats)
+        return
+    elif isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
+            _walk_bad(v, f"{where}[{i}]", bad, floats)
+        return
+    else:
+        return
+    if why is not None:
+        bad.append(f"{where} ({why})")
+
+
+def _check_training_state(ckpt: dict, source: str) -> None:
+    """Refuse optimiser or scheduler states with a NaN or an inf, which a resumed step would write into the weights.
+
+    Every floating tensor of ``optimizer_states`` (Adam's ``exp_avg``, ``exp_avg_sq``, ``step``, ...) and of
+    ``lr_schedulers`` must be finite, and so must the numbers of the optimiser's ``param_groups`` (``lr``, ``betas``,
+    ``eps``, ``weight_decay``). A scheduler's Python floats are not checked: ``ReduceLROnPlateau`` starts from
+    ``best=inf``.
+    """
+    bad: list[str] = []
+    optimizers = ckpt.get("optimizer_states")
+    if isinstance(optimizers, (list, tuple)):
+        for i, opt in enumerate(optimizers):
+            if not isinstance(opt, dict):
+                continue
+            state = opt.get("state")
+            if isinstance(state, dict):
+                for param, entries in state.items():
+                    _walk_bad(entries, f"optimizer_states[{i}] state of parameter {param}", bad, floats=False)
+            groups = opt.get("param_groups")
+            if isinstance(groups, (list, tuple)):
+                for j, group in enumerate(groups):
+                    if isinstance(group, dict):
+                        group = {k: v for k, v in group.items() if k != "params"}
+                    _walk_bad(group, f"optimizer_states[{i}] param_groups[{j}]", bad, floats=True)
+    schedulers = ckpt.get("lr_schedulers")
+    if isinstance(schedulers, (list, tuple)):
+        for i, sched in enumerate(schedulers):
+            _walk_bad(sched, f"lr_schedulers[{i}]", bad, floats=False)
+    if bad:
+        from oasis_modules.mde import CheckpointError
+
+        more = f"; and {len(bad) - _SHOWN_KEYS} more" if len(bad) > _SHOWN_KEYS else ""
+        shown = "; ".join(bad[:_SHOWN_KEYS]) + more
+        raise CheckpointError(
+            f"{source} is corrupt: its training state holds values that are not finite (expected finite optimiser "
+            f"and scheduler state; a resumed step would write NaN into the weights): {shown}. The file is damaged or "
+            "its run diverged; resume from an earlier checkpoint."
+        )
+
+
 def _read_checked(path) -> tuple[dict, OASISLitModule]:
     """The checks of :func:`check_checkpoint`; returns the checkpoint and the module its weights were loaded into."""
     from pathlib import Path
@@ -508,6 +583,7 @@ def _read_checked(path) -> tuple[dict, OASISLitModule]:
         raise ValueError(f"{source}: its 'state_dict' holds {len(not_tensors)} entries that are not tensors: "
                          f"{_keys(not_tensors)}.")  # fmt: skip
     _check_finite(state_dict, source)  # NaN, inf or bit-flipped (beyond 1e10) weights, naming the keys
+    _check_training_state(ckpt, source)  # NaN or inf in Adam's moments: a resumed step would poison the weights
     hparams = dict(hparams)
     try:
         import inspect
@@ -539,6 +615,8 @@ def check_checkpoint(path) -> dict:
     * it is an OASIS-DC checkpoint (``state_dict``, ``hyper_parameters`` with a ``model_spec``), not a Depth
       Anything V2 state dict;
     * every weight is finite and within ±1e10 (a NaN, an inf, a bit flip in an exponent), naming the bad keys;
+    * every floating tensor of the optimiser and scheduler states (Adam's ``exp_avg``, ...) and every number of the
+      optimiser's ``param_groups`` is finite, naming the state key (a resumed step would write NaN into the weights);
     * the weights fit the architecture the checkpoint records: the missing, unexpected and reshaped keys are named.
 
     Args:
@@ -563,8 +641,9 @@ def load_checkpoint(path) -> OASISLitModule:
     The file is read as the monocular weights are (:func:`~oasis_modules.mde.read_state_dict`'s reader):
     ``torch.load(weights_only=True)``, tensors and plain containers only, so a pickle that asks for anything else is
     refused and nothing in it runs; an archive that declares gigabytes is refused before it is inflated. The checks
-    are those of :func:`check_checkpoint`: non-finite or bit-flipped weights are refused naming the keys, and weights
-    that do not fit name the missing, unexpected or reshaped keys.
+    are those of :func:`check_checkpoint`: non-finite or bit-flipped weights, and a NaN or an inf in the optimiser
+    or scheduler state (a damaged file, or a diverged run), are refused naming the keys, and weights that do not fit
+    name the missing, unexpected or reshaped keys.
 
     Raises:
         FileNotFoundError: if ``path`` is not a file.

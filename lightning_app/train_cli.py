@@ -232,6 +232,11 @@ def check_ckpt_path(value: str | os.PathLike | None) -> None:
             f"--ckpt_path {text!r} does not exist or is not a file; expected a checkpoint of `oasis-dc fit` "
             "(<trainer.default_root_dir>/lightning_logs/version_N/checkpoints/last.ckpt)."
         )
+    if path.stat().st_size == 0:
+        raise ValueError(
+            f"--ckpt_path {text!r} is an empty file (0 bytes: an interrupted copy or save?); expected a checkpoint of "
+            "`oasis-dc fit`."
+        )
     from lightning_app.module import load_checkpoint
     from oasis_modules.mde.reading import _check_declared_size, _load_torch
 
@@ -248,6 +253,28 @@ def check_ckpt_path(value: str | os.PathLike | None) -> None:
         load_checkpoint(path)  # the weights fit this oasis-dc's architecture
     except ValueError as err:
         raise ValueError(f"--ckpt_path: {err}") from None
+
+
+def check_shots(value: Any) -> None:
+    """Refuse a ``--data.shots`` under 1 when the options are parsed, before a Trainer makes ``version_N``.
+
+    The subset itself (:func:`~oasis_modules.data.fewshot_subset`) refuses it too, but only once the Trainer runs,
+    after the run folder exists; whether ``shots`` exceeds the training split needs the data, so that stays there.
+
+    Args:
+        value: the parsed ``--data.shots`` (``None``: the whole training split).
+
+    Raises:
+        ValueError: if ``value`` is not ``None`` and not a positive integer; the message names ``--data.shots``.
+
+    """
+    if value is None:
+        return
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(
+            f"--data.shots must be a positive number of labelled frames (1, 10, 100, ...) or null for the whole "
+            f"training split, got {value!r}."
+        )
 
 
 class MetricsProgressBar(TQDMProgressBar):
@@ -470,6 +497,8 @@ class OASISCLI(LightningCLI):
         if subcommand:  # before LightningCLI reads the file for its hyper-parameters, and before any Trainer
             check_ckpt_path(section.get("ckpt_path"))
         data = section.get("data")
+        if data is not None:
+            check_shots(data.get("shots"))
         if self.check_paths and data is not None:  # before the Trainer makes lightning_logs/version_N
             keys = ("dataset", "root", "relative", "dataset_args", "splits")
             check_data_paths(*(data.get(key) for key in keys))
@@ -774,7 +803,7 @@ def fit_options_error(args: Sequence[str], paths: bool = False) -> str | None:
             )
     except jsonargparse.ArgumentError as err:
         return one_line_parse_error(str(err), args, getattr(cli, "parser", None))
-    except FileNotFoundError as err:  # check_data_paths: already one line naming the option
+    except (FileNotFoundError, ValueError) as err:  # check_data_paths, check_shots: one line naming the option
         return str(err)
     return None
 

@@ -28,7 +28,14 @@ from oasis_modules.mde import (
     load_depth_anything_v2,
 )
 from oasis_modules.oasisdc import OASISDC, OASISDCOutput
-from oasis_modules.poisson import DEFAULT_MAX_ITER, DEFAULT_SYNC_FREE_ITER, PoissonInfo, anchor_mask, poisson_prior
+from oasis_modules.poisson import (
+    DEFAULT_MAX_ITER,
+    DEFAULT_SYNC_FREE_ITER,
+    MAX_ITER_BOUND,
+    PoissonInfo,
+    anchor_mask,
+    poisson_prior,
+)
 from oasis_modules.prior import PoissonPrior
 from oasis_modules.refiner import HyperbolicAffinityRefiner, RefinerExtras
 from oasis_modules.residual_head import ResidualHead
@@ -39,6 +46,7 @@ __all__ = [
     "DEFAULT_MAX_ITER",
     "DEFAULT_SYNC_FREE_ITER",
     "KITTI_LIDAR_OFFSET",
+    "MAX_ITER_BOUND",
     "MIN_DEPTH",
     "OASISDC",
     "DepthAnythingV2",

@@ -35,6 +35,7 @@ _MAD_TO_SIGMA = 1.4826  # median |residual| -> standard deviation under Gaussian
 _MEDIAN_BANDWIDTH = 0.03  # of the smoothed median, relative to the previous step's median |residual|
 _MEDIAN_NEWTON_STEPS = 2
 _SPACES = ("disparity", "depth")
+_SHOWN_SAMPLES = 4  # samples explained in a "needs at least 2 anchors" error
 
 
 def _weighted_fit(x: torch.Tensor, y: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -155,8 +156,44 @@ def _robust_weights(x: torch.Tensor, y: torch.Tensor, w0: torch.Tensor, valid: t
     return w
 
 
-def _few_anchors_error(few: list[int], counts: list[int]) -> ValueError:
-    return ValueError(f"align_scale_shift needs at least 2 anchors per sample; sample(s) {few} have {counts}.")
+def _rejected(s: torch.Tensor, mask: torch.Tensor | None, d_max: float | None) -> str:
+    """Why the present (nonzero) values of one sample's ``sparse`` are not anchors, as counts (host reads: an error)."""
+    s = s.detach()
+    present = s != 0  # 0 is "missing" by convention; NaN != 0
+    finite = torch.isfinite(s)
+    reasons = [
+        ((present & ~finite), "not finite"),
+        ((finite & (s < 0)), "negative"),
+        ((finite & (s > 0) & (s <= MIN_DEPTH)), f"at or below MIN_DEPTH={MIN_DEPTH:g} m"),
+    ]
+    ok = finite & (s > MIN_DEPTH)
+    if d_max is not None:
+        reasons.append((ok & (s > d_max), f"above d_max={d_max:g}"))
+        ok = ok & (s <= d_max)
+    if mask is not None:
+        reasons.append((ok & ~mask, "outside mask (or refused by anchor_filter)"))
+    n_present = int(present.sum())
+    if n_present == 0:
+        return "sparse holds no nonzero value (0 is missing)"
+    counts = [(int(m.sum()), why) for m, why in reasons]
+    shown = ", ".join(f"{n} {why}" for n, why in counts if n)
+    if d_max is not None and any(why.startswith("above") and n == n_present for n, why in counts):
+        shown += " (is d_max, or the depth unit of sparse, wrong?)"
+    return f"of {n_present} nonzero sparse value(s): {shown}"
+
+
+def _few_anchors_error(
+    few: list[int], counts: list[int], s: torch.Tensor, mask: torch.Tensor | None, d_max: float | None
+) -> ValueError:
+    """The error for samples with fewer than 2 anchors, saying why their sparse values were rejected."""
+    why = "; ".join(
+        f"sample {i}: {_rejected(s[i], None if mask is None else mask[i], d_max)}" for i in few[:_SHOWN_SAMPLES]
+    )
+    more = f"; and {len(few) - _SHOWN_SAMPLES} more sample(s)" if len(few) > _SHOWN_SAMPLES else ""
+    return ValueError(
+        f"align_scale_shift needs at least 2 anchors per sample; sample(s) {few} have {counts} (an anchor is a "
+        f"finite sparse value in (MIN_DEPTH, d_max]). {why}{more}."
+    )
 
 
 def _to_metric(fitted: torch.Tensor, far: torch.Tensor | float, space: str) -> torch.Tensor:
@@ -184,24 +221,53 @@ def _constant_error(samples: list[int], values: list[float]) -> ValueError:
     )
 
 
-def _normalised(rel: torch.Tensor, anchors: torch.Tensor, sync_free: bool) -> tuple[torch.Tensor, ...]:
-    """``(rel - c) / k`` per sample, with ``c`` and ``k`` the mid-range and half-range of ``rel`` over the anchors.
+def _power_of_two(rel: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:
+    """Per sample, two factors ``(2, B, 1, 1, 1)`` whose product is ``2**-e``, ``2**(e-1) <= max |rel| < 2**e``.
 
-    The fit is affine-invariant, so this changes nothing but the range of the numbers it works with: a map scaled by
-    1e19 or 1e-30 aligns like the unscaled one. ``c`` and ``k`` carry no gradient (the result does not depend on
-    them). A map that is constant over a sample's anchors has nothing to align: the default path raises; the sync-free
-    path (no host read) gives that sample a zero map, so its fit is the constant one, the mean anchor.
+    Multiplying by it is exact (a power of two; a subnormal scaled up keeps every bit) and brings the anchors' largest
+    magnitude into ``[0.5, 1)``, so the range of a map scaled by 1e-40 (subnormal in float32) or 1e38 is a normal
+    number. The maximum is over the anchors (a factor of 1 without any); two factors, applied in turn, because
+    ``2**149`` alone overflows float32.
     """
     b = rel.shape[0]
+    r = rel.detach()
+    top = torch.where(anchors, r.abs(), torch.zeros_like(r)).amax((1, 2, 3))
+    top = torch.where(torch.isfinite(top), top, torch.zeros_like(top))
+    e = torch.frexp(top).exponent.to(torch.int64)  # frexp(0) = (0, 0): a factor of 1
+    first = torch.div(-e, 2, rounding_mode="floor")
+    one = torch.ones(b, dtype=r.dtype, device=r.device)
+    return torch.stack([torch.ldexp(one, first), torch.ldexp(one, -e - first)]).view(2, b, 1, 1, 1)
+
+
+def _normalised(rel: torch.Tensor, anchors: torch.Tensor, sync_free: bool) -> tuple[torch.Tensor, ...]:
+    """``(p rel - c) / k`` per sample: ``p`` a power of two, ``c`` and ``k`` the mid-range and half-range of ``p rel``.
+
+    The fit is affine-invariant, so this changes nothing but the range of the numbers it works with: any finite
+    nonzero scale of the map (1e38, 1e-30, a subnormal 1e-40) aligns like the unscaled one. ``p`` (exact:
+    :func:`_power_of_two`) brings the anchors' largest magnitude into ``[0.5, 1)`` first, so that the half-range is a
+    normal number even where the map's is not. ``p``, ``c`` and ``k`` carry no gradient (the result does not depend
+    on them). A map that is constant over a sample's anchors has nothing to align: the default path raises; the
+    sync-free path (no host read) gives that sample a zero map, so its fit is the constant one, the mean anchor.
+
+    Returns:
+        ``(normalised, c / k, k / p)``: the map and, per sample ``(B,)``, the ratio of its mid-range to its half-range
+        and the half-range in the units of ``rel`` as given (0 where ``1 / p`` underflows, for a subnormal map; the
+        map itself does not).
+
+    """
+    b = rel.shape[0]
+    factors = _power_of_two(rel, anchors)
+    rel = rel * factors[0] * factors[1]
+    p = factors[0].view(b) * factors[1].view(b)  # may overflow: only the returned k / p uses it
     centre, half, constant = _range(rel, anchors)
     if not sync_free and bool(constant.any()):
         idx = constant.nonzero().flatten().tolist()
-        raise _constant_error(idx, [float(centre[i]) for i in idx])
+        raise _constant_error(idx, [float(centre[i] / factors[0].view(b)[i] / factors[1].view(b)[i]) for i in idx])
     tiny = torch.finfo(rel.dtype).tiny
     ok = torch.isfinite(half) & (half > tiny) & ~constant
     centre = torch.where(ok, centre, torch.zeros_like(centre)).view(b, 1, 1, 1)
     half = torch.where(ok, half, torch.full_like(half, float("inf"))).view(b, 1, 1, 1)
-    return (rel - centre) / half, centre.view(b), half.view(b)
+    return (rel - centre) / half, centre.view(b) / half.view(b), half.view(b) / p
 
 
 def _host_checks(
@@ -216,7 +282,9 @@ def _host_checks(
     zero = torch.zeros((), dtype=torch.int64, device=rel.device)
     bad_mask = zero if mask is None else (mask & ~torch.isfinite(s)).sum()
     counts = anchors.flatten(1).sum(1)
-    centre, _, constant = _range(rel, anchors)
+    factors = _power_of_two(rel, anchors)  # as _normalised: the range of a subnormal map is not rounded away
+    centre, _, constant = _range(rel * factors[0] * factors[1], anchors)
+    centre = centre / factors[0].flatten() / factors[1].flatten()
     flags = torch.cat([torch.stack([(~torch.isfinite(rel)).sum(), bad_mask]), counts, constant.to(counts.dtype)])
     bad_rel, n_mask, *rest = flags.tolist()  # the one host read
     per_sample, flat = rest[: len(rest) // 2], rest[len(rest) // 2 :]
@@ -226,7 +294,7 @@ def _host_checks(
         raise _masked_not_finite(n_mask)
     few = [i for i, c in enumerate(per_sample) if c < 2]
     if few:
-        raise _few_anchors_error(few, [per_sample[i] for i in few])
+        raise _few_anchors_error(few, [per_sample[i] for i in few], s, mask, d_max)
     if any(flat):
         idx = [i for i, c in enumerate(flat) if c]
         raise _constant_error(idx, [float(centre[i]) for i in idx])
@@ -337,7 +405,7 @@ def align_scale_shift(
     else:
         anchors = anchor_mask(s, mask, d_max)
     if sync_free:
-        rel, centre, half = _normalised(rel, anchors, sync_free)
+        rel, centre_ratio, half = _normalised(rel, anchors, sync_free)
         valid = anchors.flatten(1)
         x = torch.where(valid, rel.flatten(1), 0.0)  # what the packing pads with, but in place
         y = torch.where(valid, s.flatten(1), 1.0)
@@ -345,8 +413,8 @@ def align_scale_shift(
         counts = anchors.flatten(1).sum(1)
         few = (counts < 2).nonzero().flatten().tolist()
         if few:
-            raise _few_anchors_error(few, [int(counts[i]) for i in few])
-        rel, centre, half = _normalised(rel, anchors, sync_free)
+            raise _few_anchors_error(few, [int(counts[i]) for i in few], s, mask, d_max)
+        rel, centre_ratio, half = _normalised(rel, anchors, sync_free)
         x, y, valid = _pack_anchors(rel.flatten(1), s.flatten(1), anchors.flatten(1), int(counts.max()))
     if space == "disparity":
         y = 1.0 / y
@@ -356,5 +424,5 @@ def align_scale_shift(
     far = far.view(b, 1, 1, 1)
     metric = _to_metric(scale.view(b, 1, 1, 1) * rel + shift.view(b, 1, 1, 1), far, space)
     # the fit's scale and shift in the units of the relative map as given
-    scale, shift = scale / half, shift - scale * (centre / half)
+    scale, shift = scale / half, shift - scale * centre_ratio
     return metric.to(work), scale.to(work), shift.to(work)

@@ -19,7 +19,7 @@ from oasis_modules._checks import (
 from oasis_modules._multigrid import MultigridHierarchy
 from oasis_modules._pcg import pcg_solve
 
-__all__ = ["DEFAULT_MAX_ITER", "DEFAULT_SYNC_FREE_ITER", "MIN_DEPTH", "PoissonInfo", "poisson_prior"]
+__all__ = ["DEFAULT_MAX_ITER", "DEFAULT_SYNC_FREE_ITER", "MAX_ITER_BOUND", "MIN_DEPTH", "PoissonInfo", "poisson_prior"]
 
 MIN_DEPTH = 1e-3
 """Smallest depth in metres: sparse values at or below it are missing (:func:`anchor_mask`), and
@@ -30,6 +30,12 @@ DEFAULT_MAX_ITER = 500
 
 DEFAULT_SYNC_FREE_ITER = 20
 """Default iteration count of :func:`poisson_prior` with ``sync_free=True``, which always runs all of them."""
+
+MAX_ITER_BOUND = 100_000
+"""Largest ``max_iter`` :func:`poisson_prior` accepts: 200 times :data:`DEFAULT_MAX_ITER`, thousands of times the
+10-30 iterations the multigrid-preconditioned solver needs (even unpreconditioned CG on a 2048x2048 image converges
+in a few thousand). A larger cap is a mistake (``10**30``), and with ``sync_free=True``, which runs every iteration,
+a hang."""
 
 
 class PoissonInfo(NamedTuple):
@@ -138,6 +144,11 @@ def _check_solver_options(tol: float, max_iter: int | None, sync_free: bool = Fa
         return DEFAULT_SYNC_FREE_ITER if sync_free else DEFAULT_MAX_ITER
     if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
         raise ValueError(f"max_iter must be a positive integer or None, got {max_iter!r}.")
+    if max_iter > MAX_ITER_BOUND:
+        raise ValueError(
+            f"max_iter must be at most MAX_ITER_BOUND={MAX_ITER_BOUND} (the solver needs 10-30 iterations; "
+            f"sync_free=True runs all of them), got {max_iter!r}."
+        )
     return max_iter
 
 
@@ -230,7 +241,8 @@ def poisson_prior(
         tol: relative residual :math:`\|b - A x\| / \|b\|` at which a sample stops, with ``b`` the right-hand side
             of the correction :math:`x = P - g` on the unknown pixels (the residual of the guide itself).
         max_iter: iteration cap; ``None`` means :data:`DEFAULT_MAX_ITER`, ample for images up to 2048x2048. With
-            ``sync_free=True`` the fixed iteration count; ``None`` means :data:`DEFAULT_SYNC_FREE_ITER`.
+            ``sync_free=True`` the fixed iteration count; ``None`` means :data:`DEFAULT_SYNC_FREE_ITER`. At most
+            :data:`MAX_ITER_BOUND` (100000).
         return_info: also return a :class:`PoissonInfo`.
         sync_free: read nothing on the host during the solve, for ``torch.compile(fullgraph=True)`` and CUDA graphs:
             exactly ``max_iter`` iterations, each sample masked on the device once it has converged (it stops

@@ -427,3 +427,57 @@ def test_sync_free_keeps_the_error_contract(monkeypatch):
     metric, scale, _ = align_scale_shift(1 / depth, torch.where(torch.arange(3).view(3, 1, 1, 1) == 1, 0, few),
                                          sync_free=True)  # fmt: skip
     assert torch.isfinite(metric[[0, 2]]).all() and torch.isnan(metric[1]).all() and torch.isnan(scale[1])
+
+
+@pytest.mark.parametrize("sync_free", [False, True])
+@pytest.mark.parametrize("factor", [1e-37, 1e-40, 1e38])
+def test_a_float32_map_whose_range_is_below_the_smallest_normal_aligns_like_the_unscaled_one(factor, sync_free):
+    # the half-range of 1e-37 / depth over the anchors is below float32's smallest normal (1.2e-38); 1e-40 is
+    # subnormal: both were silently fitted as constants (0.7 m off); 1e38 / depth is near float32's largest value
+    depth, mask = _scene(b=2, dtype=torch.float32)
+    depth = 2.0 + depth / depth.amax()  # 2 to 3 m: a half-range of 1/12 of the map's largest value
+    sparse = torch.where(mask, depth, torch.zeros_like(depth))
+    ref = align_scale_shift(1 / depth, sparse, d_max=10.0, sync_free=sync_free)[0]
+    got = align_scale_shift(factor / depth, sparse, d_max=10.0, sync_free=sync_free)[0]
+    # a subnormal map holds fewer bits: 1e-40 keeps 17 of float32's 24
+    torch.testing.assert_close(got, ref, rtol=1e-5 if factor > 1e-38 else 1e-4, atol=0)
+
+
+def test_a_constant_subnormal_map_is_still_refused_with_its_value():
+    depth, mask = _scene(b=1, dtype=torch.float32)
+    sparse = torch.where(mask, depth, torch.zeros_like(depth))
+    for sync_free in (False, True):
+        with pytest.raises(ValueError, match=r"relative is constant over the anchors of sample\(s\) \[0\] \(value "
+                           r"\[9\.9999\d*e-41\]\)"):  # fmt: skip
+            align_scale_shift(torch.full_like(depth, 1e-40), sparse, sync_free=sync_free)
+
+
+@pytest.mark.parametrize("sync_free", [False, True])
+@pytest.mark.parametrize(
+    ("edit", "d_max", "why"),
+    [
+        (lambda s: s * 10, 30.0, r"of 16 nonzero sparse value\(s\): 16 above d_max=30 \(is d_max, or the depth unit"),
+        (lambda s: -s, 30.0, r"of 16 nonzero sparse value\(s\): 16 negative"),
+        (lambda s: torch.where(s > 0, float("nan"), 0.0), None, r"of 16 nonzero sparse value\(s\): 16 not finite"),
+        (lambda s: torch.where(s > 0, 1e-4, 0.0), None, r"of 16 nonzero sparse value\(s\): 16 at or below MIN_DEPTH"),
+        (lambda s: torch.zeros_like(s), None, r"sparse holds no nonzero value"),
+    ],
+)
+def test_too_few_anchors_says_how_many_sparse_values_were_rejected_and_why(edit, d_max, why, sync_free):
+    depth = 5 + torch.rand(2, 1, 8, 8, generator=torch.Generator().manual_seed(0))  # 5 to 6 m
+    sparse = torch.zeros_like(depth)
+    sparse[..., ::2, ::2] = depth[..., ::2, ::2]
+    sparse[1] = edit(sparse[1])
+    with pytest.raises(ValueError, match=r"at least 2 anchors per sample; sample\(s\) \[1\] have \[0\] .*sample 1: "
+                       + why):  # fmt: skip
+        align_scale_shift(1 / depth, sparse, d_max=d_max, sync_free=sync_free)
+
+
+def test_too_few_anchors_names_the_values_outside_the_mask():
+    depth = 5 + torch.rand(1, 1, 8, 8, generator=torch.Generator().manual_seed(0))
+    sparse = torch.zeros_like(depth)
+    sparse[..., ::2, ::2] = depth[..., ::2, ::2]
+    mask = torch.zeros_like(sparse, dtype=torch.bool)
+    mask[0, 0, 0, 0] = True
+    with pytest.raises(ValueError, match=r"have \[1\] .*of 16 nonzero sparse value\(s\): 15 outside mask"):
+        align_scale_shift(1 / depth, sparse, mask)

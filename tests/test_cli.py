@@ -200,3 +200,61 @@ def test_cli_names_writes_the_loader_arguments_as_options():
         "pass --encoder vits, or omit --encoder to detect it; (its name ('hypersim' models use --max-depth 20))"
     )
     assert cli_names("kind='metric'", "fit") == "kind='metric'"  # a command without these options: unchanged
+
+
+# ---------------------------------------------------------------- third audit: Lightning's refusals, a full disk
+
+
+def test_lightning_misconfiguration_is_a_user_error_in_one_line(monkeypatch, capsys):
+    from lightning.fabric.utilities.exceptions import MisconfigurationException
+
+    from lightning_app import cli
+
+    def refused(argv):
+        raise MisconfigurationException("`max_steps` must be a non-negative integer or -1. You passed -5.")
+
+    monkeypatch.setitem(cli._COMMANDS, "fit", (refused, ""))
+    assert cli.main(["fit"]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("oasis-dc fit: error: --trainer.max_steps must be") and "-5" in line, line
+
+
+def test_fit_with_a_negative_max_steps_is_one_line_exit_2(tmp_path):
+    argv = ["fit", "--config", "synthetic_street_1shot", "--trainer.max_steps=-5",
+            f"--trainer.default_root_dir={tmp_path}"]  # fmt: skip
+    proc = _python(_RUN_MAIN.format(before="", argv=argv, after=""))
+    assert proc.stdout.splitlines()[-1].startswith("exit 2 "), proc.stdout[-2000:] + proc.stderr[-3000:]
+    last = proc.stderr.strip().splitlines()[-1]
+    assert "Traceback" not in proc.stderr and last.startswith("oasis-dc fit: error: "), proc.stderr[-3000:]
+    assert "--trainer.max_steps" in last and "-5" in last, last
+
+
+@pytest.mark.parametrize("code", ["ENOSPC", "EDQUOT"])
+def test_a_full_disk_is_a_user_error_in_one_line(monkeypatch, capsys, code):
+    import errno
+
+    from lightning_app import cli
+
+    def full(argv):
+        raise OSError(getattr(errno, code), "could not save the checkpoint 'last.ckpt': No space left on device")
+
+    monkeypatch.setitem(cli._COMMANDS, "fit", (full, ""))
+    assert cli.main(["fit"]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("oasis-dc fit: error: ") and "could not save the checkpoint" in line
+
+
+def test_other_exceptions_keep_their_traceback(monkeypatch):
+    import errno
+
+    from lightning_app import cli
+
+    def bug(argv):
+        raise OSError(errno.EIO, "input/output error")
+
+    monkeypatch.setitem(cli._COMMANDS, "fit", (bug, ""))
+    with pytest.raises(OSError, match="input/output"):
+        cli.main(["fit"])
+    monkeypatch.setitem(cli._COMMANDS, "fit", (lambda argv: 1 / 0, ""))
+    with pytest.raises(ZeroDivisionError):
+        cli.main(["fit"])

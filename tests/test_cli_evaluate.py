@@ -449,3 +449,49 @@ def test_a_constant_relative_map_suggests_the_commands_own_option(tmp_path, caps
         np.save(data / "relative" / f"f{i}.npy", np.ones((40, 56), np.float32))
     line = _one_line_error(capsys, ["evaluate", "--data", str(data), "--out", str(tmp_path / "o")])
     assert "relative is constant" in line and "--on-error skip" in line and "oasis_modules" not in line
+
+
+# ---------------------------------------------------------------- third audit: the preview file, tiny frames
+
+
+def test_complete_refuses_to_overwrite_an_existing_preview_without_overwrite(tmp_path, capsys, monkeypatch):
+    import lightning_app.complete as complete
+
+    def no_work(*args, **kwargs):  # the refusal comes before any work
+        raise AssertionError("complete_frame ran")
+
+    out = tmp_path / "c" / "p.png"
+    out.parent.mkdir()
+    preview = out.with_name("p_preview.png")
+    preview.write_bytes(b"the user's own file")
+    monkeypatch.setattr(complete, "complete_frame", no_work)
+    err = _one_line_error(capsys, [*_complete_inputs(tmp_path), "--out", str(out)])
+    assert str(preview) in err and "--overwrite" in err and "exists" in err
+    assert preview.read_bytes() == b"the user's own file" and not out.exists()
+    monkeypatch.undo()
+    assert main([*_complete_inputs(tmp_path), "--out", str(out), "--overwrite"]) == 0
+    assert preview.read_bytes() != b"the user's own file"
+
+
+@pytest.mark.parametrize("size", [(1, 1), (5, 1), (2, 8)])
+@pytest.mark.parametrize("method", ["laplace", "nearest", "morphological"])
+def test_complete_refuses_a_frame_under_3x3_naming_the_option_and_the_size(tmp_path, capsys, size, method):
+    rgb, _, sparse = _scene(*size, seed=0)
+    cv2.imwrite(str(tmp_path / "rgb.png"), rgb)
+    _png(tmp_path / "sparse.png", sparse)
+    out = tmp_path / "o.png"
+    argv = ["complete", "--image", str(tmp_path / "rgb.png"), "--sparse", str(tmp_path / "sparse.png")]
+    err = _one_line_error(capsys, [*argv, "--method", method, "--out", str(out)])
+    assert "--image" in err and f"{size[0]}x{size[1]}" in err and "at least 3x3" in err, err
+    assert not out.exists()
+
+
+def test_evaluate_lists_a_frame_whose_ground_truth_is_all_zero_among_the_unscored(tmp_path, capsys):
+    data = _folder(tmp_path / "d", frames=3)
+    _png(data / "gt" / "f1.png", np.zeros((40, 56), np.float32))
+    out = tmp_path / "o"
+    assert main(["evaluate", "--data", str(data), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    line = next(x for x in printed.splitlines() if "no valid pixel" in x)
+    assert "Not scored: 1 frame(s)" in line and "all zero" in line and "f1" in line and "f0" not in line
+    assert "f1" in (out / "table.md").read_text()

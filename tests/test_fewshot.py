@@ -312,3 +312,17 @@ def test_a_fewshot_run_checks_its_data_paths_before_its_trainer(tmp_path, monkey
     with pytest.raises(FileNotFoundError, match=r"^--data\.root '/nonexistent/kitti' does not exist"):
         fewshot._run_one(config, "1shot", 1, tmp_path / "out", ["--data.root=/nonexistent/kitti"])
     assert not list(tmp_path.rglob("lightning_logs")) and not (tmp_path / "out" / "1shot").exists()
+
+
+@pytest.mark.parametrize(("seed", "named"), [("-1", "got -1"), (str(2**32), f"got {2**32}"), ("1.5", "'1.5'")])
+def test_fewshot_checks_the_seeds_at_parse_time_and_creates_nothing(tmp_path, monkeypatch, capsys, seed, named):
+    from lightning_app.cli import main
+
+    _, calls = _fewshot_without_runs(monkeypatch)
+    out = tmp_path / "X"
+    with pytest.raises(SystemExit) as exit_info:
+        main(["fewshot", "--config", "synthetic_street", "--seeds", "0", seed, "--out", str(out)])
+    std_out, err = capsys.readouterr()
+    lines = err.strip().splitlines()
+    assert exit_info.value.code == 2 and len(lines) == 1 and "--seeds" in lines[0] and named in lines[0], err
+    assert "[fewshot]" not in std_out and not calls and not out.exists()

@@ -610,3 +610,29 @@ def test_validate_and_test_print_their_metrics_rounded(fitted, tmp_path, capsys)
         assert float(rmse[2]) == pytest.approx(float(rmse[1]) / 1000, abs=5e-4)
     assert _cli("test", *base, "--verbose=true") == 0
     assert "DataLoader 0" in capsys.readouterr().out  # Lightning's own table when asked for
+
+
+# --------------------------------------------------------------------------------------- third audit
+
+
+def test_an_empty_ckpt_path_says_it_is_an_empty_file(tmp_path, capsys):
+    (tmp_path / "empty.ckpt").write_bytes(b"")
+    runs = tmp_path / "runs"
+    code = main(["fit", "--config", "synthetic_street_1shot", TINY, f"--ckpt_path={tmp_path / 'empty.ckpt'}",
+                 f"--trainer.default_root_dir={runs}"])  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1, err
+    assert err[0].startswith("oasis-dc fit: error: --ckpt_path") and "empty.ckpt" in err[0], err
+    assert "an empty file" in err[0] and "no reason given" not in err[0] and not runs.exists()
+
+
+@pytest.mark.parametrize("shots", ["0", "-3"])
+def test_data_shots_under_one_is_refused_before_any_trainer(tmp_path, capsys, monkeypatch, shots):
+    monkeypatch.chdir(tmp_path)
+    runs = tmp_path / "runs"
+    code = main(["fit", "--config", "synthetic_street_1shot", TINY, f"--data.shots={shots}",
+                 f"--trainer.default_root_dir={runs}"])  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1, err
+    assert err[0].startswith("oasis-dc fit: error: --data.shots must be a positive number") and shots in err[0], err
+    assert not runs.exists() and not (tmp_path / "lightning_logs").exists()  # no version_N: before the Trainer

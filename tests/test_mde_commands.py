@@ -298,3 +298,18 @@ def test_help_shows_every_default_once(capsys):
                        "convert-weights": ("--max-depth",)}[command]:  # fmt: skip
             (block,) = [b for b in options if b.startswith(option + " ")]
             assert "default" in block, (command, block)
+
+
+# ---------------------------------------------------------------- third audit: an empty --images folder
+
+
+def test_precompute_refuses_an_images_folder_without_images(weights, tmp_path, capsys):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (empty / "notes.txt").write_text("not an image")
+    out = tmp_path / "maps"
+    assert _run("precompute-mde", "--weights", weights, "--images", empty, "--out", out, *FAST) == 2
+    std_out, err = capsys.readouterr()
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "--images" in lines[0] and "holds no image" in lines[0], err
+    assert "--recursive" in lines[0] and "map(s) written" not in std_out and not out.exists()

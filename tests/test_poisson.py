@@ -590,3 +590,35 @@ def test_sync_free_forward_and_backward_read_nothing_on_the_host(monkeypatch, h,
     with (rec := _OpRecorder()):
         poisson_prior(guide, sparse)
     assert FORBIDDEN & set(rec.ops)
+
+
+@pytest.mark.parametrize("factor", [1e-37, 1e-40, 1e38])
+def test_the_prior_of_a_float32_map_at_any_finite_scale_is_that_of_the_unscaled_map(factor):
+    from oasis_modules import PoissonPrior
+
+    g = torch.Generator().manual_seed(0)
+    depth = 2.0 + torch.rand(1, 1, 24, 32, generator=g)
+    sparse = torch.zeros_like(depth)
+    sparse[..., ::4, ::4] = depth[..., ::4, ::4]
+    prior = PoissonPrior(d_max=10.0)
+    ref = prior(1 / depth, sparse)
+    # 1e-37 was 0.72 m off with no error: the anchors' half-range fell below float32's smallest normal
+    torch.testing.assert_close(prior(factor / depth, sparse), ref, rtol=1e-5 if factor > 1e-38 else 1e-4, atol=0)
+
+
+@pytest.mark.parametrize("sync_free", [False, True])
+def test_a_max_iter_above_the_bound_is_refused_naming_it_the_bound_and_the_value(sync_free):
+    from oasis_modules import PoissonPrior
+    from oasis_modules.poisson import MAX_ITER_BOUND
+
+    guide = torch.rand(1, 1, 8, 8) + 1
+    sparse = torch.zeros_like(guide)
+    sparse[..., ::3, ::3] = 2.0
+    # 10**30 ran 1e30 iterations with sync_free=True: a hang
+    for value in (10**30, MAX_ITER_BOUND + 1):
+        match = rf"max_iter must be at most MAX_ITER_BOUND=100000 .*got {value}\."
+        with pytest.raises(ValueError, match=match):
+            poisson_prior(guide, sparse, max_iter=value, sync_free=sync_free)
+        with pytest.raises(ValueError, match=match):
+            PoissonPrior(max_iter=value, sync_free=sync_free)
+    assert poisson_prior(guide, sparse, max_iter=MAX_ITER_BOUND).isfinite().all()

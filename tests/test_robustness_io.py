@@ -375,3 +375,23 @@ def test_project_lidar_refuses_a_bad_calibration_naming_the_argument():
     for args, pattern in cases:
         with pytest.raises(ValueError, match=pattern):
             project_lidar(*args)
+
+
+def test_a_splits_file_with_a_duplicate_index_is_refused_naming_the_file_and_the_duplicates(tmp_path):
+    scipy_io = pytest.importorskip("scipy.io")
+    path = tmp_path / "splits.mat"
+    # 1 twice was quietly de-duplicated: a split of another size than the file lists
+    scipy_io.savemat(path, {"trainNdxs": np.array([[1], [3], [1]]), "testNdxs": np.array([[2]])})
+    with pytest.raises(ValueError, match=rf"trainNdxs in {re.escape(repr(str(path)))} must list each MATLAB 1-based "
+                       r"index once, but 1 index\(es\) appear more than once: \[1\]"):  # fmt: skip
+        read_nyu_splits(path, 3)
+
+
+def test_a_calibration_file_with_a_duplicate_key_is_refused_naming_the_file_and_the_key(tmp_path):
+    path = tmp_path / "000000.txt"
+    p2 = " ".join(["7.0e+02", "0", "6.0e+02", "4.5e+01", "0", "7.0e+02", "1.7e+02", "0", "0", "0", "1", "0"])
+    path.write_text(f"P0: {p2}\nP2: {p2}\nP2: {p2.replace('7.0e+02', '9.0e+02')}\nTr_velo_to_cam: {p2}\n")
+    # the second P2 silently replaced the first
+    with pytest.raises(ValueError, match=rf"calibration file {re.escape(repr(str(path)))} holds the entry 'P2' more "
+                       "than once"):  # fmt: skip
+        read_calib(path)

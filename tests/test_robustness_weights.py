@@ -476,6 +476,23 @@ def test_a_checkpoint_save_removes_stale_temporaries_of_our_own(tmp_path):
     assert sorted(p.name for p in folder.iterdir()) == sorted([young.name, other.name, "last.ckpt"])
 
 
+def test_a_save_into_a_new_run_folder_sweeps_the_earlier_runs_checkpoint_folders(tmp_path):
+    runs = tmp_path / "lightning_logs"
+    earlier = runs / "version_0" / "checkpoints"
+    earlier.mkdir(parents=True)
+    stale = earlier / ".last.ckpt.abcd1234.tmp"  # a save killed two hours ago, in the earlier run
+    young = earlier / ".step=2.ckpt.0123abcd.tmp"  # may still be running
+    kept = earlier / "last.ckpt"
+    for p in (stale, young, kept):
+        p.write_bytes(b"PK\x03\x04 part")
+    old = time.time() - 2 * 3600
+    for p in (stale, kept):
+        os.utime(p, (old, old))
+    AtomicCheckpointIO().save_checkpoint({"global_step": 1}, runs / "version_1" / "checkpoints" / "last.ckpt")
+    assert sorted(p.name for p in earlier.iterdir()) == sorted([young.name, kept.name])
+    assert (runs / "version_1" / "checkpoints" / "last.ckpt").is_file()
+
+
 def test_the_recipe_saves_its_selection_checkpoints_atomically(tmp_path, monkeypatch):
     from lightning_app.recipe import finetune
 
@@ -497,3 +514,60 @@ def test_the_recipe_saves_its_selection_checkpoints_atomically(tmp_path, monkeyp
     finetune(4, pool, 1, tmp_path, steps=2, crop=(16, 16), validations=1)
     assert saved and all(name.endswith(".ckpt") for name in saved)
     assert not stale.exists() and list(folder.glob("*.ckpt"))
+
+
+def _with_adam_state(module):
+    """The ``optimizer_states`` and ``lr_schedulers`` entries Lightning saves, after one real AdamW step."""
+    params = [p for p in module.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=1e-3)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: 1.0)
+    sum(p.sum() for p in params).backward()
+    opt.step()
+    sched.step()
+    opt.zero_grad()
+    return {"optimizer_states": [opt.state_dict()], "lr_schedulers": [sched.state_dict()]}
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf")])
+def test_an_oasis_checkpoint_with_a_bad_optimizer_state_is_refused_naming_the_file_and_the_state_key(tmp_path, value):
+    from lightning_app.module import OASISLitModule, check_checkpoint, load_checkpoint
+
+    module = OASISLitModule(d_max=20.0)
+    ckpt = {"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams),
+            "pytorch-lightning_version": "2.5.0", "global_step": 1, **_with_adam_state(module)}  # fmt: skip
+    good = tmp_path / "good.ckpt"
+    torch.save(ckpt, good)
+    assert check_checkpoint(good)["optimizer_states"][0]["state"][3]["exp_avg"].isfinite().all()
+    ckpt["optimizer_states"][0]["state"][3]["exp_avg"].view(-1)[0] = value
+    bad = tmp_path / "bad.ckpt"
+    torch.save(ckpt, bad)
+    for read in (check_checkpoint, load_checkpoint):
+        expected = (rf"checkpoint {re.escape(repr(str(bad)))} is corrupt: .*training state.*optimizer_states\[0\] "
+                    r"state of parameter 3, exp_avg \(\d+ values: 1 (NaN|inf)\)")  # fmt: skip
+        with pytest.raises(CheckpointError, match=expected):
+            read(bad)
+    ckpt["optimizer_states"][0]["state"][3]["exp_avg"].view(-1)[0] = 0.0
+    ckpt["optimizer_states"][0]["param_groups"][0]["lr"] = float("nan")
+    torch.save(ckpt, bad)
+    with pytest.raises(CheckpointError, match=r"optimizer_states\[0\] param_groups\[0\], lr \(the value nan\)"):
+        check_checkpoint(bad)
+
+
+def test_resuming_a_fit_from_a_checkpoint_with_a_nan_adam_moment_is_refused_before_training(tmp_path, capsys):
+    out = tmp_path / "fit"
+    args = ["fit", "--config", "synthetic_street_1shot", TINY, "--trainer.max_steps=2", "--data.steps_per_epoch=1",
+            f"--trainer.default_root_dir={out}", f"--data.subset_dir={tmp_path / 'subsets'}", *QUIET]  # fmt: skip
+    assert main(args) == 0
+    last = next(out.rglob("last.ckpt"))
+    ckpt = torch.load(last, map_location="cpu", weights_only=True)
+    key = next(iter(ckpt["optimizer_states"][0]["state"]))
+    ckpt["optimizer_states"][0]["state"][key]["exp_avg"].view(-1)[0] = float("nan")
+    bad = tmp_path / "nan_adam.ckpt"
+    torch.save(ckpt, bad)
+    before = last.read_bytes()
+    capsys.readouterr()
+    assert main([*args, "--trainer.max_steps=4", f"--ckpt_path={bad}"]) != 0
+    err = capsys.readouterr().err
+    assert re.search(rf"--ckpt_path: checkpoint {re.escape(repr(str(bad)))} is corrupt: .*optimizer_states\[0\] "
+                     rf"state of parameter {key}, exp_avg \(\d+ values: 1 NaN\)", err), err  # fmt: skip
+    assert last.read_bytes() == before  # nothing trained, nothing saved

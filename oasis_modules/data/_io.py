@@ -205,6 +205,7 @@ def read_calib(path: Path) -> dict[str, np.ndarray]:
     """A KITTI calibration file (``key: numbers`` lines) as a dict; non-numeric entries (``calib_time``) are skipped.
 
     Entries are returned as read, NaN and inf included: :func:`calib_entry` refuses a non-finite entry that is used.
+    A numeric key that appears twice (two ``P2:`` lines) is refused, naming the file and the key.
     """
     if not path.is_file():
         raise FileNotFoundError(f"calibration file {str(path)!r} does not exist.")
@@ -214,9 +215,15 @@ def read_calib(path: Path) -> dict[str, np.ndarray]:
         if not sep:
             continue
         try:
-            out[key.strip()] = np.array([float(t) for t in value.split()], dtype=np.float64)
+            numbers = np.array([float(t) for t in value.split()], dtype=np.float64)
         except ValueError:
             continue
+        key = key.strip()
+        if key in out:  # which one is meant? taking the last silently would calibrate with a guess
+            raise ValueError(
+                f"calibration file {str(path)!r} holds the entry {key!r} more than once; expected each key once."
+            )
+        out[key] = numbers
     return out
 
 

@@ -57,7 +57,7 @@ def _read_h5_frame(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _split_indices(value: object, name: str, p: Path, count: int) -> np.ndarray:
-    """The sorted 0-based indices of one variable of ``splits.mat``: whole numbers in ``1..count``, else an error.
+    """The sorted 0-based indices of one variable of ``splits.mat``: distinct whole numbers in 1..count, else an error.
 
     A float index is never truncated (1.5 is not frame 1), a NaN never becomes a huge integer.
     """
@@ -80,7 +80,14 @@ def _split_indices(value: object, name: str, p: Path, count: int) -> np.ndarray:
             f"{name} in {str(p)!r} must be MATLAB 1-based indices in 1..{count}, but {bad.size} of its {raw.size} "
             f"values are not: {bad[:5].astype(np.int64).tolist()} (range [{raw.min():.0f}, {raw.max():.0f}])."
         )
-    return np.unique(raw.astype(np.int64) - 1)
+    values, counts = np.unique(raw.astype(np.int64), return_counts=True)
+    if (counts > 1).any():
+        dup = values[counts > 1]
+        raise ValueError(
+            f"{name} in {str(p)!r} must list each MATLAB 1-based index once, but {dup.size} index(es) appear more "
+            f"than once: {dup[:5].tolist()}{' ...' if dup.size > 5 else ''}."
+        )
+    return values - 1
 
 
 def read_nyu_splits(path: str | os.PathLike, count: int = 1449) -> dict[str, np.ndarray]:
