@@ -177,6 +177,8 @@ def _rejected(s: torch.Tensor, mask: torch.Tensor | None, d_max: float | None) -
         return "sparse holds no nonzero value (0 is missing)"
     counts = [(int(m.sum()), why) for m, why in reasons]
     shown = ", ".join(f"{n} {why}" for n, why in counts if n)
+    if not shown:  # every present value is an anchor: there are just too few of them
+        return f"its {n_present} nonzero sparse value(s) are all anchors, too few"
     if d_max is not None and any(why.startswith("above") and n == n_present for n, why in counts):
         shown += " (is d_max, or the depth unit of sparse, wrong?)"
     return f"of {n_present} nonzero sparse value(s): {shown}"

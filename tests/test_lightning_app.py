@@ -76,7 +76,8 @@ def test_predict_writes_kitti_pngs_and_previews(fitted, tmp_path):
     assert (depth.astype(np.float64) / 256).max() <= 80.0 + 1e-6
     preview = cv2.imread(str(pngs[0].with_name(pngs[0].stem + "_preview.png")), cv2.IMREAD_UNCHANGED)
     # the map (48 x 160) with its colour bar and legend under it
-    assert preview.shape[1:] == (160, 3) and preview.shape[0] > 48 and preview.dtype == np.uint8
+    # the split has a ground truth: the prediction and the ground truth side by side (2 x 160 + a 2 px gap)
+    assert preview.shape[1:] == (322, 3) and preview.shape[0] > 48 and preview.dtype == np.uint8
     assert not list(out.rglob("*.tmp"))  # atomic writes leave nothing behind
 
 

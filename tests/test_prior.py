@@ -118,9 +118,10 @@ def _one_point_batch():
 
 def test_few_anchors_error_names_the_batch_option():
     relative, sparse = _one_point_batch()
-    with pytest.raises(ValueError, match=r"sample\(s\) \[1\] have \[1\]\. PoissonPrior\(few_anchors='batch'\) aligns"):
+    advice = r"sample\(s\) \[1\] have \[1\] .*\. PoissonPrior\(few_anchors='batch'\) aligns"
+    with pytest.raises(ValueError, match=advice):
         PoissonPrior(d_max=20.0)(relative, sparse)
-    with pytest.raises(ValueError, match=r"have \[1\]\.$"):  # one sample: nothing to borrow, no advice to borrow
+    with pytest.raises(ValueError, match=r"too few\.$"):  # one sample: nothing to borrow, no advice to borrow
         PoissonPrior(d_max=20.0)(relative[1:2], sparse[1:2])
     with pytest.raises(ValueError, match="few_anchors='batch' borrows .* but no sample has 2 anchors"):
         PoissonPrior(d_max=20.0, few_anchors="batch")(relative, torch.zeros_like(sparse))
