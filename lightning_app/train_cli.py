@@ -496,6 +496,7 @@ class OASISCLI(LightningCLI):
         section = self.config[subcommand] if subcommand else self.config  # run=False (fewshot): no subcommand
         if subcommand:  # before LightningCLI reads the file for its hyper-parameters, and before any Trainer
             check_ckpt_path(section.get("ckpt_path"))
+        _check_sections(section)
         data = section.get("data")
         if data is not None:
             check_shots(data.get("shots"))
@@ -671,6 +672,27 @@ def _given_dict(message: str) -> dict | None:
     return None
 
 
+def _check_sections(section) -> None:
+    """Refuse a ``model:``, ``data:`` or ``trainer:`` section that is not a mapping (``model: [1, 2]`` in a config).
+
+    jsonargparse takes such a value and only the instantiation fails, with "functools.partial(...) argument after
+    ** must be a mapping, not list".
+
+    Raises:
+        ValueError: naming the section, the expected mapping and the type and value given.
+
+    """
+    from jsonargparse import Namespace
+
+    for key in ("model", "data", "trainer"):
+        value = section.get(key)
+        if value is not None and not isinstance(value, (Namespace, dict)):
+            raise ValueError(
+                f"`{key}:` (--{key}.*) must be a mapping of options (e.g. `{key}: {{...}}` in a config), got the "
+                f"{type(value).__name__} {str(value)[:60]!r}."
+            )
+
+
 def _dataset_args_error(message: str, argv: Sequence[str]) -> str | None:
     """One short line for a ``data.dataset_args`` that fits no dataset (jsonargparse lists every union subtype).
 
@@ -681,7 +703,15 @@ def _dataset_args_error(message: str, argv: Sequence[str]) -> str | None:
         return None
     given = _given_dict(message)
     if given is None:
-        return None
+        kind = re.search(r"Given value type: <class '(\w+)'>", message)
+        value = re.search(r"Given value: (.*?)(?: \(oasis-dc |$)", message)
+        if kind is None or kind.group(1) == "dict":
+            return None
+        shown = f" {value.group(1)[:60]!r}" if value else ""
+        return (
+            f"--data.dataset_args must be a mapping of the dataset's options (e.g. --data.dataset_args='{{height: 96}}'"
+            f", or `dataset_args: {{height: 96}}` in a config), got the {kind.group(1)}{shown}"
+        )
     import typing
 
     from jsonargparse import ArgumentParser

@@ -444,6 +444,22 @@ def test_a_dataset_args_typo_is_one_short_line_naming_the_dataset(capsys, option
     assert "Subtypes" not in err[0] and "NoneType" not in err[0] and len(err[0]) < 400
 
 
+def test_a_section_or_dataset_args_that_is_no_mapping_is_one_short_line(tmp_path, capsys):
+    from lightning_app.cli import main as cli_main
+
+    (tmp_path / "bad.yaml").write_text("model: [1, 2]\n")
+    base = ["fit", "--config", "synthetic_street_1shot", f"--trainer.default_root_dir={tmp_path / 'runs'}"]
+    assert cli_main([*base, "--config", str(tmp_path / "bad.yaml")]) == 2
+    (err,) = capsys.readouterr().err.strip().splitlines()
+    assert "`model:` (--model.*) must be a mapping of options" in err and "got the list '[1, 2]'" in err, err
+    with pytest.raises(SystemExit) as exit_info:
+        cli_main([*base, "--data.dataset_args=notamapping"])
+    (err,) = capsys.readouterr().err.strip().splitlines()
+    assert exit_info.value.code == 2 and "--data.dataset_args must be a mapping" in err, err
+    assert "got the str 'notamapping'" in err and "Subtypes" not in err and len(err) < 300, err
+    assert not (tmp_path / "runs").exists()  # refused before any Trainer made a run folder
+
+
 def test_a_dataset_args_typo_in_a_yaml_config_names_the_dataset(tmp_path, capsys):
     (tmp_path / "mine.yaml").write_text("data:\n  dataset: nyu\n  root: /data/nyu\n  dataset_args: {num_sample: 3}\n")
     with pytest.raises(SystemExit):
