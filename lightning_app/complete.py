@@ -13,13 +13,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from lightning_app.cli import DefaultsHelpFormatter, check_input_file, check_output_path
+from lightning_app.mde_commands import _KINDS as KINDS
 
 if TYPE_CHECKING:  # torch is imported where it is used: ``oasis-dc complete --help`` does not wait for it
     import torch
 
 __all__ = ["METHODS", "complete_frame", "complete_main"]
-
-KINDS = ("relative", "metric")  # oasis_modules.mde.KINDS, without importing torch to build the parser
 
 METHODS = ("prior", "laplace", "nearest", "morphological")
 """The training-free methods of ``complete``: the Poisson prior (which reads a monocular map) and three classical

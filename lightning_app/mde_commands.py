@@ -26,7 +26,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from lightning_app.cli import DefaultsHelpFormatter, check_input_file, check_output_path, cli_names
+from lightning_app import cli
+from lightning_app.cli import DefaultsHelpFormatter, check_input_file, check_output_path
 
 if TYPE_CHECKING:  # torch and the package are imported where they are used: ``--help`` does not wait for them
     import torch
@@ -56,8 +57,7 @@ def _fail(prog: str, err: BaseException | str) -> int:
     The library's argument names (``kind='metric'``, ``max_depth``) are written as the options (``--kind metric``,
     ``--max-depth``): :func:`~lightning_app.cli.cli_names`.
     """
-    text = _one_line(err) if isinstance(err, BaseException) else err
-    print(f"{prog}: error: {cli_names(text, prog.split()[-1])}", file=sys.stderr)
+    print(f"{prog}: error: {cli._one_line(err, prog.split()[-1])}", file=sys.stderr)
     return 2
 
 
@@ -119,7 +119,7 @@ def convert_weights_main(argv: list[str]) -> int:
     except _errors() as err:
         error = err
     for w in caught:  # one clean line each, not Python's "file:line: UserWarning" and its source line
-        print(f"{parser.prog}: warning: {cli_names(_one_line(w.message), 'convert-weights')}", file=sys.stderr)
+        print(f"{parser.prog}: warning: {cli._one_line(w.message, 'convert-weights')}", file=sys.stderr)
     if error is not None:
         return _fail(parser.prog, error)
     kind = meta.get("kind", "unrecorded")

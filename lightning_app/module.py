@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections import OrderedDict
-from typing import Literal
+from typing import Any, Literal
 
 import lightning.pytorch as pl
 import torch
@@ -554,18 +554,24 @@ def _check_training_state(ckpt: dict, source: str) -> None:
         )
 
 
-def _read_checked(path) -> tuple[dict, OASISLitModule]:
-    """The checks of :func:`check_checkpoint`; returns the checkpoint and the module its weights were loaded into."""
+def _read_checkpoint(path) -> tuple[Any, str]:
+    """Read ``path`` as :func:`check_checkpoint` does (size first, weights only); the object and its ``source``."""
     from pathlib import Path
 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist or is not a file.")
-    from oasis_modules.mde.reading import _check_declared_size, _check_finite, _load_torch
+    from oasis_modules.mde.reading import _check_declared_size, _load_torch
 
-    source = f"checkpoint {str(path)!r}"
     _check_declared_size(path)  # refuse an archive that would inflate to gigabytes, before reading it
-    ckpt = _load_torch(path)  # weights_only: a pickle that wants code is refused, naming what it asked for
+    # weights_only: a pickle that wants code is refused, naming what it asked for
+    return _load_torch(path), f"checkpoint {str(path)!r}"
+
+
+def _check_read(ckpt: Any, source: str) -> OASISLitModule:
+    """The checks of :func:`check_checkpoint` on a checkpoint already read; the module its weights were loaded into."""
+    from oasis_modules.mde.reading import _check_finite
+
     hparams = ckpt.get("hyper_parameters") if isinstance(ckpt, dict) else None
     spec = hparams.get("model_spec") if isinstance(hparams, dict) else None
     if not isinstance(ckpt, dict) or "state_dict" not in ckpt or not isinstance(spec, dict):
@@ -601,7 +607,13 @@ def _read_checked(path) -> tuple[dict, OASISLitModule]:
         lines = [line.strip() for line in str(err).strip().splitlines() if line.strip()]
         detail = "; ".join(lines[1:4] if len(lines) > 1 else lines)  # past torch's "Error(s) in loading ..." line
         raise ValueError(f"{source} does not fit this oasis-dc: {detail}") from None
-    return ckpt, module
+    return module
+
+
+def _read_checked(path) -> tuple[dict, OASISLitModule]:
+    """The checks of :func:`check_checkpoint`; returns the checkpoint and the module its weights were loaded into."""
+    ckpt, source = _read_checkpoint(path)
+    return ckpt, _check_read(ckpt, source)
 
 
 def check_checkpoint(path) -> dict:

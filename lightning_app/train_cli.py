@@ -207,9 +207,9 @@ def check_ckpt_path(value: str | os.PathLike | None) -> None:
     Lightning would read it only once the Trainer runs (so after a ``version_N`` folder was made) and report a
     Depth Anything state dict as ``KeyError: 'pytorch-lightning_version'``, and a corrupt file with torch's advice to
     load it unsafely. This reads the file as :func:`~lightning_app.module.load_checkpoint` does (weights only, sizes
-    checked first), says what it is when it is not a checkpoint of ``oasis-dc fit``, and checks with
-    ``load_checkpoint`` that its weights fit this ``oasis-dc``. ``None`` and the names Lightning resolves itself
-    (``last``, ``best``, ``hpc``, ``registry...``, a URL) pass unchecked.
+    checked first), says what it is when it is not a checkpoint of ``oasis-dc fit``, and runs the checks of
+    ``load_checkpoint`` on that same read (its weights fit this ``oasis-dc``). ``None`` and the names Lightning
+    resolves itself (``last``, ``best``, ``hpc``, ``registry...``, a URL) pass unchecked.
 
     Args:
         value: the ``--ckpt_path`` of ``fit``, ``validate``, ``test`` or ``predict``.
@@ -237,20 +237,17 @@ def check_ckpt_path(value: str | os.PathLike | None) -> None:
             f"--ckpt_path {text!r} is an empty file (0 bytes: an interrupted copy or save?); expected a checkpoint of "
             "`oasis-dc fit`."
         )
-    from lightning_app.module import load_checkpoint
-    from oasis_modules.mde.reading import _check_declared_size, _load_torch
+    from lightning_app.module import _check_read, _read_checkpoint
 
     try:  # the reader of load_checkpoint: never torch's weights_only=False advice, never code from the file
-        _check_declared_size(path)
-        ckpt = _load_torch(path)
+        ckpt, source = _read_checkpoint(path)
     except ValueError as err:  # CheckpointError: too large, unreadable or a pickle asking for code; names the file
         raise ValueError(f"--ckpt_path: {err}; expected a checkpoint of `oasis-dc fit`.") from None
     what = _what_it_is(ckpt)
     if what is not None:
         raise ValueError(f"--ckpt_path {text!r} is {what}.")
-    del ckpt
     try:
-        load_checkpoint(path)  # the weights fit this oasis-dc's architecture
+        _check_read(ckpt, source)  # load_checkpoint's checks on the same read: the weights fit this oasis-dc
     except ValueError as err:
         raise ValueError(f"--ckpt_path: {err}") from None
 
