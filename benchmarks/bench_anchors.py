@@ -4,22 +4,24 @@
 edge (``docs/anchors.md``). Filtering here means setting the dropped points of ``sparse`` to 0 before a method runs.
 On the real samples of ``../shared/data`` only (``benchmarks/real_samples.py``):
 
-* **KITTI-DC** frames 5 and 82, in the 1216x352 bottom crop and the full 1242x375 frame (real LiDAR, real
-  semi-dense ground truth, the leak-free surrogate map of the task): the Poisson prior, the Laplace fill and the
-  nearest fill with (a) all points, (b) the filter with its defaults (no calibration), (c) the filter with the
-  calibration (K, KITTI's LiDAR offset), (d) the first rule (5x5 window, one vote; with K) and (e) the oracle
-  filter (every point with a ground truth more than 1 m nearer than it), with the morphological fill (IP-Basic
-  style) on all points as the reference. Besides the errors: how many points were dropped, the share of them with
-  a ground truth value, the share of those the ground truth says were right (within 0.5 m) and how many of the
-  oracle's bad points the filter caught.
+* **KITTI-DC** frames 5 and 82, in the 1216x352 bottom crop and the full 1242x375 frame (real LiDAR, real semi-dense
+  ground truth, the leak-free surrogate map of the task): the Poisson prior, the Laplace fill and the nearest fill
+  with (a) all points, (b) the filter with its defaults (no calibration), (c) the filter with the calibration (K,
+  KITTI's LiDAR offset), (d) the first rule (5x5 window, one vote; with K) and (e) the oracle filter (every point
+  with a ground truth more than 1 m nearer than it), (f) a diagnostic: the defaults' filter with the dropped points
+  that the ground truth says were right put back (what those lost points cost), with the morphological fill
+  (IP-Basic style) on all points as the reference. Besides the errors: how many points were dropped, the share of
+  them with a ground truth value, the share of those the ground truth says were right (within 0.5 m) and how many of
+  the oracle's bad points the filter caught.
 * **Exact samples**, where every point is right: KITTI object (LiDAR hold-out), NYUv2 and DIODE at 500 points (the
   tasks as given) and at 4 % of the pixels: what the filter's defaults cost; for NYUv2 / DIODE also the drop count
   with ``lidar_offset=None`` (a sensor at the camera centre, the right setting there: nothing is dropped); for KITTI
   object also the errors over the held-out returns that the filter, run on the whole scan, trusts.
-* **The rules tried** (``RULES``: window, ``min_parallax``, ``min_votes``, and a one-sided rule that counts only the
-  nearer points on the side the geometry allows, ``_one_sided``) on the KITTI-DC crop, NYUv2 and DIODE at 4 % and
-  KITTI object; where the filtered Laplace fill's MAE gap to the morphological fill lies (edges or smooth surfaces);
-  one timing line (median of 5, one thread).
+* **The rules tried** (``RULES``: window, ``min_parallax``, ``min_votes``, a one-sided rule that counts only the
+  nearer points on the side the geometry allows, ``_one_sided``, and a majority rule that keeps a point whose own
+  surface has as many returns around it as the nearer one, ``_support``) on the KITTI-DC crop, NYUv2 and DIODE at
+  4 % and KITTI object; where the filtered Laplace fill's MAE gap to the morphological fill lies (edges or smooth
+  surfaces); one timing line (median of 5, one thread).
 
 The errors are deterministic (no timing noise): RMSE and MAE in mm over the pixels with a ground truth, per frame.
 
@@ -53,17 +55,18 @@ from oasis_modules.synthetic import surrogate_relative_map, uniform_samples  # n
 F_KITTI = 721.5377
 K_CROP = torch.tensor([[F_KITTI, 0.0, 596.5593], [0.0, F_KITTI, 149.854], [0.0, 0.0, 1.0]])
 K_FULL = torch.tensor([[F_KITTI, 0.0, 609.5593], [0.0, F_KITTI, 172.854], [0.0, 0.0, 1.0]])
-RULES = (  # window, min_parallax, min_votes, one-sided: the defaults first, then the first rule, then the others tried
-    ((5, 7), 1.0, 2, False),
-    (5, 1.0, 1, False),
-    (5, 1.0, 1, True),
-    (5, 1.0, 2, False),
-    ((5, 7), 1.0, 1, False),
-    ((5, 9), 1.0, 2, False),
-    ((5, 9), 1.0, 3, False),
-    ((5, 7), 0.5, 2, False),
-    ((5, 7), 2.0, 2, False),
-    ((3, 7), 1.0, 2, False),
+RULES = (  # window, min_parallax, min_votes, variant: the defaults first, then the first rule, then the others tried
+    ((5, 7), 1.0, 2, None),
+    (5, 1.0, 1, None),
+    (5, 1.0, 1, "one-sided"),
+    (5, 1.0, 2, None),
+    ((5, 7), 1.0, 1, None),
+    ((5, 9), 1.0, 2, None),
+    ((5, 9), 1.0, 3, None),
+    ((5, 7), 0.5, 2, None),
+    ((5, 7), 2.0, 2, None),
+    ((3, 7), 1.0, 2, None),
+    ((5, 7), 1.0, 2, "support"),
 )
 PAIR = ("Poisson prior", "Laplace fill")
 
@@ -107,17 +110,56 @@ def _one_sided(sparse: torch.Tensor, window: int, min_parallax: float, intrinsic
     return valid & ~drop
 
 
-def _rule(t: dict, window, min_parallax: float, min_votes: int, one_sided: bool) -> torch.Tensor:
-    if one_sided:
+def _support(
+    sparse: torch.Tensor, window: tuple[int, int], min_parallax: float, min_votes: int, intrinsics: torch.Tensor | None
+) -> torch.Tensor:
+    """The rule with a majority test (a rule tried, not kept): drop q only if its nearer votes outnumber its support.
+
+    The support of q counts the neighbours on q's own surface: within the parallax band of q both ways (neither
+    nearer nor farther by ``min_parallax`` pixels). The idea: a see-through band is a few pixels wide, so the camera
+    sees at ``p_q`` the surface most returns around it hit; a correct background point next to an edge keeps the
+    returns of its own surface beside it.
+    """
+    from oasis_modules.anchors import _camera
+
+    b, _, h, w = sparse.shape
+    valid = sparse > 0
+    z = torch.where(valid, sparse, torch.zeros_like(sparse)).float()
+    bx, by, bz = KITTI_LIDAR_OFFSET
+    fx, fy, cx, cy = _camera(intrinsics, b, h, w, z)
+    gx = fx * bx - bz * (torch.arange(w, dtype=z.dtype).view(1, 1, 1, w) - cx)
+    gy = fy * by - bz * (torch.arange(h, dtype=z.dtype).view(1, 1, h, 1) - cy)
+    scale, zq = torch.sqrt(gx * gx + gy * gy), torch.where(valid, z, torch.ones_like(z))
+    near_max = scale * zq / (scale + min_parallax * (zq - bz))  # z_n <= near_max: n votes against q
+    den = scale - min_parallax * zq  # z_n >= far_min: q would vote against n (none when den <= 0)
+    far_min = torch.where(den > 0, zq * (scale - min_parallax * bz) / den.clamp_min(1e-9), torch.full_like(zq, 1e30))
+    rows, cols = window
+    ry, rx = rows // 2, cols // 2
+    padded = torch.nn.functional.pad(torch.where(valid, z, torch.full_like(z, float("inf"))), (rx, rx, ry, ry),
+                                     value=float("inf"))  # fmt: skip
+    near, same = torch.zeros_like(z), torch.zeros_like(z)
+    for dy in range(rows):
+        for dx in range(cols):
+            if (dy, dx) != (ry, rx):
+                zn = padded[..., dy : dy + h, dx : dx + w]
+                near += zn <= near_max
+                same += (zn > near_max) & (zn < far_min)
+    return valid & ~((near >= min_votes) & (near > same))
+
+
+def _rule(t: dict, window, min_parallax: float, min_votes: int, variant: str | None) -> torch.Tensor:
+    if variant == "one-sided":
         return _one_sided(t["sparse"], window, min_parallax, t.get("K"))
+    if variant == "support":
+        return _support(t["sparse"], window, min_parallax, min_votes, t.get("K"))
     return trusted_anchors(t["sparse"], window=window, min_parallax=min_parallax, min_votes=min_votes,
                            intrinsics=t.get("K"))  # fmt: skip
 
 
-def _rule_name(window, min_parallax: float, min_votes: int, one_sided: bool) -> str:
+def _rule_name(window, min_parallax: float, min_votes: int, variant: str | None) -> str:
     size = f"{window}x{window}" if isinstance(window, int) else f"{window[0]}x{window[1]}"
     return f"{size}, {min_parallax:g} px, {min_votes} vote{'s' if min_votes > 1 else ''}" + (
-        ", one-sided" if one_sided else ""
+        f", {variant}" if variant else ""
     )
 
 
@@ -166,6 +208,8 @@ def kitti_rows(frames: list[dict]) -> list[dict]:
                  "filter (calibration)": trusted_anchors(s, intrinsics=t["K"], lidar_offset=KITTI_LIDAR_OFFSET),
                  "first rule (5x5, 1 vote)": trusted_anchors(s, window=5, min_votes=1, intrinsics=t["K"]),
                  "oracle (GT > 1 m nearer)": valid & ~bad}  # fmt: skip
+        right = valid & ~masks["filter (defaults)"] & has_gt & ((s - gt).abs() < 0.5)
+        masks["filter, its GT-right drops restored (diagnostic)"] = masks["filter (defaults)"] | right
         base = {}
         for kind, keep in masks.items():
             drop = valid & ~keep

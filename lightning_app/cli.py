@@ -372,13 +372,14 @@ def main(argv: list[str] | None = None) -> int:
         try:
             return _COMMANDS[command][0](rest)
         except Exception as err:
+            users = _is_user_exception(err)  # Lightning's MisconfigurationException or a full disk
             if isinstance(err, ImportError):
                 if not _names_an_extra(err):
                     raise  # a bug keeps its traceback
-            elif not isinstance(err, _USER_ERRORS) and not _is_user_exception(err):
+            elif not isinstance(err, _USER_ERRORS) and not users:
                 raise
             line = _one_line(err, command)
-            if not isinstance(err, OSError) and _is_user_exception(err):
+            if users and not isinstance(err, OSError):  # a --trainer.* value Lightning refused
                 line = _trainer_options(line, command)
             print(f"oasis-dc {command}: error: {line} (--debug shows the traceback)", file=sys.stderr)
             return 2

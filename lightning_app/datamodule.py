@@ -82,6 +82,9 @@ class FolderArgs(TypedDict, total=False):
     crop_size: tuple[int, int] | None
     crop_mode: Literal["bottom", "center"]
     anchor_filter: bool | dict | None
+    rgb_glob: str | None
+    sparse_glob: str | None
+    gt_glob: str | None
 
 
 _ARGS_OF = {"synthetic": SyntheticArgs, "kitti": KITTIArgs, "nyu": NYUArgs, "folder": FolderArgs}

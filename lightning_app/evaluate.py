@@ -369,175 +369,6 @@ def _sampled(dataset, points: int, seed: int):
     return _WithSamples()
 
 
-def _check_glob(pattern: str | None, option: str = "pattern") -> None:
-    """Raise ``ValueError`` naming ``option`` unless ``pattern`` is ``None`` or a file name with exactly one ``*``."""
-    if pattern is None:
-        return
-    if pattern.count("*") != 1 or "/" in pattern or any(c in pattern for c in "?[]"):
-        raise ValueError(
-            f"{option} must be a file name with exactly one * (the frame's name) and no / ? [ ], e.g. 'rgb_*.jpg' or "
-            f"'rgb_*', got {pattern!r}."
-        )
-
-
-def _files_by_frame(folder: Path, pattern: str | None, suffixes: tuple[str, ...]) -> dict[str, Path]:
-    """The files of ``folder`` (recursively) with one of ``suffixes``, by frame name, as ``pattern`` pairs them.
-
-    ``pattern`` holds one ``*``, which stands for the frame's name: ``"rgb_*.jpg"`` gives ``rgb_00050.jpg`` the
-    name ``00050``. A pattern that ends in none of ``suffixes`` is matched against the file's name without its suffix
-    (``"rgb_*"`` takes any of them); ``None`` is ``"*"``, the file's name itself. Files that do not match, and hidden
-    ones, are left out; in a sub-folder the name keeps its folder (``seq_01/00050``).
-
-    Raises:
-        ValueError: for a bad ``pattern``, or two files that give one frame name (``a.png`` and ``a.npy``).
-
-    Examples:
-        >>> import tempfile, pathlib
-        >>> root = pathlib.Path(tempfile.mkdtemp())
-        >>> for name in ("rgb_00050.jpg", "rgb_00100.jpg", "notes.txt"):
-        ...     (root / name).touch()
-        >>> sorted(_files_by_frame(root, "rgb_*", (".jpg", ".png")))
-        ['00050', '00100']
-
-    """
-    _check_glob(pattern)
-    prefix, _, rest = (pattern or "*").partition("*")
-    whole_name = rest.lower().endswith(suffixes)
-    out: dict[str, Path] = {}
-    for path in sorted(folder.rglob("*")):
-        rel = path.relative_to(folder)
-        if path.suffix.lower() not in suffixes or any(part.startswith(".") for part in rel.parts) or not path.is_file():
-            continue
-        name = rel.name if whole_name else rel.name[: -len(path.suffix)]
-        if len(name) <= len(prefix) + len(rest) or not (name.startswith(prefix) and name.endswith(rest)):
-            continue
-        frame = name[len(prefix) : len(name) - len(rest)]
-        key = frame if rel.parent == Path(".") else f"{rel.parent.as_posix()}/{frame}"
-        if key in out:
-            raise ValueError(
-                f"{str(out[key])!r} and {str(path)!r} both give the frame {key!r} (pattern {pattern or '*'!r}); "
-                "keep one, or make the pattern narrower."
-            )
-        out[key] = path
-    return out
-
-
-def _pattern_folder(
-    root: Path,
-    *,
-    rgb_glob: str | None = None,
-    sparse_glob: str | None = None,
-    gt_glob: str | None = None,
-    depth_scale: float = 256.0,
-    gt_depth_scale: float | None = None,
-    rgb_dir: str = "rgb",
-    sparse_dir: str = "sparse",
-    gt_dir: str | None = "gt",
-    relative: object = None,
-    relative_space: str | None = None,
-    crop_size: tuple[int, int] | None = None,
-    crop_mode: str = "center",
-    anchor_filter: object = None,
-):
-    """A :class:`~oasis_modules.data.DepthFolder`-like dataset whose files are paired by name patterns.
-
-    As a ``DepthFolder`` (the same sub-folders, encodings, sample format, ``root/relative`` and ``root/intrinsics.txt``
-    when present), except that the RGB, sparse and ground-truth files of a frame need not share their name: each
-    sub-folder's files are matched by :func:`_files_by_frame` with its pattern (``rgb_glob="rgb_*"`` and
-    ``gt_glob="sync_depth_*"`` pair ``rgb_00050.jpg`` with ``sync_depth_00050.png``, frame ``00050``). The frames are
-    the files of ``sparse_dir``; relative maps are looked up by the RGB file's name, as ``precompute-mde`` names
-    them. Per-frame intrinsics (``root/intrinsics/``) are not read.
-
-    Raises:
-        FileNotFoundError: for a missing folder, no frame, or a frame without its RGB image (or its ground truth when
-            ``gt_dir`` exists), naming the folder and the pattern.
-        ValueError: for a bad pattern or option.
-
-    """
-    import numpy as np
-
-    from oasis_modules.data._base import DepthCompletionDataset, Frame
-    from oasis_modules.data._io import IMAGE_SUFFIXES, check_dir, check_root, read_depth, read_intrinsics, read_rgb
-    from oasis_modules.data.folder import DEPTH_SUFFIXES
-
-    class PatternFolder(DepthCompletionDataset):
-        def __init__(self) -> None:
-            self.root = check_root(root)
-            source = relative
-            if source is None and (self.root / "relative").is_dir():
-                source = self.root / "relative"
-            super().__init__(source, relative_space, crop_size, crop_mode, anchor_filter)
-            for value, name in ((depth_scale, "depth_scale"), (gt_depth_scale, "gt_depth_scale")):
-                if value is not None and not (math.isfinite(value) and value > 0):
-                    raise ValueError(f"{name} must be a positive number, got {value}.")
-            self.depth_scale = float(depth_scale)
-            self.gt_depth_scale = self.depth_scale if gt_depth_scale is None else float(gt_depth_scale)
-            layout = "the DepthFolder layout: rgb/, sparse/, optional gt/"
-            self.rgb_dir = check_dir(self.root / rgb_dir, layout)
-            self.sparse_dir = check_dir(self.root / sparse_dir, layout)
-            self.gt_dir = None if gt_dir is None or not (self.root / gt_dir).is_dir() else self.root / gt_dir
-            self.has_gt = self.gt_dir is not None
-            self.globs = {"rgb": rgb_glob, "sparse": sparse_glob, "gt": gt_glob}
-            frames = _files_by_frame(self.sparse_dir, sparse_glob, DEPTH_SUFFIXES)
-            if not frames:
-                raise FileNotFoundError(
-                    f"no depth files ({', '.join(DEPTH_SUFFIXES)}) matching {sparse_glob or '*'!r} in "
-                    f"{str(self.sparse_dir)!r}."
-                )
-            images = _files_by_frame(self.rgb_dir, rgb_glob, IMAGE_SUFFIXES)
-            gts = {} if self.gt_dir is None else _files_by_frame(self.gt_dir, gt_glob, DEPTH_SUFFIXES)
-            self._items = []
-            for key, sparse in frames.items():
-                if key not in images:
-                    raise FileNotFoundError(
-                        f"no RGB image for frame {key!r} ({str(sparse)!r}) in {str(self.rgb_dir)!r}: expected a "
-                        f"file matching {rgb_glob or '*'!r} with * = {key.rsplit('/', 1)[-1]!r}."
-                    )
-                if self.gt_dir is not None and key not in gts:
-                    raise FileNotFoundError(
-                        f"no ground truth for frame {key!r} ({str(sparse)!r}) in {str(self.gt_dir)!r}: expected a "
-                        f"file matching {gt_glob or '*'!r} with * = {key.rsplit('/', 1)[-1]!r}."
-                    )
-                self._items.append((key, images[key], sparse, gts.get(key)))
-            self.keys = [key for key, *_ in self._items]
-            self.unmatched_gt = sorted(set(gts) - set(frames))
-            self.sequences = [k.rsplit("/", 1)[0] if "/" in k else self.root.name for k in self.keys]
-            k_file = self.root / "intrinsics.txt"
-            self._K = read_intrinsics(k_file) if k_file.is_file() else None
-            self.has_intrinsics = self._K is not None
-
-        def _load(self, index: int) -> Frame:
-            key, image_path, sparse_path, gt_path = self._items[index]
-            image = read_rgb(image_path)
-            sparse = read_depth(sparse_path, self.depth_scale)
-            gt = None if gt_path is None else read_depth(gt_path, self.gt_depth_scale)
-            name = image_path.relative_to(self.rgb_dir).as_posix()
-            K = None if self._K is None else np.array(self._K)
-            return Frame(image, sparse, gt, K, key, name, image_path, sparse_path, gt_path)
-
-        def _describe(self) -> list[str]:
-            globs = ", ".join(f"{k}_glob={v!r}" for k, v in self.globs.items() if v is not None)
-            return [f"root={str(self.root)!r}", globs, f"depth_scale={self.depth_scale:g}"]
-
-    return PatternFolder()
-
-
-def _unmatched_gt(ds) -> list[str]:
-    """The ground-truth frames of a :class:`~oasis_modules.data.DepthFolder` without a sparse map (not scored)."""
-    from oasis_modules.data.folder import DEPTH_SUFFIXES
-
-    if ds.gt_dir is None:
-        return []
-    if hasattr(ds, "unmatched_gt"):  # a pattern_folder: it paired the files itself
-        return ds.unmatched_gt
-    names = {
-        p.relative_to(ds.gt_dir).with_suffix("").as_posix()
-        for p in ds.gt_dir.rglob("*")
-        if p.is_file() and p.suffix.lower() in DEPTH_SUFFIXES
-    }
-    return sorted(names - set(ds.keys))
-
-
 _GLOB_HELP = (
     "a file-name pattern with one * that stands for the frame's name, pairing files named differently in each "
     "sub-folder (e.g. --rgb-glob 'rgb_*' --gt-glob 'sync_depth_*' pairs rgb_00050.jpg with sync_depth_00050.png); "
@@ -665,10 +496,12 @@ def evaluate_main(argv: list[str]) -> int:
             p.error(f"{option} must be a positive number, got {value}")
     if args.surrogate is not None and not (math.isfinite(args.surrogate) and args.surrogate >= 0):
         p.error(f"--surrogate must be a number >= 0 (1.0 = AbsRel 0.08), got {args.surrogate}")
+    from oasis_modules.data.folder import _check_pattern
+
     for option, pattern in (("--rgb-glob", args.rgb_glob), ("--sparse-glob", args.sparse_glob),
                             ("--gt-glob", args.gt_glob)):  # fmt: skip
         try:
-            _check_glob(pattern, option)
+            _check_pattern(pattern, option)
         except ValueError as err:
             p.error(str(err))
     frames = args.frames or 0
@@ -710,13 +543,10 @@ def evaluate_main(argv: list[str]) -> int:
         "crop_mode": "bottom",
         "anchor_filter": anchor_filter or None,
     }
-    globs = {"rgb_glob": args.rgb_glob, "sparse_glob": args.gt_glob if sampling else args.sparse_glob}
-    globs["gt_glob"] = args.gt_glob
+    folder_args["rgb_glob"], folder_args["gt_glob"] = args.rgb_glob, args.gt_glob
+    folder_args["sparse_glob"] = args.gt_glob if sampling else args.sparse_glob
     try:
-        if any(v is not None for v in globs.values()):
-            ds = _pattern_folder(args.data, **globs, **folder_args)
-        else:
-            ds = DepthFolder(args.data, **folder_args)
+        ds = DepthFolder(args.data, **folder_args)
     except FileNotFoundError as err:
         if not str(err).startswith(("no RGB image", "no ground truth")):
             raise
@@ -726,7 +556,7 @@ def evaluate_main(argv: list[str]) -> int:
         ) from err
     if not ds.has_gt:
         p.error(f"{args.data} has no {args.gt_dir}/ folder: there is nothing to score against (see --gt-dir)")
-    unmatched, sparse_dir = ([] if sampling else _unmatched_gt(ds)), ds.sparse_dir
+    unmatched, sparse_dir = ([] if sampling else ds.unmatched_gt), ds.sparse_dir
     has_map = ds.relative_source is not None or args.surrogate is not None
     if args.checkpoint and not has_map:
         p.error(

@@ -324,36 +324,6 @@ def test_evaluate_pairs_files_by_name_patterns(tmp_path, capsys):
     assert "no RGB image for frame '00000'" in err and "'rgb_*.png'" in err
 
 
-def test_a_pattern_folder_reads_what_a_depth_folder_reads(tmp_path):
-    from lightning_app.evaluate import _pattern_folder
-    from oasis_modules.data import DepthFolder
-
-    data = _with_maps(tmp_path / "data", frames=2)
-    plain = DepthFolder(data, crop_size=(32, 48))
-    patterned = _pattern_folder(data, rgb_glob="*", sparse_glob="*.png", gt_glob="*", crop_size=(32, 48))
-    assert patterned.keys == plain.keys == ["f0", "f1"] and len(patterned) == 2
-    for i in range(2):
-        a, b = plain[i], patterned[i]
-        assert a.keys() == b.keys()
-        for k in ("image", "sparse", "gt", "relative"):
-            assert torch.equal(a[k], b[k]), k
-
-
-def test_files_by_frame_pairs_names_and_refuses_ambiguity(tmp_path):
-    from lightning_app.evaluate import _files_by_frame
-
-    for name in ("rgb_1.jpg", "rgb_2.png", "rgb_.png", "x_3.png", ".rgb_4.png"):
-        (tmp_path / name).touch()
-    (tmp_path / "seq").mkdir()
-    (tmp_path / "seq" / "rgb_5.jpg").touch()
-    found = _files_by_frame(tmp_path, "rgb_*", (".jpg", ".png"))
-    assert sorted(found) == ["1", "2", "seq/5"]  # an empty name, another prefix and hidden files are left out
-    assert sorted(_files_by_frame(tmp_path, "rgb_*.jpg", (".jpg", ".png"))) == ["1", "seq/5"]
-    (tmp_path / "rgb_1.png").touch()
-    with pytest.raises(ValueError, match="both give the frame '1'"):
-        _files_by_frame(tmp_path, "rgb_*", (".jpg", ".png"))
-
-
 NYU_SAMPLE = Path(__file__).resolve().parents[2] / "shared" / "data" / "nyu_v2" / "metric3d_demo"
 
 

@@ -50,7 +50,7 @@ def _sync_free(guide: torch.Tensor, sparse: torch.Tensor):
 
 def test_sync_free_prior_compiles_whole_forward_and_backward():
     compiled = torch.compile(_sync_free, fullgraph=True, dynamic=False)  # no graph break allowed
-    for h, w in SIZES:
+    for h, w in SIZES[1:]:  # the odd size only: the same code as the even one, plus the padding (one compile)
         guide, sparse = _inputs(h, w)
         guide.requires_grad_()
         sparse.requires_grad_()
@@ -131,17 +131,18 @@ def _step(model, image, sparse, relative):
 
 def test_whole_model_compiles_fullgraph_and_trains_through_it():
     model = _tiny_model(sync_free=True)
-    compiled = torch.compile(model, fullgraph=True, dynamic=False)  # one graph per size, no break anywhere
-    for h, w in ((16, 24), (17, 23)):
-        inputs = _model_inputs(h, w)
-        out, grads = _step(compiled, *inputs)
-        ref, ref_grads = _step(model, *inputs)
-        torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
-        scale = max(float(b.abs().max()) for b in ref_grads)
-        for a, b in zip(grads, ref_grads, strict=True):  # the prior's adjoint solve included (relative's gradient)
-            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5 * scale)
+    compiled = torch.compile(model, fullgraph=True, dynamic=False)  # one graph, no break anywhere
+    # odd sides: the prior's multigrid pads them on the way down, the head pads its input and crops its outputs
+    # (even sizes run the same code without the padding; a second size would double this test's compile time)
+    inputs = _model_inputs(17, 23)
+    out, grads = _step(compiled, *inputs)
+    ref, ref_grads = _step(model, *inputs)
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
+    scale = max(float(b.abs().max()) for b in ref_grads)
+    for a, b in zip(grads, ref_grads, strict=True):  # the prior's adjoint solve included (relative's gradient)
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5 * scale)
     # inference (what FrameRunner(mode="compile") runs): no graph, so the refiner's in-place buffers are traced
-    image, sparse, relative = _model_inputs(16, 24)
+    image, sparse, relative = _model_inputs(17, 23)
     with torch.no_grad():
         torch.testing.assert_close(
             compiled(image, sparse, relative).depth, model(image, sparse, relative).depth, rtol=1e-5, atol=1e-5

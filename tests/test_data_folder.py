@@ -157,3 +157,72 @@ def test_the_real_kitti_folder():
     # README: 63 % of LiDAR pixels carry GT, median difference 0, 97 % within 0.5 m
     assert 0.55 < both.sum() / lidar.sum() < 0.7
     assert ((s["sparse"] - s["gt"]).abs()[both] < 0.5).float().mean() > 0.95
+
+
+# ---------------------------------------------------------------- files paired by name patterns
+
+
+def _nyu_names(root: Path) -> Path:
+    """Sub-folders that name the frames differently: rgb/rgb_<n>.png, sparse/<n>.png, gt/sync_depth_<n>.npy."""
+    make_folder(root, names=("00000", "00050"))
+    for name in ("00000", "00050"):
+        (root / "rgb" / f"{name}.png").rename(root / "rgb" / f"rgb_{name}.png")
+        (root / "gt" / f"{name}.npy").rename(root / "gt" / f"sync_depth_{name}.npy")
+    return root
+
+
+def test_name_patterns_read_what_equal_names_read(tmp_path):
+    plain = DepthFolder(make_folder(tmp_path / "plain", names=("00000", "00050")), depth_scale=1000.0)
+    paired = DepthFolder(_nyu_names(tmp_path / "paired"), depth_scale=1000.0, rgb_glob="rgb_*",
+                         gt_glob="sync_depth_*.npy")  # fmt: skip
+    assert paired.keys == plain.keys == ["00000", "00050"] and paired.unmatched_gt == []
+    for a, b in zip(plain, paired, strict=True):
+        for k in ("image", "sparse", "gt"):
+            assert torch.equal(a[k], b[k]), k
+    (tmp_path / "paired" / "relative").mkdir()
+    for n, name in enumerate(("rgb_00000", "rgb_00050")):  # relative maps are named after the RGB file
+        np.save(tmp_path / "paired" / "relative" / f"{name}.npy", np.full((10, 14), n + 1.0, np.float32))
+    maps = DepthFolder(tmp_path / "paired", depth_scale=1000.0, rgb_glob="rgb_*", gt_glob="sync_depth_*")
+    assert [float(sample["relative"].mean()) for sample in maps] == [1.0, 2.0]
+    assert "rgb_glob='rgb_*'" in repr(paired) and "gt_glob='sync_depth_*.npy'" in repr(paired)
+    with pytest.raises(FileNotFoundError, match=r"no RGB image for .*rgb/00000'"):  # equal names: not found
+        DepthFolder(tmp_path / "paired", depth_scale=1000.0)
+
+
+def test_name_patterns_name_the_missing_file_and_the_unmatched_ground_truth(tmp_path):
+    root = _nyu_names(tmp_path)
+    np.save(root / "gt" / "sync_depth_00100.npy", np.ones((10, 14), np.float32))  # no sparse map: not a frame
+    ds = DepthFolder(root, depth_scale=1000.0, rgb_glob="rgb_*", gt_glob="sync_depth_*")
+    assert ds.keys == ["00000", "00050"] and ds.unmatched_gt == ["00100"]
+    (root / "gt" / "sync_depth_00050.npy").unlink()
+    with pytest.raises(FileNotFoundError, match=r"no ground truth for frame '00050' .* matching 'sync_depth_\*'"):
+        DepthFolder(root, depth_scale=1000.0, rgb_glob="rgb_*", gt_glob="sync_depth_*")
+    with pytest.raises(FileNotFoundError, match=r"no RGB image for frame '00000' .* matching 'rgb_\*.jpg'"):
+        DepthFolder(root, depth_scale=1000.0, rgb_glob="rgb_*.jpg", gt_dir=None)
+    with pytest.raises(FileNotFoundError, match=r"no depth files .* matching 'x_\*'"):
+        DepthFolder(root, sparse_glob="x_*")
+    for bad in ("rgb", "a*b*", "seq/*", "rgb_?*"):
+        with pytest.raises(ValueError, match=rf"rgb_glob must be a file name with exactly one \*.*{bad[:2]}"):
+            DepthFolder(root, rgb_glob=bad)
+
+
+def test_unmatched_ground_truth_without_patterns(tmp_path):
+    root = make_folder(tmp_path)
+    np.save(root / "gt" / "c.npy", np.ones((10, 14), np.float32))
+    assert DepthFolder(root).unmatched_gt == ["c"]
+    assert DepthFolder(root, gt_dir=None).unmatched_gt == []
+
+
+def test_files_by_frame_pairs_names_and_refuses_ambiguity(tmp_path):
+    from oasis_modules.data.folder import _files_by_frame
+
+    for name in ("rgb_1.jpg", "rgb_2.png", "rgb_.png", "x_3.png", ".rgb_4.png"):
+        (tmp_path / name).touch()
+    (tmp_path / "seq").mkdir()
+    (tmp_path / "seq" / "rgb_5.jpg").touch()
+    found = _files_by_frame(tmp_path, "rgb_*", (".jpg", ".png"))
+    assert sorted(found) == ["1", "2", "seq/5"]  # an empty name, another prefix and hidden files are left out
+    assert sorted(_files_by_frame(tmp_path, "rgb_*.jpg", (".jpg", ".png"))) == ["1", "seq/5"]
+    (tmp_path / "rgb_1.png").touch()
+    with pytest.raises(ValueError, match="both give the frame '1'"):
+        _files_by_frame(tmp_path, "rgb_*", (".jpg", ".png"))

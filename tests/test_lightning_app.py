@@ -149,6 +149,27 @@ def test_datamodule_errors():
         DepthCompletionDataModule("synthetic", shots=1, one_sequence=True)
 
 
+def test_a_folder_whose_files_are_named_differently_trains_by_name_patterns(tmp_path):
+    from lightning_app.train_cli import fit_options_error
+
+    for sub in ("rgb", "sparse", "gt"):
+        (tmp_path / sub).mkdir()
+    for i in range(2):  # the NYU sample's naming: rgb_<n>.png and sync_depth_<n>.png, the sparse maps as <n>.png
+        rows, cols = np.mgrid[0:24, 0:32]
+        depth = np.round((2.0 + rows / 24 + cols / 32 + i) * 1000).astype(np.uint16)
+        assert cv2.imwrite(str(tmp_path / "rgb" / f"rgb_{i:05d}.png"), np.full((24, 32, 3), 100 + i, np.uint8))
+        assert cv2.imwrite(str(tmp_path / "gt" / f"sync_depth_{i:05d}.png"), depth)
+        assert cv2.imwrite(str(tmp_path / "sparse" / f"{i:05d}.png"), np.where(cols % 3 == 0, depth, 0))
+    args = {"depth_scale": 1000.0, "rgb_glob": "rgb_*", "gt_glob": "sync_depth_*"}
+    dm = DepthCompletionDataModule("folder", root=str(tmp_path), dataset_args=args)
+    train = dm.make_dataset("train")
+    assert train.keys == ["00000", "00001"] and train[1]["gt"].max() > 3.0
+    options = ["--data.dataset=folder", f"--data.root={tmp_path}", "--data.dataset_args.depth_scale=1000"]
+    assert fit_options_error([*options, "--data.dataset_args.rgb_glob=rgb_*"]) is None
+    message = fit_options_error([*options, "--data.dataset_args.rgb_globs=rgb_*"])
+    assert "rgb_globs" in message and "rgb_glob" in message.replace("rgb_globs", "")
+
+
 def test_prior_cache_and_flip_equivariance():
     ds = SyntheticDepthCompletion("indoor", size=2, height=24, width=32)
     batch = {k: torch.stack([ds[i][k] for i in range(2)]) for k in ("image", "sparse", "gt", "relative")}

@@ -47,7 +47,7 @@ def test_eager_mode_is_the_sync_free_model():
 def test_compile_mode_equals_eager():
     model = _model()
     runner = FrameRunner(model, "compile", compile_options={"backend": "aot_eager"})
-    for h, w in ((25, 37),):  # one size: the whole-model compile at two sizes is tests/test_compile.py's
+    for h, w in ((25, 37),):  # one size: the whole-model Inductor compile is tests/test_compile.py's
         frame = _frame(h, w)
         out = runner(*frame)
         with torch.no_grad():

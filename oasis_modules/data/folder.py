@@ -33,6 +33,59 @@ def _check_intrinsics(K: object) -> np.ndarray:
     return a
 
 
+def _check_pattern(pattern: str | None, option: str = "pattern") -> None:
+    """Raise ``ValueError`` naming ``option`` unless ``pattern`` is ``None`` or a file name with exactly one ``*``."""
+    if pattern is None:
+        return
+    if not isinstance(pattern, str) or pattern.count("*") != 1 or "/" in pattern or any(c in pattern for c in "?[]"):
+        raise ValueError(
+            f"{option} must be a file name with exactly one * (the frame's name) and no / ? [ ], e.g. 'rgb_*.jpg' or "
+            f"'rgb_*', got {pattern!r}."
+        )
+
+
+def _files_by_frame(folder: Path, pattern: str | None, suffixes: tuple[str, ...]) -> dict[str, Path]:
+    """The files of ``folder`` (recursively) with one of ``suffixes``, by frame name, as ``pattern`` pairs them.
+
+    ``pattern`` holds one ``*``, which stands for the frame's name: ``"rgb_*.jpg"`` gives ``rgb_00050.jpg`` the
+    name ``00050``. A pattern that ends in none of ``suffixes`` is matched against the file's name without its suffix
+    (``"rgb_*"`` takes any of them); ``None`` is ``"*"``, the file's name itself. Files that do not match, and hidden
+    ones, are left out; in a sub-folder the name keeps its folder (``seq_01/00050``).
+
+    Raises:
+        ValueError: for a bad ``pattern``, or two files that give one frame name (``a.png`` and ``a.npy``).
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> root = pathlib.Path(tempfile.mkdtemp())
+        >>> for name in ("rgb_00050.jpg", "rgb_00100.jpg", "notes.txt"):
+        ...     (root / name).touch()
+        >>> sorted(_files_by_frame(root, "rgb_*", (".jpg", ".png")))
+        ['00050', '00100']
+
+    """
+    _check_pattern(pattern)
+    prefix, _, rest = (pattern or "*").partition("*")
+    whole_name = rest.lower().endswith(suffixes)
+    out: dict[str, Path] = {}
+    for path in sorted(folder.rglob("*")):
+        rel = path.relative_to(folder)
+        if path.suffix.lower() not in suffixes or any(part.startswith(".") for part in rel.parts) or not path.is_file():
+            continue
+        name = rel.name if whole_name else rel.name[: -len(path.suffix)]
+        if len(name) <= len(prefix) + len(rest) or not (name.startswith(prefix) and name.endswith(rest)):
+            continue
+        frame = name[len(prefix) : len(name) - len(rest)]
+        key = frame if rel.parent == Path(".") else f"{rel.parent.as_posix()}/{frame}"
+        if key in out:
+            raise ValueError(
+                f"{str(out[key])!r} and {str(path)!r} both give the frame {key!r} (pattern {pattern or '*'!r}); "
+                "keep one, or make the pattern narrower."
+            )
+        out[key] = path
+    return out
+
+
 class DepthFolder(DepthCompletionDataset):
     r"""Depth completion from a plain folder: ``rgb/``, ``sparse/``, optional ``gt/`` and ``relative/``.
 
@@ -50,6 +103,11 @@ class DepthFolder(DepthCompletionDataset):
     its ground truth when ``gt/`` exists. 0, negative and non-finite depths are missing. The key of a frame is
     ``<name>``, which is also how a folder of relative maps is searched.
 
+    Files named differently in each sub-folder are paired by name patterns: ``rgb_glob="rgb_*"`` and
+    ``gt_glob="sync_depth_*"`` pair ``rgb/rgb_00050.jpg`` with ``gt/sync_depth_00050.png`` (frame ``00050``, the
+    ``*``); a pattern without a suffix takes any of the sub-folder's suffixes. Hidden files and files that do not
+    match the pattern are then left out. ``unmatched_gt`` lists the ground-truth frames without a sparse map.
+
     Args:
         root: the folder.
         depth_scale: PNG value per metre of ``sparse/`` (256 for KITTI, 1000 for millimetre sensors, 5000 for TUM).
@@ -66,10 +124,15 @@ class DepthFolder(DepthCompletionDataset):
         crop_mode: ``"bottom"`` or ``"center"``.
         anchor_filter: drop LiDAR points seen through foreground edges, see
             :class:`~oasis_modules.data.DepthCompletionDataset` (default: keep every point, as the paper).
+        rgb_glob: a file-name pattern with one ``*`` (the frame's name) for the files of ``rgb_dir``; ``None``: the
+            frame's name itself.
+        sparse_glob: the same for ``sparse_dir``.
+        gt_glob: the same for ``gt_dir``.
 
     Raises:
         FileNotFoundError: if ``root`` or a needed folder or file is missing (the error names it).
-        ValueError: on a bad option; at read time, for a depth PNG that is not 16-bit or sizes that differ.
+        ValueError: on a bad option or pattern, two files that give one frame; at read time, for a depth PNG that is
+            not 16-bit or sizes that differ.
 
     Examples:
         >>> import tempfile, pathlib, numpy as np, cv2
@@ -100,6 +163,9 @@ class DepthFolder(DepthCompletionDataset):
         crop_size: tuple[int, int] | None = None,
         crop_mode: str = "center",
         anchor_filter: object = None,
+        rgb_glob: str | None = None,
+        sparse_glob: str | None = None,
+        gt_glob: str | None = None,
     ) -> None:
         self.root = check_root(root)
         if relative is None and (self.root / "relative").is_dir():
@@ -114,19 +180,14 @@ class DepthFolder(DepthCompletionDataset):
         self.sparse_dir = check_dir(self.root / sparse_dir, layout)
         self.gt_dir = None if gt_dir is None or not (self.root / gt_dir).is_dir() else self.root / gt_dir
         self.has_gt = self.gt_dir is not None
-        sparse = sorted(p for p in self.sparse_dir.rglob("*") if p.is_file() and p.suffix.lower() in DEPTH_SUFFIXES)
-        if not sparse:
-            raise FileNotFoundError(f"no depth files ({', '.join(DEPTH_SUFFIXES)}) in {str(self.sparse_dir)!r}.")
-        self._items = []
-        for path in sparse:
-            name = path.relative_to(self.sparse_dir).with_suffix("")
-            image = find_with_suffix(self.rgb_dir / name, IMAGE_SUFFIXES, "RGB image")
-            gt = None if self.gt_dir is None else find_with_suffix(self.gt_dir / name, DEPTH_SUFFIXES, "ground truth")
-            self._items.append((name.as_posix(), image, path, gt))
+        self.globs = {"rgb_glob": rgb_glob, "sparse_glob": sparse_glob, "gt_glob": gt_glob}
+        for option, pattern in self.globs.items():
+            _check_pattern(pattern, option)
+        if any(pattern is not None for pattern in self.globs.values()):
+            self._items, self.unmatched_gt = self._pair_by_pattern()
+        else:
+            self._items, self.unmatched_gt = self._pair_by_name()
         self.keys = [k for k, *_ in self._items]
-        if len(set(self.keys)) != len(self.keys):
-            dup = next(k for k in self.keys if self.keys.count(k) > 1)
-            raise ValueError(f"two depth files of {str(self.sparse_dir)!r} share the name {dup!r} (.png and .npy).")
         self.sequences = [k.rsplit("/", 1)[0] if "/" in k else self.root.name for k in self.keys]
         self._K, self._K_dir = self._intrinsics(intrinsics)
         if self._K_dir is not None:
@@ -134,6 +195,52 @@ class DepthFolder(DepthCompletionDataset):
                 if not (self._K_dir / f"{key}.txt").is_file():
                     raise FileNotFoundError(f"intrinsics of {key!r} not found: expected {str(self._K_dir / key)}.txt.")
         self.has_intrinsics = self._K is not None or self._K_dir is not None
+
+    def _pair_by_name(self) -> tuple[list, list[str]]:
+        """The frames of ``sparse_dir`` with the RGB image and ground truth of the same relative name."""
+        sparse = sorted(p for p in self.sparse_dir.rglob("*") if p.is_file() and p.suffix.lower() in DEPTH_SUFFIXES)
+        if not sparse:
+            raise FileNotFoundError(f"no depth files ({', '.join(DEPTH_SUFFIXES)}) in {str(self.sparse_dir)!r}.")
+        items = []
+        for path in sparse:
+            name = path.relative_to(self.sparse_dir).with_suffix("")
+            image = find_with_suffix(self.rgb_dir / name, IMAGE_SUFFIXES, "RGB image")
+            gt = None if self.gt_dir is None else find_with_suffix(self.gt_dir / name, DEPTH_SUFFIXES, "ground truth")
+            items.append((name.as_posix(), image, path, gt))
+        keys = [key for key, *_ in items]
+        if len(set(keys)) != len(keys):
+            dup = next(k for k in keys if keys.count(k) > 1)
+            raise ValueError(f"two depth files of {str(self.sparse_dir)!r} share the name {dup!r} (.png and .npy).")
+        if self.gt_dir is None:
+            return items, []
+        names = {
+            p.relative_to(self.gt_dir).with_suffix("").as_posix()
+            for p in self.gt_dir.rglob("*")
+            if p.is_file() and p.suffix.lower() in DEPTH_SUFFIXES
+        }
+        return items, sorted(names - set(keys))
+
+    def _pair_by_pattern(self) -> tuple[list, list[str]]:
+        """The frames of ``sparse_dir`` as ``sparse_glob`` names them, with the files the other patterns pair."""
+        frames = _files_by_frame(self.sparse_dir, self.globs["sparse_glob"], DEPTH_SUFFIXES)
+        if not frames:
+            raise FileNotFoundError(
+                f"no depth files ({', '.join(DEPTH_SUFFIXES)}) matching {self.globs['sparse_glob'] or '*'!r} in "
+                f"{str(self.sparse_dir)!r}."
+            )
+        images = _files_by_frame(self.rgb_dir, self.globs["rgb_glob"], IMAGE_SUFFIXES)
+        gts = {} if self.gt_dir is None else _files_by_frame(self.gt_dir, self.globs["gt_glob"], DEPTH_SUFFIXES)
+        items = []
+        for key, sparse in frames.items():
+            for what, found, folder, option in (("RGB image", images, self.rgb_dir, "rgb_glob"),
+                                                ("ground truth", gts, self.gt_dir, "gt_glob")):  # fmt: skip
+                if folder is not None and key not in found:
+                    raise FileNotFoundError(
+                        f"no {what} for frame {key!r} ({str(sparse)!r}) in {str(folder)!r}: expected a file matching "
+                        f"{self.globs[option] or '*'!r} with * = {key.rsplit('/', 1)[-1]!r}."
+                    )
+            items.append((key, images[key], sparse, gts.get(key)))
+        return items, sorted(set(gts) - set(frames))
 
     def _intrinsics(self, intrinsics) -> tuple[np.ndarray | None, Path | None]:
         if intrinsics is None:
@@ -161,4 +268,5 @@ class DepthFolder(DepthCompletionDataset):
         return Frame(image, sparse, gt, K, key, name, image_path, sparse_path, gt_path)
 
     def _describe(self) -> list[str]:
-        return [f"root={str(self.root)!r}", f"depth_scale={self.depth_scale:g}"]
+        globs = [f"{option}={pattern!r}" for option, pattern in self.globs.items() if pattern is not None]
+        return [f"root={str(self.root)!r}", *globs, f"depth_scale={self.depth_scale:g}"]
