@@ -9,6 +9,7 @@ from typing import Any, Literal, TypedDict, Union
 import lightning.pytorch as pl
 from torch.utils.data import DataLoader, Dataset, RandomSampler, Subset
 
+from lightning_app.data_paths import DEFAULT_SPLITS, check_data_paths
 from oasis_modules.data import (
     DepthFolder,
     KITTIDepthCompletion,
@@ -25,12 +26,6 @@ DATASETS = {
     "nyu": NYUv2DepthCompletion,
     "folder": DepthFolder,
     "synthetic": SyntheticDepthCompletion,
-}
-# the split each stage reads when the dataset has splits (DepthFolder has none: one folder per stage)
-_DEFAULT_SPLITS = {
-    "kitti": {"train": "train", "val": "val_selection_cropped", "test": "val_selection_cropped", "predict": "test"},
-    "nyu": {"train": "train", "val": "test", "test": "test", "predict": "test"},
-    "synthetic": {"train": "train", "val": "val", "test": "test", "predict": "test"},
 }
 
 
@@ -170,71 +165,6 @@ def _check_dataset_args(cls: type, args: dict[str, Any]) -> None:
             )
 
 
-_ROOTS = {
-    "kitti": ("a folder", "the KITTI depth root, the folder holding data_depth_velodyne/, data_depth_annotated/ "
-              "and/or depth_selection/"),
-    "nyu": ("a path", "nyu_depth_v2_labeled.mat, a folder holding it, or the root of the .h5 layout"),
-    "folder": ("a folder", "a folder holding {rgb_dir}/ and {sparse_dir}/"),
-}  # fmt: skip
-"""What ``root`` must be per dataset: a folder or any existing path, and the words that say what it holds."""
-
-
-def _shown_path(value: Any) -> str:
-    return repr(os.fspath(value)) if isinstance(value, str | os.PathLike) else repr(value)
-
-
-def check_data_paths(
-    dataset: str,
-    root: str | os.PathLike | None,
-    relative: str | os.PathLike | None = None,
-    dataset_args: dict[str, Any] | None = None,
-    splits: dict[str, str] | None = None,
-    prefix: str = "--data.",
-) -> None:
-    """Refuse a missing dataset root or relative-map folder before anything is built, naming the option.
-
-    The datasets check their paths only when a stage is set up, which under a Trainer is after its run folder
-    (``lightning_logs/version_N``) exists; ``oasis-dc fit``, ``validate``, ``test``, ``predict`` and ``fewshot`` call
-    this once their options are parsed. Checked: ``root`` (required and present for every dataset but
-    ``synthetic``, a folder but for ``nyu``'s ``.mat`` file), ``relative`` (a folder of maps), KITTI's
-    ``dataset_args.raw_root`` and the per-stage folders of ``dataset: folder`` (``splits``).
-
-    Args:
-        dataset: ``data.dataset``.
-        root: ``data.root``.
-        relative: ``data.relative``.
-        dataset_args: ``data.dataset_args``.
-        splits: ``data.splits``.
-        prefix: how the options are spelt in the message (``"--data."`` on the command line, ``""`` in Python).
-
-    Raises:
-        FileNotFoundError: for a path that does not exist, or is not a folder where one is expected; the message
-            names the option, what it should hold and the value given.
-
-    """
-    if dataset == "synthetic" or dataset not in _ROOTS:
-        return
-    args = dict(dataset_args or {})
-    kind, holds = _ROOTS[dataset]
-    holds = holds.format(rgb_dir=args.get("rgb_dir", "rgb"), sparse_dir=args.get("sparse_dir", "sparse"))
-    if root is None:
-        raise FileNotFoundError(f"{prefix}root is required for dataset {dataset!r}: expected {holds}; got none.")
-    paths = [(f"{prefix}root", root, kind, holds)]
-    if relative is not None:
-        paths.append((f"{prefix}relative", relative, "a folder", "a folder of relative maps (oasis-dc precompute-mde)"))
-    if dataset == "kitti" and args.get("raw_root") is not None:
-        paths.append((f"{prefix}dataset_args.raw_root", args["raw_root"], "a folder", "the folder of the raw <date>/"))
-    if dataset == "folder":
-        for stage, folder in (splits or {}).items():
-            paths.append((f"{prefix}splits.{stage}", folder, "a folder", f"the {stage} folder, as {prefix}root"))
-    for option, value, kind, holds in paths:
-        path = Path(os.fspath(value)).expanduser()
-        if not path.exists():
-            raise FileNotFoundError(f"{option} {_shown_path(value)} does not exist; expected {holds}.")
-        if kind == "a folder" and not path.is_dir():
-            raise FileNotFoundError(f"{option} {_shown_path(value)} is a file, not a folder; expected {holds}.")
-
-
 class DepthCompletionDataModule(pl.LightningDataModule):
     """Few-shot training, validation, test and prediction loaders over one of the package's datasets.
 
@@ -303,7 +233,7 @@ class DepthCompletionDataModule(pl.LightningDataModule):
         self.relative_space = relative_space
         self.shots, self.one_sequence, self.sequence = shots, one_sequence, sequence
         self.subset_seed, self.subset_dir = subset_seed, subset_dir
-        self.splits = {**_DEFAULT_SPLITS.get(dataset, {}), **(splits or {})}
+        self.splits = {**DEFAULT_SPLITS.get(dataset, {}), **(splits or {})}
         if steps_per_epoch is not None and steps_per_epoch < 1:
             raise ValueError(f"steps_per_epoch must be positive, got {steps_per_epoch!r}.")
         self.val_limit, self.batch_size, self.num_workers = val_limit, batch_size, num_workers

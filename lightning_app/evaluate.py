@@ -496,12 +496,12 @@ def evaluate_main(argv: list[str]) -> int:
             p.error(f"{option} must be a positive number, got {value}")
     if args.surrogate is not None and not (math.isfinite(args.surrogate) and args.surrogate >= 0):
         p.error(f"--surrogate must be a number >= 0 (1.0 = AbsRel 0.08), got {args.surrogate}")
-    from oasis_modules.data.folder import _check_pattern
+    from oasis_modules.data.folder import check_name_pattern
 
     for option, pattern in (("--rgb-glob", args.rgb_glob), ("--sparse-glob", args.sparse_glob),
                             ("--gt-glob", args.gt_glob)):  # fmt: skip
         try:
-            _check_pattern(pattern, option)
+            check_name_pattern(pattern, option)
         except ValueError as err:
             p.error(str(err))
     frames = args.frames or 0

@@ -25,6 +25,16 @@ MAX_SKIPPED_IN_A_ROW = 10
 settings are broken, not one frame."""
 
 
+def _relative(batch: dict) -> torch.Tensor:
+    """The batch's relative maps; ``ValueError`` naming the frames when the dataset gave none (a KeyError before)."""
+    if batch.get("relative") is None:
+        raise ValueError(
+            f"frame(s) {_frame_names(batch)} have no relative map: OASIS-DC reads one per frame, and the dataset was "
+            "built without any; pass relative= (a folder of maps from `oasis-dc precompute-mde`; --data.relative)."
+        )
+    return batch["relative"]
+
+
 def _frame_names(batch: dict) -> list:
     """The keys of a batch's frames (their file stems), or their indices when the batch has none."""
     keys = batch.get("key")
@@ -282,7 +292,7 @@ class OASISLitModule(pl.LightningModule):
 
     def _prior(self, batch: dict, flips: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         """The prior and guide of a (possibly flipped) training batch, from the cache where possible."""
-        sparse, relative = batch["sparse"], batch["relative"]
+        sparse, relative = batch["sparse"], _relative(batch)
         keys = batch.get("key")
         if self._cache.capacity == 0 or keys is None:
             with torch.no_grad():
@@ -329,6 +339,7 @@ class OASISLitModule(pl.LightningModule):
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor | None:
         self._step_frames = _frame_names(batch)
         self._loss_ok = False
+        _relative(batch)  # a dataset without relative maps stops the run here (it is no bad frame to skip)
         try:
             loss, terms = self._training_loss(batch)
         except ValueError as err:  # a frame the prior refuses: named, then skipped or stopped on (``bad_frames``)
@@ -388,7 +399,7 @@ class OASISLitModule(pl.LightningModule):
 
     def _evaluate(self, batch: dict, metrics: nn.ModuleDict, stage: str) -> OASISDCOutput:
         try:
-            out = self.model(batch["image"], batch["sparse"], batch["relative"])
+            out = self.model(batch["image"], batch["sparse"], _relative(batch))
         except ValueError as err:
             raise ValueError(f"{stage}, frame(s) {_frame_names(batch)}: {err}") from err
         gt = batch["gt"]
@@ -432,9 +443,9 @@ class OASISLitModule(pl.LightningModule):
 
             if self._runner is None:  # one graph per batch shape; the last, smaller batch gets its own
                 self._runner = FrameRunner(self.model, "cuda-graph")
-            out = self._runner(batch["image"], batch["sparse"], batch["relative"])
+            out = self._runner(batch["image"], batch["sparse"], _relative(batch))
         else:
-            out = self.model(batch["image"], batch["sparse"], batch["relative"])
+            out = self.model(batch["image"], batch["sparse"], _relative(batch))
         return {"depth": out.depth, "prior": out.prior, "key": batch.get("key")}
 
     # ------------------------------------------------------------------------------------------------ optim

@@ -16,7 +16,8 @@ from jsonargparse import DefaultHelpFormatter
 from lightning.pytorch.callbacks import BasePredictionWriter, ModelCheckpoint, ProgressBar, TQDMProgressBar
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
-from lightning_app.datamodule import DepthCompletionDataModule, check_data_paths
+from lightning_app.data_paths import check_data_paths, stages_read
+from lightning_app.datamodule import DepthCompletionDataModule
 from lightning_app.module import OASISLitModule
 from lightning_app.writer import DepthPredictionWriter
 
@@ -462,7 +463,8 @@ class OASISCLI(LightningCLI):
     * ``--ckpt_path`` is checked when the options are parsed (:func:`check_ckpt_path`): a file that is no checkpoint
       of ``oasis-dc fit`` is refused in one line, before a Trainer or a run folder exists.
     * The dataset's paths (``--data.root``, ``--data.relative``, ...) are checked when the options are parsed
-      (:func:`~lightning_app.datamodule.check_data_paths`): a missing one is refused in one line that names the
+      (:func:`~lightning_app.data_paths.check_data_paths`): a missing one, or a root without the sub-folders the
+      command's stages read (``rgb/``, ``data_depth_velodyne/train``, ...), is refused in one line that names the
       option, before a Trainer or a run folder exists.
     * ``predict`` without ``--ckpt_path`` runs the untrained model (useful as a smoke test); it warns in one line on
       stderr before anything is built (:func:`untrained_warning`).
@@ -499,7 +501,8 @@ class OASISCLI(LightningCLI):
             check_shots(data.get("shots"))
         if self.check_paths and data is not None:  # before the Trainer makes lightning_logs/version_N
             keys = ("dataset", "root", "relative", "dataset_args", "splits")
-            check_data_paths(*(data.get(key) for key in keys))
+            stages = stages_read(subcommand, data.get("shots"), bool(data.get("one_sequence")))
+            check_data_paths(*(data.get(key) for key in keys), stages=stages)
         if subcommand == "predict":
             warning = untrained_warning(section.get("ckpt_path"))
             if warning is not None:
@@ -809,7 +812,7 @@ def fit_options_error(args: Sequence[str], paths: bool = False) -> str | None:
 
     Args:
         args: ``--config FILE`` and ``--section.key=value`` options, as passed to :class:`OASISCLI` with ``run=False``.
-        paths: also check the dataset's paths (:func:`~lightning_app.datamodule.check_data_paths`): a missing
+        paths: also check the dataset's paths (:func:`~lightning_app.data_paths.check_data_paths`): a missing
             ``--data.root`` or ``--data.relative`` is then what is wrong.
 
     """

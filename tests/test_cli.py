@@ -94,7 +94,7 @@ def test_version_comes_from_the_installed_metadata_and_falls_back_to_the_source(
 
 def test_a_missing_extra_is_one_line_naming_it_and_exit_2(tmp_path):
     (tmp_path / "nyu.mat").write_bytes(b"")  # never opened: h5py is missing first
-    argv = ["fit", "--config", "nyu_1shot", f"--data.root={tmp_path / 'nyu.mat'}", "--data.relative=null",
+    argv = ["fit", "--config", "nyu_1shot", f"--data.root={tmp_path / 'nyu.mat'}", f"--data.relative={tmp_path}",
             "--data.dataset_args={split_file: null, num_samples: 500}",
             f"--trainer.default_root_dir={tmp_path}"]  # fmt: skip
     proc = _python(_RUN_MAIN.format(before="sys.modules['h5py'] = None  # as if not installed", argv=argv, after=""))

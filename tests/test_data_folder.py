@@ -226,3 +226,14 @@ def test_files_by_frame_pairs_names_and_refuses_ambiguity(tmp_path):
     (tmp_path / "rgb_1.png").touch()
     with pytest.raises(ValueError, match="both give the frame '1'"):
         _files_by_frame(tmp_path, "rgb_*", (".jpg", ".png"))
+
+
+def test_a_pattern_suffix_matches_in_any_case_and_a_nested_frame_names_its_folder(tmp_path):
+    root = _nyu_names(tmp_path)
+    (root / "sparse" / "00050.png").rename(root / "sparse" / "00050.PNG")
+    ds = DepthFolder(root, depth_scale=1000.0, rgb_glob="rgb_*.PNG", sparse_glob="*.png", gt_glob="sync_depth_*")
+    assert ds.keys == ["00000", "00050"]  # no frame dropped for its suffix's case
+    (root / "sparse" / "seq_01").mkdir()
+    (root / "sparse" / "00050.PNG").rename(root / "sparse" / "seq_01" / "00050.png")
+    with pytest.raises(FileNotFoundError, match=r"no RGB image for frame 'seq_01/00050' .* in '.*rgb/seq_01': "):
+        DepthFolder(root, depth_scale=1000.0, rgb_glob="rgb_*", gt_glob="sync_depth_*")

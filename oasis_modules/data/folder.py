@@ -20,7 +20,7 @@ from oasis_modules.data._io import (
     read_rgb,
 )
 
-__all__ = ["DEPTH_SUFFIXES", "DepthFolder"]
+__all__ = ["DEPTH_SUFFIXES", "DepthFolder", "check_name_pattern"]
 
 DEPTH_SUFFIXES = (".png", ".npy")
 """Depth files: 16-bit PNG (``value / depth_scale`` metres) or float ``.npy`` (metres)."""
@@ -33,8 +33,19 @@ def _check_intrinsics(K: object) -> np.ndarray:
     return a
 
 
-def _check_pattern(pattern: str | None, option: str = "pattern") -> None:
-    """Raise ``ValueError`` naming ``option`` unless ``pattern`` is ``None`` or a file name with exactly one ``*``."""
+def check_name_pattern(pattern: str | None, option: str = "pattern") -> None:
+    """Raise ``ValueError`` naming ``option`` unless ``pattern`` is ``None`` or a file name with exactly one ``*``.
+
+    The ``*`` stands for the frame's name (``"rgb_*.jpg"``, ``"sync_depth_*"``); ``/``, ``?`` and ``[ ]`` are refused.
+
+    Examples:
+        >>> check_name_pattern("rgb_*")
+        >>> check_name_pattern("rgb_*_*", "rgb_glob")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: rgb_glob must be a file name with exactly one * (the frame's name) ... got 'rgb_*_*'.
+
+    """
     if pattern is None:
         return
     if not isinstance(pattern, str) or pattern.count("*") != 1 or "/" in pattern or any(c in pattern for c in "?[]"):
@@ -64,15 +75,18 @@ def _files_by_frame(folder: Path, pattern: str | None, suffixes: tuple[str, ...]
         ['00050', '00100']
 
     """
-    _check_pattern(pattern)
+    check_name_pattern(pattern)
     prefix, _, rest = (pattern or "*").partition("*")
-    whole_name = rest.lower().endswith(suffixes)
+    suffix = next((s for s in suffixes if rest.lower().endswith(s)), None)  # a suffix matches in any case
+    rest = rest if suffix is None else rest[: -len(suffix)]
     out: dict[str, Path] = {}
     for path in sorted(folder.rglob("*")):
         rel = path.relative_to(folder)
         if path.suffix.lower() not in suffixes or any(part.startswith(".") for part in rel.parts) or not path.is_file():
             continue
-        name = rel.name if whole_name else rel.name[: -len(path.suffix)]
+        if suffix is not None and path.suffix.lower() != suffix:
+            continue
+        name = rel.name[: -len(path.suffix)]
         if len(name) <= len(prefix) + len(rest) or not (name.startswith(prefix) and name.endswith(rest)):
             continue
         frame = name[len(prefix) : len(name) - len(rest)]
@@ -101,12 +115,16 @@ class DepthFolder(DepthCompletionDataset):
     The frames are the files of ``sparse/`` (searched recursively: ``<name>`` may be ``seq_01/000123``, and then
     ``seq_01`` is its sequence; flat names belong to one sequence, the folder's name); each needs its RGB image, and
     its ground truth when ``gt/`` exists. 0, negative and non-finite depths are missing. The key of a frame is
-    ``<name>``, which is also how a folder of relative maps is searched.
+    ``<name>``; a folder of relative maps is searched by the RGB file's name (``<name>.npy`` here) and per-frame
+    intrinsics by the key (``intrinsics/<name>.txt``).
 
     Files named differently in each sub-folder are paired by name patterns: ``rgb_glob="rgb_*"`` and
     ``gt_glob="sync_depth_*"`` pair ``rgb/rgb_00050.jpg`` with ``gt/sync_depth_00050.png`` (frame ``00050``, the
-    ``*``); a pattern without a suffix takes any of the sub-folder's suffixes. Hidden files and files that do not
-    match the pattern are then left out. ``unmatched_gt`` lists the ground-truth frames without a sparse map.
+    ``*``); a pattern without a suffix takes any of the sub-folder's suffixes, a suffix matches in any case. Hidden
+    files and files that do not match the pattern are then left out. The key is the ``*`` (with its sub-folder);
+    relative maps are still named after the RGB file (``relative/rgb_00050.npy``, as ``precompute-mde`` writes them),
+    per-frame intrinsics after the key (``intrinsics/00050.txt``). ``unmatched_gt`` lists the ground-truth frames
+    without a sparse map.
 
     Args:
         root: the folder.
@@ -176,13 +194,13 @@ class DepthFolder(DepthCompletionDataset):
         self.depth_scale = float(depth_scale)
         self.gt_depth_scale = self.depth_scale if gt_depth_scale is None else float(gt_depth_scale)
         layout = "the DepthFolder layout: rgb/, sparse/, optional gt/"
-        self.rgb_dir = check_dir(self.root / rgb_dir, layout)
-        self.sparse_dir = check_dir(self.root / sparse_dir, layout)
+        folders = self.layout_folders(self.root, rgb_dir, sparse_dir)
+        self.rgb_dir, self.sparse_dir = (check_dir(p, layout) for p in folders)
         self.gt_dir = None if gt_dir is None or not (self.root / gt_dir).is_dir() else self.root / gt_dir
         self.has_gt = self.gt_dir is not None
         self.globs = {"rgb_glob": rgb_glob, "sparse_glob": sparse_glob, "gt_glob": gt_glob}
         for option, pattern in self.globs.items():
-            _check_pattern(pattern, option)
+            check_name_pattern(pattern, option)
         if any(pattern is not None for pattern in self.globs.values()):
             self._items, self.unmatched_gt = self._pair_by_pattern()
         else:
@@ -195,6 +213,17 @@ class DepthFolder(DepthCompletionDataset):
                 if not (self._K_dir / f"{key}.txt").is_file():
                     raise FileNotFoundError(f"intrinsics of {key!r} not found: expected {str(self._K_dir / key)}.txt.")
         self.has_intrinsics = self._K is not None or self._K_dir is not None
+
+    @staticmethod
+    def layout_folders(root: str | os.PathLike, rgb_dir: str = "rgb", sparse_dir: str = "sparse") -> tuple[Path, Path]:
+        """The folders under ``root`` that a ``DepthFolder`` needs (each must exist): the RGB and the sparse one.
+
+        Examples:
+            >>> [p.as_posix() for p in DepthFolder.layout_folders("data", sparse_dir="velodyne_raw")]
+            ['data/rgb', 'data/velodyne_raw']
+
+        """
+        return Path(root) / rgb_dir, Path(root) / sparse_dir
 
     def _pair_by_name(self) -> tuple[list, list[str]]:
         """The frames of ``sparse_dir`` with the RGB image and ground truth of the same relative name."""
@@ -235,8 +264,9 @@ class DepthFolder(DepthCompletionDataset):
             for what, found, folder, option in (("RGB image", images, self.rgb_dir, "rgb_glob"),
                                                 ("ground truth", gts, self.gt_dir, "gt_glob")):  # fmt: skip
                 if folder is not None and key not in found:
+                    where = folder if "/" not in key else folder / key.rsplit("/", 1)[0]
                     raise FileNotFoundError(
-                        f"no {what} for frame {key!r} ({str(sparse)!r}) in {str(folder)!r}: expected a file matching "
+                        f"no {what} for frame {key!r} ({str(sparse)!r}) in {str(where)!r}: expected a file matching "
                         f"{self.globs[option] or '*'!r} with * = {key.rsplit('/', 1)[-1]!r}."
                     )
             items.append((key, images[key], sparse, gts.get(key)))

@@ -193,6 +193,31 @@ class KITTIDepthCompletion(DepthCompletionDataset):
             self._check_lidar_calibration(items)
 
     @staticmethod
+    def split_folders(root: str | os.PathLike, split: str) -> tuple[Path, ...]:
+        """The folders under ``root`` that ``split`` is read from (each must exist).
+
+        ``data_depth_velodyne/<split>`` and ``data_depth_annotated/<split>`` for ``train`` and ``val``;
+        ``depth_selection/val_selection_cropped`` and ``depth_selection/test_depth_completion_anonymous`` for
+        ``val_selection_cropped`` and ``test``.
+
+        Raises:
+            ValueError: if ``split`` is not one of :data:`KITTI_SPLITS`.
+
+        Examples:
+            >>> [p.as_posix() for p in KITTIDepthCompletion.split_folders("kitti", "train")]
+            ['kitti/data_depth_velodyne/train', 'kitti/data_depth_annotated/train']
+
+        """
+        if split not in KITTI_SPLITS:
+            raise ValueError(f"split must be one of {KITTI_SPLITS}, got {split!r}.")
+        root = Path(root)
+        if split == "test":
+            return (root / "depth_selection" / "test_depth_completion_anonymous",)
+        if split == "val_selection_cropped":
+            return (root / "depth_selection" / "val_selection_cropped",)
+        return (root / "data_depth_velodyne" / split, root / "data_depth_annotated" / split)
+
+    @staticmethod
     def _check_transform(T: object) -> np.ndarray:
         a = np.asarray(T.detach().cpu() if isinstance(T, torch.Tensor) else T, dtype=np.float64)
         if a.shape != (4, 4) or not np.isfinite(a).all():
@@ -200,8 +225,7 @@ class KITTIDepthCompletion(DepthCompletionDataset):
         return a
 
     def _index_drives(self) -> list[_Item]:
-        sparse_root = check_dir(self.root / "data_depth_velodyne" / self.split, _LAYOUT)
-        gt_root = check_dir(self.root / "data_depth_annotated" / self.split, _LAYOUT)
+        sparse_root, gt_root = (check_dir(p, _LAYOUT) for p in self.split_folders(self.root, self.split))
         items: list[_Item] = []
         drives = sorted(p.name for p in sparse_root.iterdir() if p.is_dir())
         if not drives:
@@ -243,9 +267,7 @@ class KITTIDepthCompletion(DepthCompletionDataset):
 
     def _index_selection(self) -> list[_Item]:
         test = self.split == "test"
-        base = check_dir(
-            self.root / "depth_selection" / ("test_depth_completion_anonymous" if test else self.split), _LAYOUT
-        )
+        (base,) = (check_dir(p, _LAYOUT) for p in self.split_folders(self.root, self.split))
         folders = ("image", "velodyne_raw", "intrinsics") + (() if test else ("groundtruth_depth",))
         dirs = {name: check_dir(base / name, _LAYOUT) for name in folders}
         items: list[_Item] = []
