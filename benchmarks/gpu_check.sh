@@ -7,7 +7,8 @@
 #     reduce-overhead, CUDA graph: ms per batch, frames per second, first-call time, change against eager);
 #   * bench_amp: the accuracy cost and the speed of bfloat16 / float16 for the head and the refiner (a 1-shot model
 #     fine-tuned on the CPU first, about a minute);
-#   * bench_poisson: the Poisson solver on the GPU, against Jacobi-CG on the GPU (scipy and pyamg on the CPU).
+#   * bench_poisson: the Poisson solver on the GPU, against Jacobi-CG on the GPU (scipy and pyamg on the CPU);
+#   * bench_anchors_device: the anchor filter (issue 12) against the prior it feeds, and its CUDA-graph capture.
 #
 # Usage, from the repository root on a machine with CUDA:  bash benchmarks/gpu_check.sh [OUTDIR]
 # Tables go to OUTDIR (default $OUT, else /tmp/oasis_gpu_check) and to stdout. A machine whose Python lacks kornia
@@ -43,3 +44,5 @@ torch.cuda.get_device_name(0) if torch.cuda.is_available() else 'none')"
 quick=()
 [ "${REPEATS:-20}" -lt 5 ] && quick=(--quick)
 "$py" benchmarks/bench_poisson.py --device "$device" "${quick[@]}" 2>&1 | tee "$out/bench_poisson.md"
+"$py" benchmarks/bench_anchors_device.py --device "$device" --repeats "${REPEATS:-20}" --batches "${BATCHES:-1,8}" \
+  2>&1 | tee "$out/bench_anchors_device.md"

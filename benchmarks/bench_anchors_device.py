@@ -1,0 +1,129 @@
+"""The anchor filter's cost on a device: ``trusted_anchors`` against the Poisson prior it feeds, and a graph check.
+
+``benchmarks/bench_anchors.py`` measures what the filter does on the real samples (one CPU thread); this script
+measures what it costs where the model runs: on ``--device`` (``cuda`` on the GPU machine, ``cpu`` for a rehearsal),
+a 352x1216 frame (KITTI-DC frame 5 of ``../shared/data`` when present, else a simulated 64-beam street scan), batch 1
+and 8, median of ``--repeats`` timed runs after two warm-ups, synchronised before every clock read. Rows:
+
+* ``trusted_anchors`` with the KITTI defaults (no calibration) and with the calibration (``K``);
+* the Poisson prior (``PoissonPrior``) on the default path and on the sync-free path, the reference for the ratio.
+
+On CUDA the script also captures ``trusted_anchors`` in a CUDA graph, replays it on a new frame copied into the
+captured input, and checks the mask equals the eager one: the filter reads nothing on the host (docs/anchors.md,
+"Implementation"). A failed capture or a different mask is printed and the exit status is 1.
+
+Run: ``python benchmarks/bench_anchors_device.py --device cuda`` (about a minute; ``benchmarks/gpu_check.sh`` runs it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import statistics
+import sys
+import time
+
+import torch
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from oasis_modules import PoissonPrior  # noqa: E402
+from oasis_modules.anchors import trusted_anchors  # noqa: E402
+from oasis_modules.synthetic import surrogate_relative_map  # noqa: E402
+
+SHARED = ROOT.parent / "shared" / "data" / "kitti_dc"
+K_CROP = torch.tensor([[721.5377, 0.0, 596.5593], [0.0, 721.5377, 149.854], [0.0, 0.0, 1.0]])
+
+
+def _frame() -> tuple[torch.Tensor, str]:
+    """A (1, 1, 352, 1216) sparse LiDAR map in metres and where it came from."""
+    path = SHARED / "velodyne_raw" / "0000000005.png"
+    if path.is_file():
+        from oasis_modules.data._io import read_depth_png
+
+        full = torch.from_numpy(read_depth_png(path, 256.0))[None, None]
+        top, left = full.shape[-2] - 352, (full.shape[-1] - 1216) // 2  # the bottom-centre crop of KITTI-DC
+        return full[..., top : top + 352, left : left + 1216].contiguous(), "KITTI-DC frame 0000000005 (crop)"
+    from oasis_modules.synthetic.lidar import simulate_lidar
+    from oasis_modules.synthetic.scenes import street_scene
+
+    return simulate_lidar(street_scene(0, 352, 1216)).reshape(1, 1, 352, 1216), "simulated street scan (seed 0)"
+
+
+def _time(call, device: torch.device, repeats: int) -> float:
+    """Median milliseconds of ``repeats`` runs after two warm-ups, synchronised around each."""
+    for _ in range(2):
+        call()
+    times = []
+    for _ in range(repeats):
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        t0 = time.perf_counter()
+        call()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
+def _graph_check(sparse: torch.Tensor, other: torch.Tensor, K: torch.Tensor) -> str:
+    """Capture the filter in a CUDA graph, replay it on ``other``; '' if the masks equal the eager ones."""
+    static = sparse.clone()
+    stream = torch.cuda.Stream()
+    stream.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(stream):  # warm-up on a side stream, as capture requires
+        for _ in range(2):
+            trusted_anchors(static, intrinsics=K)
+    torch.cuda.current_stream().wait_stream(stream)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        captured = trusted_anchors(static, intrinsics=K)
+    for frame in (sparse, other):
+        static.copy_(frame)
+        graph.replay()
+        torch.cuda.synchronize()
+        if not torch.equal(captured, trusted_anchors(frame, intrinsics=K)):
+            return "the replayed mask differs from the eager one"
+    return ""
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--batches", default="1,8", help="comma-separated batch sizes")
+    args = parser.parse_args()
+    device = torch.device(args.device)
+    if device.type == "cpu":
+        torch.set_num_threads(1)
+    one, source = _frame()
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {torch.get_num_threads()} thread"
+    print(f"# bench_anchors_device: torch {torch.__version__}, {name}; {source}, 352x1216\n")
+    print("| batch | call | ms (median) | ratio to the default prior |")
+    print("| ---: | --- | ---: | ---: |")
+    K = K_CROP.to(device)
+    default, sync_free = PoissonPrior(d_max=80.0), PoissonPrior(d_max=80.0, sync_free=True)
+    checks = []
+    for batch in (int(b) for b in args.batches.split(",")):
+        sparse = one.expand(batch, -1, -1, -1).contiguous().to(device)
+        relative = surrogate_relative_map(one, 1.0, 0).expand(batch, -1, -1, -1).contiguous().to(device)
+        calls = {
+            "trusted_anchors (defaults, no K)": lambda s=sparse: trusted_anchors(s),
+            "trusted_anchors (K)": lambda s=sparse: trusted_anchors(s, intrinsics=K),
+            "Poisson prior (default path)": lambda s=sparse, r=relative: default(r, s),
+            "Poisson prior (sync-free)": lambda s=sparse, r=relative: sync_free(r, s),
+        }
+        times = {label: _time(call, device, args.repeats) for label, call in calls.items()}
+        reference = times["Poisson prior (default path)"]
+        for label, ms in times.items():
+            print(f"| {batch} | {label} | {ms:.2f} | {ms / reference:.3f}x |")
+        if device.type == "cuda":
+            checks.append((batch, _graph_check(sparse, torch.flip(sparse, dims=[-1]).contiguous(), K)))
+    for batch, problem in checks:
+        print(f"\nCUDA graph, batch {batch}: {problem or 'captured, replayed on two frames, masks equal to eager'}")
+    return 1 if any(problem for _, problem in checks) else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
