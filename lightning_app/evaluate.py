@@ -542,9 +542,10 @@ def evaluate_main(argv: list[str]) -> int:
         "crop_size": KITTI_CROP if args.kitti_crop else None,
         "crop_mode": "bottom",
         "anchor_filter": anchor_filter or None,
+        "rgb_glob": args.rgb_glob,
+        "sparse_glob": args.gt_glob if sampling else args.sparse_glob,
+        "gt_glob": args.gt_glob,
     }
-    folder_args["rgb_glob"], folder_args["gt_glob"] = args.rgb_glob, args.gt_glob
-    folder_args["sparse_glob"] = args.gt_glob if sampling else args.sparse_glob
     try:
         ds = DepthFolder(args.data, **folder_args)
     except FileNotFoundError as err:

@@ -178,8 +178,9 @@ def _stored_key(text: str) -> str:
 def _check_overrides(configs: dict[str, Path], overrides: list[str]) -> None:
     """Parse every regime's config with the pass-through options as ``oasis-dc fit`` will, before the first run.
 
-    Then the dataset's paths of every regime are checked (``--data.root``, ``--data.relative``, ...), so a missing
-    one is refused before any folder of the protocol (``<out>/<regime>/seed<N>/lightning_logs``) is made.
+    The dataset's paths are checked in the same parse (``--data.root``, ``--data.relative``, ...), so a missing one
+    is refused before any folder of the protocol (``<out>/<regime>/seed<N>/lightning_logs``) is made; only a regime
+    that fails is parsed again, to tell a bad option (and which one) from a missing path.
 
     Raises:
         ValueError: naming the option (or the config) that ``oasis-dc fit`` refuses, and why, in one line.
@@ -190,19 +191,18 @@ def _check_overrides(configs: dict[str, Path], overrides: list[str]) -> None:
 
     for regime, config in configs.items():
         base = ["--config", str(config)]
-        message = fit_options_error([*base, *overrides])
-        if message is None:
+        with_paths = fit_options_error([*base, *overrides], paths=True)
+        if with_paths is None:  # one parse per regime when all is well
             continue
+        message = fit_options_error([*base, *overrides])  # without the paths: is it an option, or a path?
+        if message is None:
+            raise FileNotFoundError(f"{with_paths.rstrip('.')} (regime {regime}, config {str(config)!r}).")
         alone = fit_options_error(base)
         if alone is not None:
             raise ValueError(f"config {str(config)!r} (regime {regime}): {alone}")
         bad = [o for o in overrides if fit_options_error([*base, o]) is not None]
         which = f"option {bad[0]}" if len(bad) == 1 else f"options {' '.join(bad or overrides)}"
         raise ValueError(f"pass-through {which} (regime {regime}): {message.rstrip('.')}; {_FIT_HELP}.")
-    for regime, config in configs.items():
-        message = fit_options_error(["--config", str(config), *overrides], paths=True)
-        if message is not None:
-            raise FileNotFoundError(f"{message.rstrip('.')} (regime {regime}, config {str(config)!r}).")
 
 
 def _run_one(config: Path, regime: str, seed: int, out: Path, overrides: list[str]) -> dict[str, str]:

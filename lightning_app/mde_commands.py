@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import warnings
 from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -65,8 +64,8 @@ def convert_weights_main(argv: list[str]) -> int:
     """``oasis-dc convert-weights IN OUT.safetensors``: check a checkpoint and rewrite it as safetensors.
 
     A user error prints one line and returns 2. A warning of the conversion (the file's name suggests a kind, but
-    nothing in the file says so, so none is recorded: ``--kind`` states it) prints as one ``warning: ...`` line on
-    stderr, without Python's file and source line.
+    nothing in the file says so, so none is recorded: ``--kind`` states it) prints, under ``oasis-dc``
+    (:func:`lightning_app.cli.main`), as one ``warning: ...`` line on stderr, as every command's warnings do.
     """
     parser = argparse.ArgumentParser(
         prog="oasis-dc convert-weights",
@@ -93,24 +92,22 @@ def convert_weights_main(argv: list[str]) -> int:
     parser.add_argument("--sha256", help="expected SHA-256 of the source file (default: not checked)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing destination")
     args = parser.parse_args(argv)
-    caught: list[warnings.WarningMessage] = []
     error: BaseException | str | None = None
     try:
         check_input_file("src", args.src, "a checkpoint file (.pth/.pt/.safetensors)")
         check_output_path("dst", args.dst, "the .safetensors file to write")
         from oasis_modules.mde import convert_checkpoint
 
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always", UserWarning)
-            meta = convert_checkpoint(
-                args.src,
-                args.dst,
-                encoder=args.encoder,
-                kind=args.kind,
-                max_depth=args.max_depth,
-                sha256=args.sha256,
-                overwrite=args.overwrite,
-            )
+        # its warnings (a kind guessed from the name) print as `oasis-dc`'s one warning line (cli.main)
+        meta = convert_checkpoint(
+            args.src,
+            args.dst,
+            encoder=args.encoder,
+            kind=args.kind,
+            max_depth=args.max_depth,
+            sha256=args.sha256,
+            overwrite=args.overwrite,
+        )
     except OSError as err:
         error = err
         if err.errno is not None and err.filename is not None and Path(err.filename) != args.src:
@@ -118,8 +115,6 @@ def convert_weights_main(argv: list[str]) -> int:
             error = f"dst: cannot write {str(args.dst)!r} ({err.strerror or err})"
     except _errors() as err:
         error = err
-    for w in caught:  # one clean line each, not Python's "file:line: UserWarning" and its source line
-        print(f"{parser.prog}: warning: {cli._one_line(w.message, 'convert-weights')}", file=sys.stderr)
     if error is not None:
         return _fail(parser.prog, error)
     kind = meta.get("kind", "unrecorded")

@@ -332,11 +332,10 @@ def _saved_best_score(callback: ModelCheckpoint) -> float | None:
     not its score (Lightning's "The dirpath has changed" case): the checkpoint callback state saved in that file,
     when it was the best one, holds the score.
     """
-    from oasis_modules.mde.reading import _check_declared_size, _load_torch
+    from lightning_app.module import _read_checkpoint
 
-    try:
-        _check_declared_size(Path(callback.best_model_path))
-        ckpt = _load_torch(Path(callback.best_model_path))
+    try:  # the reader of load_checkpoint and --ckpt_path: sizes first, weights only
+        ckpt, _ = _read_checkpoint(callback.best_model_path)
     except (OSError, ValueError, RuntimeError):
         return None
     states = ckpt.get("callbacks", {}) if isinstance(ckpt, dict) else {}
