@@ -141,12 +141,9 @@ def test_whole_model_compiles_fullgraph_and_trains_through_it():
     scale = max(float(b.abs().max()) for b in ref_grads)
     for a, b in zip(grads, ref_grads, strict=True):  # the prior's adjoint solve included (relative's gradient)
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5 * scale)
-    # inference (what FrameRunner(mode="compile") runs): no graph, so the refiner's in-place buffers are traced
-    image, sparse, relative = _model_inputs(17, 23)
-    with torch.no_grad():
-        torch.testing.assert_close(
-            compiled(image, sparse, relative).depth, model(image, sparse, relative).depth, rtol=1e-5, atol=1e-5
-        )
+    # inference is not compiled again here (a third graph, a third of this test's time): its only code that differs
+    # from this forward, the refiner's in-place buffers under no_grad, is test_refiner_compiles_at_two_sizes's, and
+    # tests/test_runner.py traces FrameRunner(mode="compile") over the whole model (with the aot_eager backend)
 
 
 def test_user_network_with_the_default_prior_compiles_with_default_settings():
@@ -164,7 +161,7 @@ def test_user_network_with_the_default_prior_compiles_with_default_settings():
     torch.manual_seed(0)
     net = Net().double()  # float64: the robust fit's gradient amplifies float32 rounding differences
     compiled = torch.compile(net)
-    for h, w in SIZES:
+    for h, w in SIZES[1:]:  # one size: a second one (a recompile) is test_default_path_compiles_with_default_settings's
         _, sparse, relative = _model_inputs(h, w)
         relative, sparse = relative.detach().double(), sparse.double()
         out = compiled(relative, sparse)

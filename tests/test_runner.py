@@ -10,11 +10,11 @@ from oasis_modules.runner import FrameRunner
 CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a GPU")
 
 
-def _model(sync_free=False):
+def _model(sync_free=False, max_iter=None):
     torch.manual_seed(0)
     head = ResidualHead(3, features=(4, 8), d_max=80.0)
     refiner = HyperbolicAffinityRefiner(head.out_channels, (3, 5), iterations=2, embed_dim=2, d_max=80.0)
-    model = OASISDC(PoissonPrior(d_max=80.0), head, refiner, sync_free=sync_free)
+    model = OASISDC(PoissonPrior(d_max=80.0, max_iter=max_iter), head, refiner, sync_free=sync_free)
     with torch.no_grad():
         for p in model.parameters():
             if p.dim() > 1:
@@ -45,7 +45,7 @@ def test_eager_mode_is_the_sync_free_model():
 
 
 def test_compile_mode_equals_eager():
-    model = _model()
+    model = _model(max_iter=3)  # the solver's loop is unrolled when traced: 3 iterations trace what 20 do
     runner = FrameRunner(model, "compile", compile_options={"backend": "aot_eager"})
     for h, w in ((25, 37),):  # one size: the whole-model Inductor compile is tests/test_compile.py's
         frame = _frame(h, w)
