@@ -19,7 +19,8 @@ On the real samples of ``../shared/data`` only (``benchmarks/real_samples.py``):
   object also the errors over the held-out returns that the filter, run on the whole scan, trusts.
 * **The rules tried** (``RULES``: window, ``min_parallax``, ``min_votes``, a one-sided rule that counts only the
   nearer points on the side the geometry allows, ``_one_sided``, and a majority rule that keeps a point whose own
-  surface has as many returns around it as the nearer one, ``_support``) on the KITTI-DC crop, NYUv2 and DIODE at
+  surface has as many returns around it as the nearer one, ``_support``, and three rules with an image cue, the
+  pixels' colour, ``_colour``) on the KITTI-DC crop, NYUv2 and DIODE at
   4 % and KITTI object; where the filtered Laplace fill's MAE gap to the morphological fill lies (edges or smooth
   surfaces); one timing line (median of 5, one thread).
 
@@ -67,6 +68,9 @@ RULES = (  # window, min_parallax, min_votes, variant: the defaults first, then 
     ((5, 7), 2.0, 2, None),
     ((3, 7), 1.0, 2, None),
     ((5, 7), 1.0, 2, "support"),
+    ((5, 7), 1.0, 2, "colour < 10"),
+    ((5, 7), 1.0, 2, "colour < 20"),
+    ((5, 7), 1.0, 2, "colour class"),
 )
 PAIR = ("Poisson prior", "Laplace fill")
 
@@ -147,7 +151,65 @@ def _support(
     return valid & ~((near >= min_votes) & (near > same))
 
 
+def _colour(
+    sparse: torch.Tensor,
+    image: torch.Tensor,
+    window: tuple[int, int],
+    min_parallax: float,
+    min_votes: int,
+    intrinsics: torch.Tensor | None,
+    variant: str,
+) -> torch.Tensor:
+    """The defaults' votes with an image cue (rules tried, not kept): the colour of the pixels (CIE Lab).
+
+    ``colour < T``: a nearer neighbour n votes only if its pixel's colour lies within Delta E ``T`` of q's (n and q
+    on one surface in the image: a correct background return above an object's top edge differs in colour from the
+    object's returns below it). ``colour class``: where the defaults' votes drop q, q is kept if its colour is nearer
+    the mean colour of its support (the neighbours within its band, as in ``_support``) than that of its nearer
+    votes (the camera sees at q the surface it resembles).
+    """
+    from kornia.color import rgb_to_lab
+
+    from oasis_modules.anchors import _camera
+
+    b, _, h, w = sparse.shape
+    valid = sparse > 0
+    z = torch.where(valid, sparse, torch.zeros_like(sparse)).float()
+    bx, by, bz = KITTI_LIDAR_OFFSET
+    fx, fy, cx, cy = _camera(intrinsics, b, h, w, z)
+    gx = fx * bx - bz * (torch.arange(w, dtype=z.dtype).view(1, 1, 1, w) - cx)
+    gy = fy * by - bz * (torch.arange(h, dtype=z.dtype).view(1, 1, h, 1) - cy)
+    scale, zq = torch.sqrt(gx * gx + gy * gy), torch.where(valid, z, torch.ones_like(z))
+    near_max = scale * zq / (scale + min_parallax * (zq - bz))
+    lab = rgb_to_lab(image.float())
+    rows, cols = window
+    ry, rx = rows // 2, cols // 2
+    pz = torch.nn.functional.pad(torch.where(valid, z, torch.full_like(z, float("inf"))), (rx, rx, ry, ry),
+                                 value=float("inf"))  # fmt: skip
+    pl = torch.nn.functional.pad(lab, (rx, rx, ry, ry), mode="replicate")
+    votes, gated, n_count, s_count = (torch.zeros_like(z) for _ in range(4))
+    n_sum, s_sum = torch.zeros_like(lab), torch.zeros_like(lab)
+    tau = float(variant.split("<")[1]) if "<" in variant else 0.0
+    for dy in range(rows):
+        for dx in range(cols):
+            if (dy, dx) != (ry, rx):
+                zn, ln = pz[..., dy : dy + h, dx : dx + w], pl[..., dy : dy + h, dx : dx + w]
+                near = zn <= near_max
+                same = (zn > near_max) & torch.isfinite(zn)
+                votes += near
+                gated += near & ((ln - lab).norm(dim=1, keepdim=True) < tau)
+                n_sum, n_count = n_sum + near * ln, n_count + near
+                s_sum, s_count = s_sum + same * ln, s_count + same
+    if "<" in variant:
+        return valid & (gated < min_votes)
+    d_near = (n_sum / n_count.clamp_min(1) - lab).norm(dim=1, keepdim=True)
+    d_same = (s_sum / s_count.clamp_min(1) - lab).norm(dim=1, keepdim=True)
+    return valid & ~((votes >= min_votes) & ~((s_count > 0) & (d_same < d_near)))
+
+
 def _rule(t: dict, window, min_parallax: float, min_votes: int, variant: str | None) -> torch.Tensor:
+    if variant and variant.startswith("colour"):
+        return _colour(t["sparse"], t["image"], window, min_parallax, min_votes, t.get("K"), variant)
     if variant == "one-sided":
         return _one_sided(t["sparse"], window, min_parallax, t.get("K"))
     if variant == "support":
