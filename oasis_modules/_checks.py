@@ -15,8 +15,13 @@ from kornia.core.check import KORNIA_CHECK
 from kornia.core.exceptions import DeviceError, ShapeError, TypeCheckError
 
 
+def _is_finite_number(value: object) -> bool:
+    """A finite Python ``int`` or ``float`` (a ``bool`` is no number here): what the number checks below accept."""
+    return not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
+
+
 def _is_positive_number(value: object) -> bool:
-    return not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value) and value > 0
+    return _is_finite_number(value) and value > 0
 
 
 def check_depth_map(x: object, name: str, min_size: int = 3) -> torch.Tensor:
@@ -132,7 +137,7 @@ def number_above(value: object, name: str, low: float, allow_none: bool = True) 
     """
     if value is None and allow_none:
         return None
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= low:
+    if not _is_finite_number(value) or value <= low:
         none = "None or " if allow_none else ""
         raise ValueError(f"{name} must be {none}a finite number above {low:g}, got {value!r}.")
     return float(value)
@@ -158,7 +163,7 @@ def positive_float(value: object, name: str) -> float:
 
 
 def non_negative_float(value: object, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+    if not _is_finite_number(value) or value < 0:
         raise ValueError(f"{name} must be a non-negative finite number, got {value!r}.")
     return float(value)
 
@@ -171,7 +176,7 @@ def int_at_least(value: object, name: str, low: int) -> int:
 
 
 def open_unit(value: object, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < 1:
+    if not _is_finite_number(value) or not 0 < value < 1:
         raise ValueError(f"{name} must be a number in (0, 1), got {value!r}.")
     return float(value)
 

@@ -192,3 +192,17 @@ def test_the_kornia_message_is_right_inside_and_outside_the_pinned_range(monkeyp
     message = str(info.value)
     assert f"this kornia ({version})" in message and expected in message and "does not have" not in message
     assert "ModuleNotFoundError: import of kornia.feature.dedode.transformer.dinov2 halted" in message
+
+
+def test_the_kornia_range_of_the_messages_is_the_pyproject_pin():
+    """The range the messages name and check is the one pyproject.toml pins (one would drift from the other)."""
+    from pathlib import Path
+
+    from oasis_modules.mde.depth_anything import _KORNIA_RANGE, _in_pinned_range
+
+    text = (Path(__file__).resolve().parents[1] / "pyproject.toml").read_text()  # no tomllib on Python 3.10
+    pins = [line.split('"')[1] for line in text.splitlines() if line.strip().startswith('"kornia')]
+    assert pins == [f"kornia{_KORNIA_RANGE}"]
+    assert [_in_pinned_range(v) for v in ("0.8.0", "0.9.2", "0.10.0", "0.10.0rc1", "0.7.9", "nightly")] == [
+        True, True, False, False, False, False,
+    ]  # fmt: skip

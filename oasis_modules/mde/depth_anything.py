@@ -55,15 +55,20 @@ _BUILDER_NAMES = {"vits": "vit_small", "vitb": "vit_base", "vitl": "vit_large", 
 def _in_pinned_range(version: str) -> bool:
     """Whether a kornia ``version`` (``"0.9.2"``, ``"0.10.0rc1"``) lies in :data:`_KORNIA_RANGE` (0.8 <= v < 0.10).
 
+    An unparseable version is outside it.
+
     Examples:
-        >>> _in_pinned_range("0.9.2"), _in_pinned_range("0.10.0"), _in_pinned_range("0.7.4")
+        >>> _in_pinned_range("0.9.2"), _in_pinned_range("0.10.0rc1"), _in_pinned_range("0.7.4")
         (True, False, False)
 
     """
-    import re
+    from packaging.specifiers import SpecifierSet
+    from packaging.version import InvalidVersion, Version
 
-    m = re.match(r"(\d+)\.(\d+)", version)
-    return m is not None and (0, 8) <= (int(m.group(1)), int(m.group(2))) < (0, 10)
+    try:
+        return SpecifierSet(_KORNIA_RANGE).contains(Version(version), prereleases=True)
+    except InvalidVersion:
+        return False
 
 
 def _dinov2_builder(encoder: str):
