@@ -21,7 +21,8 @@ the surrogate of :mod:`oasis_modules.synthetic`.
 
 Run: ``python benchmarks/bench_ablation.py --kind street`` (3 seeds, every variant and shot), ``--kind indoor``;
 ``--variants full --shots 1 10`` for a part; ``--quick`` for a smoke run on tiny scenes. The recipe experiments of
-``docs/training.md`` override it: ``--steps``, ``--residual-gain``, ``--train-residual yes|no`` (write those runs to
+``docs/training.md`` override it: ``--steps``, ``--residual-gain``, ``--train-residual yes|no``, ``--guidance
+encoder|decoder`` (the refiner's features, ``docs/model.md``; write those runs to
 their own ``--results`` file: the store is keyed by kind, seed, variant and shots only; each run records its steps,
 residual gain, pool size and whether the residual was trained).
 """
@@ -135,6 +136,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=None, help="override the recipe's step budget (an experiment)")
     parser.add_argument("--residual-gain", type=float, default=None, help="override ResidualHead's residual_gain")
     parser.add_argument(
+        "--guidance", choices=("encoder", "decoder"), default=None, help="override ResidualHead's guidance features"
+    )
+    parser.add_argument(
         "--train-residual",
         choices=("recipe", "yes", "no"),
         default="recipe",
@@ -183,8 +187,9 @@ def run(args: argparse.Namespace, results: dict) -> None:
                 key = _key(args.kind, seed, variant, shots)
                 if key in results:
                     continue
-                gain = args.residual_gain
-                head = None if gain is None else ResidualHead(3, d_max=d_max, residual_gain=gain)
+                head_args = {"residual_gain": args.residual_gain, "guidance": args.guidance}
+                head_args = {k: v for k, v in head_args.items() if v is not None}
+                head = ResidualHead(3, d_max=d_max, **head_args) if head_args else None
                 model = OASISDC(head=head, d_max=d_max, use_residual=use_residual, use_scale=use_scale)
                 steps = 10 if args.quick else args.steps or recipe_steps(shots)
                 module_args = {}
@@ -197,7 +202,8 @@ def run(args: argparse.Namespace, results: dict) -> None:
                 score = evaluate_dataset(
                     test, {variant: lambda b, m=model: m(b["image"], b["sparse"], b["relative"]).depth}
                 )
-                recipe = {"steps": steps, "residual_gain": model.head.residual_gain, "pool": pool["size"]}
+                recipe = {"steps": steps, "residual_gain": model.head.residual_gain, "pool": pool["size"],
+                          "guidance": model.head.guidance}  # fmt: skip
                 recipe["train_residual"] = bool(model.head.residual.weight.requires_grad)
                 results[key] = {**score[variant], "fit_seconds": seconds, **recipe}
                 _save(args.results[0], results)

@@ -41,8 +41,10 @@ def _frame_names(batch: dict) -> list:
     return list(keys) if isinstance(keys, (list, tuple)) else list(range(int(batch["image"].shape[0])))
 
 
-MODEL_SPEC_VERSION = 2
-"""Architecture version saved with checkpoints; 2: E at the encoder input, group normalisation, bounded residual."""
+MODEL_SPEC_VERSION = 3
+"""Architecture version saved with checkpoints; 2: E at the encoder input, group normalisation, bounded residual;
+3: the head's ``guidance`` (the refiner's features ``F``) saved, default the encoder's (a version-2 checkpoint was
+trained with the decoder's, and is built so: the weights are the same)."""
 
 
 def model_spec_of(model: OASISDC) -> dict:
@@ -58,6 +60,7 @@ def model_spec_of(model: OASISDC) -> dict:
             "in_image_channels": head.in_image_channels,
             "features": list(head.features),
             "residual_gain": head.residual_gain,
+            "guidance": head.guidance,
         },
         "refiner": {
             "kernel_sizes": list(refiner.kernel_sizes),
@@ -88,6 +91,9 @@ def build_model(spec: dict) -> OASISDC:
     from oasis_modules import HyperbolicAffinityRefiner, PoissonPrior, ResidualHead
 
     version = spec.get("version", 1)
+    if version == 2:  # the same weights; the refiner read the decoder's features then
+        spec = {**spec, "version": MODEL_SPEC_VERSION, "head": {**spec["head"], "guidance": "decoder"}}
+        version = MODEL_SPEC_VERSION
     if version != MODEL_SPEC_VERSION:
         raise ValueError(
             f"this checkpoint holds an OASIS-DC of architecture version {version}, but this oasis-dc builds version "

@@ -79,7 +79,8 @@ class OASISDC(nn.Module):
     The two ablation switches of the paper:
 
     * ``use_residual=False``: no residual, ``D0 = clamp(P, 0, d_max)``. The head still computes the features ``F``
-      that guide the refiner (its last, residual layer is unused and receives no gradient).
+      that guide the refiner (its residual layer is unused and receives no gradient; with the default
+      ``guidance="encoder"`` of the head only its encoder's first level runs, the rest receives no gradient either).
     * ``use_scale=False``: no sparse scale-and-shift alignment. The guide ``E`` is the input ``relative`` **as it
       is**, clamped to ``[MIN_DEPTH, d_max]``: the prior follows its gradients in the units it has, and only the
       Poisson constraints tie it to the sparse depth. Pass a map that is already depth-like (a metric monocular

@@ -15,6 +15,9 @@ __all__ = ["ResidualHead"]
 
 _SLOPE = 0.1  # LeakyReLU slope (in place on the normalised map: one temporary less per layer)
 _GROUPS = 4  # groups of the group normalisation
+GUIDANCE = ("encoder", "decoder")
+"""Where the refiner's guidance features ``F`` come from: the encoder's full-resolution output (the paper's) or the
+decoder's (our variant)."""
 
 
 def _conv(cin: int, cout: int, stride: int = 1) -> nn.Conv2d:
@@ -71,8 +74,13 @@ class ResidualHead(nn.Module):
     encoder's skip features of that level **and** :math:`\bar E` average-pooled to that level, and applies one 3x3
     convolution with group normalisation and LeakyReLU to ``c_l`` channels. So :math:`E` is injected "via the vision
     encoder and skip connections", as the paper writes. The paper gives no widths, depths or activations: those are our
-    choices (``docs/model.md``). The decoder's full-resolution output (``c_0`` channels) is ``F``; a last 3x3
-    convolution ``r`` maps it to the residual, **bounded**: :math:`R = g\, d_{max} \tanh(r(F))`, with the fixed gain
+    choices (``docs/model.md``). The guidance features ``F`` the refiner reads are, as the paper defines them ("let
+    :math:`F` denote encoder features at the image resolution"), the encoder's full-resolution output (level 0,
+    ``c_0`` channels; ``guidance="encoder"``, the default). ``guidance="decoder"`` (our variant, the default before
+    model spec version 3) gives the refiner the decoder's full-resolution output instead, which has seen every level
+    (``docs/model.md`` has what it measured). A last 3x3 convolution ``r`` on the decoder's full-resolution output
+    :math:`F_{dec}` gives the residual (:math:`R = f_{dec}(F)`), **bounded**:
+    :math:`R = g\, d_{max} \tanh(r(F_{dec}))`, with the fixed gain
     :math:`g` = ``residual_gain`` (so :math:`|R| < g\, d_{max}`: 8 m at KITTI's 80 m with the default 0.1). That last
     layer is **zero-initialised**, so an untrained head returns ``D0 = clamp(P, 0, d_max)``, which is ``P`` exactly
     wherever ``0 <= P <= d_max``.
@@ -99,7 +107,12 @@ class ResidualHead(nn.Module):
         in_image_channels: channels of the image (3 for RGB, 1 for grey).
         features: channels per encoder level, from full resolution down.
         d_max: largest depth in metres (80 for KITTI, 10 for NYUv2); the normaliser and the upper clamp.
-        residual_gain: the fixed factor :math:`g` of the residual, :math:`R = g\, d_{max} \tanh(r(F))`.
+        residual_gain: the fixed factor :math:`g` of the residual, :math:`R = g\, d_{max} \tanh(r(F_{dec}))`.
+        guidance: the features ``F`` returned for the refiner: ``"encoder"`` (the paper's: the encoder's
+            full-resolution output) or ``"decoder"`` (the decoder's full-resolution output; our variant).
+
+    Raises:
+        ValueError: for a bad ``in_image_channels``, ``features``, ``d_max``, ``residual_gain`` or ``guidance``.
 
     Shape:
         - image: :math:`(B, C_{in}, H, W)`, in ``[0, 1]``
@@ -124,8 +137,12 @@ class ResidualHead(nn.Module):
         features: tuple[int, ...] = (16, 32, 48, 64),
         d_max: float = 80.0,
         residual_gain: float = 0.1,
+        guidance: str = "encoder",
     ) -> None:
         super().__init__()
+        if guidance not in GUIDANCE:
+            raise ValueError(f"guidance must be one of {GUIDANCE}, got {guidance!r}.")
+        self.guidance = guidance
         self.in_image_channels = chk.int_at_least(in_image_channels, "in_image_channels", 1)
         self.features = chk.channels(features, "features")
         self.d_max = chk.positive_float(d_max, "d_max")
@@ -165,13 +182,17 @@ class ResidualHead(nn.Module):
     def encode(
         self, image: torch.Tensor, prior: torch.Tensor, relative: torch.Tensor, mask: torch.Tensor
     ) -> torch.Tensor:
-        """The guidance features ``F`` ``(B, c_0, H, W)`` alone (the head without its residual layer)."""
+        """The guidance features ``F`` ``(B, c_0, H, W)`` alone, without the residual.
+
+        With ``guidance="encoder"`` only the encoder's first level runs.
+        """
         self._check(image, prior, relative, mask)
-        return self._features(image, prior, relative, mask)
+        return self._features(image, prior, relative, mask, residual=False)[0]
 
     def _features(
-        self, image: torch.Tensor, prior: torch.Tensor, relative: torch.Tensor, mask: torch.Tensor
-    ) -> torch.Tensor:
+        self, image: torch.Tensor, prior: torch.Tensor, relative: torch.Tensor, mask: torch.Tensor, residual: bool
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``(F, F_dec)``: the guidance features and the decoder's full-resolution output (``None`` unless needed)."""
         h, w = image.shape[-2:]
         dtype = self.residual.weight.dtype
         p = prior.clamp(0.0, self.d_max).to(dtype) / self.d_max
@@ -183,17 +204,20 @@ class ResidualHead(nn.Module):
         if pad_h or pad_w:
             x = _replicate_bottom_right(x, pad_h, pad_w)
             e = _replicate_bottom_right(e, pad_h, pad_w)
-        skips, guides = [], [e]
-        for level, block in enumerate(self.encoder):
+        encoder_level0 = self.encoder[0](x)
+        if self.guidance == "encoder" and not residual:
+            return encoder_level0[..., :h, :w], None
+        x, skips, guides = encoder_level0, [encoder_level0], [e]
+        for block in self.encoder[1:]:
             x = block(x)
             skips.append(x)
-            if level:
-                guides.append(nnf.avg_pool2d(guides[-1], 2))
+            guides.append(nnf.avg_pool2d(guides[-1], 2))
         for i, block in enumerate(self.decoder):
             level = len(self.features) - 2 - i
             up = nnf.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
             x = block(torch.cat([up, skips[level], guides[level]], 1))
-        return x[..., :h, :w]
+        decoded = x[..., :h, :w]
+        return (encoder_level0[..., :h, :w] if self.guidance == "encoder" else decoded), decoded
 
     def forward(
         self,
@@ -205,8 +229,8 @@ class ResidualHead(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor] | tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Return ``(init, features)``, and the residual ``R`` (metres) too with ``return_residual=True``."""
         self._check(image, prior, relative, mask)
-        feats = self._features(image, prior, relative, mask)
-        residual = torch.tanh(self.residual(feats)) * (self.residual_gain * self.d_max)
+        feats, decoded = self._features(image, prior, relative, mask, residual=True)
+        residual = torch.tanh(self.residual(decoded)) * (self.residual_gain * self.d_max)
         out_dtype = torch.promote_types(prior.dtype, torch.float32)
         init = (prior.to(out_dtype) + residual.to(out_dtype)).clamp(0.0, self.d_max)
         if return_residual:
@@ -216,5 +240,5 @@ class ResidualHead(nn.Module):
     def extra_repr(self) -> str:
         return (
             f"in_image_channels={self.in_image_channels}, features={self.features}, d_max={self.d_max}, "
-            f"residual_gain={self.residual_gain}"
+            f"residual_gain={self.residual_gain}, guidance={self.guidance!r}"
         )

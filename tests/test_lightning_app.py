@@ -282,8 +282,26 @@ def test_a_checkpoint_of_the_older_architecture_is_refused_by_name(tmp_path):
     trainer.strategy.connect(lit)
     path = tmp_path / "old.ckpt"
     trainer.save_checkpoint(path)
-    with pytest.raises(ValueError, match="architecture version 1, but this oasis-dc builds version 2"):
+    with pytest.raises(ValueError, match="architecture version 1, but this oasis-dc builds version 3"):
         OASISLitModule.load_from_checkpoint(path, map_location="cpu")
+
+
+def test_a_version_2_checkpoint_keeps_the_decoder_features_it_was_trained_with(tmp_path):
+    import lightning.pytorch as pl
+
+    lit = OASISLitModule(d_max=80.0)
+    assert lit.model.head.guidance == "encoder" and lit.hparams["model_spec"]["head"]["guidance"] == "encoder"
+    spec = lit.hparams["model_spec"]
+    old_head = {k: v for k, v in spec["head"].items() if k != "guidance"}
+    lit.hparams["model_spec"] = {**spec, "version": 2, "head": old_head}
+    trainer = pl.Trainer(max_steps=0, logger=False, enable_progress_bar=False, enable_model_summary=False)
+    trainer.strategy.connect(lit)
+    path = tmp_path / "v2.ckpt"
+    trainer.save_checkpoint(path)  # as saved before the head's guidance was an option (the decoder's features)
+    back = OASISLitModule.load_from_checkpoint(path, map_location="cpu")
+    assert back.model.head.guidance == "decoder"
+    for a, b in zip(lit.state_dict().values(), back.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
 
 
 def _perturb_gt_off_sparse(root: Path):

@@ -53,8 +53,31 @@ def test_trained_head_output_is_prior_plus_residual_clamped():
     double = ResidualHead(d_max=80.0, residual_gain=0.2)
     double.load_state_dict(head.state_dict())
     torch.testing.assert_close(double(image, prior, relative, mask, return_residual=True)[2], 2 * residual)
-    feats = head.encode(image, prior, relative, mask)
-    torch.testing.assert_close(residual, 0.1 * 80.0 * torch.tanh(head.residual(feats)))
+    decoder_view = ResidualHead(d_max=80.0, guidance="decoder")  # the same weights, F = the decoder's output
+    decoder_view.load_state_dict(head.state_dict())
+    decoded = decoder_view.encode(image, prior, relative, mask)
+    torch.testing.assert_close(residual, 0.1 * 80.0 * torch.tanh(head.residual(decoded)))
+
+
+def test_the_refiners_features_are_the_encoders_full_resolution_output():
+    # the paper: "Let F denote encoder features at the image resolution"; R = f_dec(F) comes out of the decoder
+    head = _randomise_last_layer(ResidualHead(features=(8, 12, 16), d_max=80.0))
+    seen = {}
+    head.encoder[0].register_forward_hook(lambda m, i, o: seen.__setitem__("encoder", o))
+    head.decoder[-1].register_forward_hook(lambda m, i, o: seen.__setitem__("decoder", o))
+    image, prior, relative, mask = _inputs()  # an odd size: padded inside, cropped back
+    h, w = image.shape[-2:]
+    _, feats, residual = head(image, prior, relative, mask, return_residual=True)
+    assert torch.equal(feats, seen["encoder"][..., :h, :w])
+    torch.testing.assert_close(residual, 0.1 * 80.0 * torch.tanh(head.residual(seen["decoder"][..., :h, :w])))
+    assert torch.equal(head.encode(image, prior, relative, mask), feats)
+    other = ResidualHead(features=(8, 12, 16), d_max=80.0, guidance="decoder")
+    other.load_state_dict(head.state_dict())  # our variant: the same weights, the decoder's output as F
+    _, feats_dec, residual_dec = other(image, prior, relative, mask, return_residual=True)
+    assert torch.equal(feats_dec, seen["decoder"][..., :h, :w]) and torch.equal(residual_dec, residual)
+    assert "guidance='encoder'" in repr(head) and "guidance='decoder'" in repr(other)
+    with pytest.raises(ValueError, match=r"guidance must be one of \('encoder', 'decoder'\), got 'skip'"):
+        ResidualHead(guidance="skip")
 
 
 def test_the_residual_is_bounded_whatever_the_weights():
