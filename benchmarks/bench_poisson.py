@@ -7,7 +7,8 @@ bottom-centre 1216x352 crop). Methods:
 * ``poisson_prior``: this package (multigrid-preconditioned CG, float32, the default tol 1e-6; also tol 1e-4);
 * ``scipy spsolve``: the exact direct solve (float64), the reference for the error column;
 * ``pyamg``: smoothed-aggregation AMG as a CG preconditioner, setup + solve, tol 1e-5;
-* ``Jacobi-CG``: the paper's solver, a plain Jacobi-preconditioned CG at tol 1e-5, written simply in torch.
+* ``Jacobi-CG``: the paper's solver (it names CG, no preconditioner and no tolerance), a plain Jacobi-preconditioned
+  CG (the same as plain CG here: the diagonal is constant) at tol 1e-5 (our choice), written simply in torch.
 
 Run: ``python benchmarks/bench_poisson.py`` (about two minutes on a 2-core CPU); ``--quick`` for fewer repeats;
 ``--large`` adds the 2048x2048 convergence table; ``--device cuda`` runs ``poisson_prior`` and Jacobi-CG on a GPU
@@ -165,7 +166,7 @@ def run_case(name: str, depth, sparse, relative, repeats: int, rows: list, devic
     else:
         print("(pyamg is not installed: its row is left out)")
     t, (out, its) = _median_time(lambda: jacobi_cg(gd, sd), max(repeats // 2, 1), device)
-    results.append(("Jacobi-CG (paper), tol 1e-5", t, max_err(out), its))
+    results.append(("Jacobi-CG (the paper's CG), tol 1e-5", t, max_err(out), its))
     print("| method | time [ms] | ratio to poisson_prior | max error vs exact [mm] | iterations |")
     print("| --- | ---: | ---: | ---: | ---: |")
     for label, t, err, its in results:

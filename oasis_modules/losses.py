@@ -1,7 +1,9 @@
 r"""Training losses for depth completion, masked to the pixels with valid ground truth.
 
-The defaults follow the paper (its equations for the L1 + L2 and the scale-invariant log loss): every loss is computed
-on depths divided by ``d_max`` ("all losses are computed in this normalized space"), the SI-log loss is the variance
+:class:`DepthCompletionLoss`'s defaults follow the paper (its equations for the L1 + L2 and the scale-invariant log
+loss): both losses are computed on depths divided by ``d_max`` ("all losses are computed in this normalized space";
+the functions :func:`l1_l2_loss` and :func:`silog_loss` compute in the units they are given unless their ``d_max`` is
+passed, ``None`` by default, so pass it for the paper's space), the SI-log loss is the variance
 form :math:`\overline{d^2} - \bar d^{\,2}` (no square root, :math:`\lambda = 1`) with
 :math:`d = \log(\hat D^+ + \varepsilon) - \log(D_{gt} + \varepsilon)`, and :class:`DepthCompletionLoss` sums the two
 1:1. The metre-valued objective with a square-root SI-log at :math:`\lambda = 0.85` weighted 0.1, which this package

@@ -187,7 +187,10 @@ class NYUv2DepthCompletion(DepthCompletionDataset):
 
     Each frame is resized to 240x320: the image by area averaging (``cv2.INTER_AREA``), the depth by nearest
     neighbour (every second row and column from the first: no depth is interpolated), ``K`` accordingly; then, with
-    ``center_crop``, cropped to the central 228x304. The sparse input is ``num_samples`` valid pixels of the result,
+    ``center_crop``, cropped to the central 228x304. This is the depth-completion community's NYUv2 protocol, and
+    **not the paper's words**: the paper writes that it adopts "the standard labeled subset at 640x480 resolution"
+    (our reading: the data it starts from; it gives no resize or crop). Scores at 228x304 and at 640x480 differ, so
+    compare with the paper's NYUv2 table knowing this. The sparse input is ``num_samples`` valid pixels of the result,
     drawn uniformly without replacement (:func:`sample_sparse`) by a ``torch.Generator`` seeded with a
     32-bit BLAKE2b hash of ``f"{seed}/{key}"``, so every run, worker and epoch scores the same points; ``seed=None``
     draws new points on every read.
