@@ -78,8 +78,8 @@ class ResidualHead(nn.Module):
     :math:`F` denote encoder features at the image resolution"), the encoder's full-resolution output (level 0,
     ``c_0`` channels; ``guidance="encoder"``, the default). ``guidance="decoder"`` (our variant, the default before
     model spec version 3) gives the refiner the decoder's full-resolution output instead, which has seen every level
-    (``docs/model.md`` has what it measured). A last 3x3 convolution ``r`` on the decoder's full-resolution output
-    :math:`F_{dec}` gives the residual (:math:`R = f_{dec}(F)`), **bounded**:
+    (``docs/results.md``, "Guidance features", has what it measured). A last 3x3 convolution ``r`` on the decoder's
+    full-resolution output :math:`F_{dec}` gives the residual (:math:`R = f_{dec}(F)`), **bounded**:
     :math:`R = g\, d_{max} \tanh(r(F_{dec}))`, with the fixed gain
     :math:`g` = ``residual_gain`` (so :math:`|R| < g\, d_{max}`: 8 m at KITTI's 80 m with the default 0.1). That last
     layer is **zero-initialised**, so an untrained head returns ``D0 = clamp(P, 0, d_max)``, which is ``P`` exactly
