@@ -83,6 +83,9 @@ def _filter_spec(f) -> dict | None:
 def build_model(spec: dict) -> OASISDC:
     """An :class:`OASISDC` of the architecture ``spec`` (see :func:`model_spec_of`).
 
+    A version-2 spec (saved before the head's ``guidance`` was saved) builds the head it was trained with,
+    ``guidance="decoder"``: the weights are the same, only the refiner's features differ.
+
     Raises:
         ValueError: for a spec of an older, incompatible architecture (a checkpoint saved before the monocular map
             entered the head's encoder and the residual was bounded, issue 10).
