@@ -87,6 +87,24 @@ def _score(pred: torch.Tensor, gt: torch.Tensor) -> tuple[float, float]:
     return 1e3 * e.pow(2).mean().sqrt().item(), 1e3 * e.abs().mean().item()
 
 
+def _geometry(sparse: torch.Tensor, intrinsics: torch.Tensor | None) -> tuple:
+    """What the bench-only rules share with ``trusted_anchors`` (KITTI's LiDAR offset).
+
+    Returns ``valid, z, zq, gx, gy, scale, bz``: the valid points, their depth (0 where missing; ``zq``: 1 there), the
+    parallax direction ``g = f (b_xy - b_z m_q)`` per pixel, its length, and the offset along the optical axis.
+    """
+    from oasis_modules.anchors import _camera
+
+    b, _, h, w = sparse.shape
+    valid = sparse > 0
+    z = torch.where(valid, sparse, torch.zeros_like(sparse)).float()
+    bx, by, bz = KITTI_LIDAR_OFFSET
+    fx, fy, cx, cy = _camera(intrinsics, b, h, w, z)
+    gx = fx * bx - bz * (torch.arange(w, dtype=z.dtype).view(1, 1, 1, w) - cx)
+    gy = fy * by - bz * (torch.arange(h, dtype=z.dtype).view(1, 1, h, 1) - cy)
+    return valid, z, torch.where(valid, z, torch.ones_like(z)), gx, gy, torch.sqrt(gx * gx + gy * gy), bz
+
+
 def _one_sided(sparse: torch.Tensor, window: int, min_parallax: float, intrinsics: torch.Tensor | None) -> torch.Tensor:
     """The one-vote rule counting only the nearer points n on the side the geometry allows (a rule tried, not kept).
 
@@ -94,16 +112,10 @@ def _one_sided(sparse: torch.Tensor, window: int, min_parallax: float, intrinsic
     along ``g = f (b_xy - b_z m_q)``), so the foreground reaches ``p_q`` from the other side: n counts only if its
     offset ``d`` from q has ``d . g <= 0``.
     """
-    from oasis_modules.anchors import _camera
-
-    b, _, h, w = sparse.shape
-    z = torch.where(sparse > 0, sparse, torch.zeros_like(sparse)).float()
-    bx, by, bz = KITTI_LIDAR_OFFSET
-    fx, fy, cx, cy = _camera(intrinsics, b, h, w, z)
-    gx = fx * bx - bz * (torch.arange(w, dtype=z.dtype).view(1, 1, 1, w) - cx)
-    gy = fy * by - bz * (torch.arange(h, dtype=z.dtype).view(1, 1, h, 1) - cy)
-    scale, r, valid = torch.sqrt(gx * gx + gy * gy), window // 2, z > 0
-    zq, padded = torch.where(valid, z, torch.ones_like(z)), torch.nn.functional.pad(z, (r,) * 4)
+    h, w = sparse.shape[-2:]
+    valid, z, zq, gx, gy, scale, bz = _geometry(sparse, intrinsics)
+    r = window // 2
+    padded = torch.nn.functional.pad(z, (r,) * 4)
     drop = torch.zeros_like(valid)
     for dy in range(-r, r + 1):
         for dx in range(-r, r + 1):
@@ -124,16 +136,8 @@ def _support(
     sees at ``p_q`` the surface most returns around it hit; a correct background point next to an edge keeps the
     returns of its own surface beside it.
     """
-    from oasis_modules.anchors import _camera
-
-    b, _, h, w = sparse.shape
-    valid = sparse > 0
-    z = torch.where(valid, sparse, torch.zeros_like(sparse)).float()
-    bx, by, bz = KITTI_LIDAR_OFFSET
-    fx, fy, cx, cy = _camera(intrinsics, b, h, w, z)
-    gx = fx * bx - bz * (torch.arange(w, dtype=z.dtype).view(1, 1, 1, w) - cx)
-    gy = fy * by - bz * (torch.arange(h, dtype=z.dtype).view(1, 1, h, 1) - cy)
-    scale, zq = torch.sqrt(gx * gx + gy * gy), torch.where(valid, z, torch.ones_like(z))
+    h, w = sparse.shape[-2:]
+    valid, z, zq, _, _, scale, bz = _geometry(sparse, intrinsics)
     near_max = scale * zq / (scale + min_parallax * (zq - bz))  # z_n <= near_max: n votes against q
     den = scale - min_parallax * zq  # z_n >= far_min: q would vote against n (none when den <= 0)
     far_min = torch.where(den > 0, zq * (scale - min_parallax * bz) / den.clamp_min(1e-9), torch.full_like(zq, 1e30))
@@ -170,16 +174,8 @@ def _colour(
     """
     from kornia.color import rgb_to_lab
 
-    from oasis_modules.anchors import _camera
-
-    b, _, h, w = sparse.shape
-    valid = sparse > 0
-    z = torch.where(valid, sparse, torch.zeros_like(sparse)).float()
-    bx, by, bz = KITTI_LIDAR_OFFSET
-    fx, fy, cx, cy = _camera(intrinsics, b, h, w, z)
-    gx = fx * bx - bz * (torch.arange(w, dtype=z.dtype).view(1, 1, 1, w) - cx)
-    gy = fy * by - bz * (torch.arange(h, dtype=z.dtype).view(1, 1, h, 1) - cy)
-    scale, zq = torch.sqrt(gx * gx + gy * gy), torch.where(valid, z, torch.ones_like(z))
+    h, w = sparse.shape[-2:]
+    valid, z, zq, _, _, scale, bz = _geometry(sparse, intrinsics)
     near_max = scale * zq / (scale + min_parallax * (zq - bz))
     lab = rgb_to_lab(image.float())
     rows, cols = window

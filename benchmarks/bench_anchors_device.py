@@ -30,10 +30,11 @@ sys.path.insert(0, str(ROOT))
 
 from oasis_modules import PoissonPrior  # noqa: E402
 from oasis_modules.anchors import trusted_anchors  # noqa: E402
+from oasis_modules.data.crop import KITTI_CROP, crop_window  # noqa: E402
 from oasis_modules.synthetic import surrogate_relative_map  # noqa: E402
 
 SHARED = ROOT.parent / "shared" / "data" / "kitti_dc"
-K_CROP = torch.tensor([[721.5377, 0.0, 596.5593], [0.0, 721.5377, 149.854], [0.0, 0.0, 1.0]])
+K_CROP = torch.tensor([[721.5377, 0.0, 596.5593], [0.0, 721.5377, 149.854], [0.0, 0.0, 1.0]])  # bench_anchors' K_CROP
 
 
 def _frame() -> tuple[torch.Tensor, str]:
@@ -43,12 +44,12 @@ def _frame() -> tuple[torch.Tensor, str]:
         from oasis_modules.data._io import read_depth_png
 
         full = torch.from_numpy(read_depth_png(path, 256.0))[None, None]
-        top, left = full.shape[-2] - 352, (full.shape[-1] - 1216) // 2  # the bottom-centre crop of KITTI-DC
-        return full[..., top : top + 352, left : left + 1216].contiguous(), "KITTI-DC frame 0000000005 (crop)"
+        (h, w), (top, left) = KITTI_CROP, crop_window(*full.shape[-2:], KITTI_CROP, mode="bottom")
+        return full[..., top : top + h, left : left + w].contiguous(), "KITTI-DC frame 0000000005 (crop)"
     from oasis_modules.synthetic.lidar import simulate_lidar
     from oasis_modules.synthetic.scenes import street_scene
 
-    return simulate_lidar(street_scene(0, 352, 1216)).reshape(1, 1, 352, 1216), "simulated street scan (seed 0)"
+    return simulate_lidar(street_scene(0, *KITTI_CROP)).reshape(1, 1, *KITTI_CROP), "simulated street scan (seed 0)"
 
 
 def _time(call, device: torch.device, repeats: int) -> float:
