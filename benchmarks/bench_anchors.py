@@ -7,26 +7,28 @@ On the real samples of ``../shared/data`` only (``benchmarks/real_samples.py``):
 * **KITTI-DC** frames 5 and 82, in the 1216x352 bottom crop and the full 1242x375 frame (real LiDAR, real semi-dense
   ground truth, the leak-free surrogate map of the task): the Poisson prior, the Laplace fill and the nearest fill
   with (a) all points, (b) the filter with its defaults (no calibration), (c) the filter with the calibration (K,
-  KITTI's LiDAR offset), (d) the first rule (5x5 window, one vote; with K) and (e) the oracle filter (every point
-  with a ground truth more than 1 m nearer than it), (f) a diagnostic: the defaults' filter with the dropped points
+  KITTI's LiDAR offset), (b') and (c') the same with the image cue (``image=``, the frame's colour image), (d) the
+  first rule (5x5 window, one vote; with K) and (e) the oracle filter (every point with a ground truth more than 1 m
+  nearer than it), (f) a diagnostic: the defaults' filter with the dropped points
   that the ground truth says were right put back (what those lost points cost), with the morphological fill
   (IP-Basic style) on all points as the reference. Besides the errors: how many points were dropped, the share of
   them with a ground truth value, the share of those the ground truth says were right (within 0.5 m) and how many of
   the oracle's bad points the filter caught.
-* **Exact samples**, where every point is right: KITTI object (LiDAR hold-out), NYUv2 and DIODE at 500 points (the
-  tasks as given) and at 4 % of the pixels: what the filter's defaults cost; for NYUv2 / DIODE also the drop count
-  with ``lidar_offset=None`` (a sensor at the camera centre, the right setting there: nothing is dropped); for KITTI
-  object also the errors over the held-out returns that the filter, run on the whole scan, trusts.
-* **The rules tried** (``RULES``: window, ``min_parallax``, ``min_votes``, a one-sided rule that counts only the
-  nearer points on the side the geometry allows, ``_one_sided``, and a majority rule that keeps a point whose own
-  surface has as many returns around it as the nearer one, ``_support``, and three rules with an image cue, the
-  pixels' colour, ``_colour``) on the KITTI-DC crop, NYUv2 and DIODE at
-  4 % and KITTI object; where the filtered Laplace fill's MAE gap to the morphological fill lies (edges or smooth
-  surfaces); one timing line (median of 5, one thread).
+* **Exact samples**, where every point is right: KITTI object (LiDAR hold-out), NYUv2 and DIODE at 500 points (the tasks
+  as given) and at 4 % of the pixels: what the filter's defaults cost, without and with the image cue; for NYUv2 / DIODE
+  also the drop count with ``lidar_offset=None`` (a sensor at the camera centre, the right setting there: nothing is
+  dropped); for KITTI object also the errors over the held-out returns that the filter, run on the whole scan, trusts.
+* **The rules tried** (``RULES``: window, ``min_parallax``, ``min_votes``, a one-sided rule that counts only the nearer
+  points on the side the geometry allows, ``_one_sided``, and a majority rule that keeps a point whose own surface has
+  as many returns around it as the nearer one, ``_support``, three rules with the pixels' colour and no background
+  reference, ``_colour``, and the library's image cue with each of its two constants changed, ``IMAGE_VARIANTS``) on the
+  KITTI-DC crop, NYUv2 and DIODE at 4 % and KITTI object; where the filtered Laplace fill's MAE gap to the morphological
+  fill lies (edges or smooth surfaces; with the image cue); one timing line (median of 5, one thread; without and with
+  the image cue).
 
 The errors are deterministic (no timing noise): RMSE and MAE in mm over the pixels with a ground truth, per frame.
 
-Run: ``OMP_NUM_THREADS=1 python benchmarks/bench_anchors.py [--json PATH]`` (about 8 minutes on one core).
+Run: ``OMP_NUM_THREADS=1 python benchmarks/bench_anchors.py [--json PATH]`` (about 4 minutes on an idle core).
 """
 
 from __future__ import annotations
@@ -50,7 +52,7 @@ from lightning_app.writer import atomic_write  # noqa: E402
 from oasis_modules import PoissonPrior  # noqa: E402
 from oasis_modules.anchors import KITTI_LIDAR_OFFSET, trusted_anchors  # noqa: E402
 from oasis_modules.baselines import laplace_fill, morphological_fill, nearest_fill  # noqa: E402
-from oasis_modules.data._io import read_depth_png  # noqa: E402
+from oasis_modules.data._io import read_depth_png, read_rgb  # noqa: E402
 from oasis_modules.synthetic import surrogate_relative_map, uniform_samples  # noqa: E402
 
 F_KITTI = 721.5377
@@ -71,7 +73,20 @@ RULES = (  # window, min_parallax, min_votes, variant: the defaults first, then 
     ((5, 7), 1.0, 2, "colour < 10"),
     ((5, 7), 1.0, 2, "colour < 20"),
     ((5, 7), 1.0, 2, "colour class"),
+    ((5, 7), 1.0, 2, "image"),  # the library's image cue (trusted_anchors(..., image=)), then its two constants
+    ((5, 7), 1.0, 2, "image, no box filter"),
+    ((5, 7), 1.0, 2, "image, 5x5 box"),
+    ((5, 7), 1.0, 2, "image, 1 px beyond"),
+    ((5, 7), 1.0, 2, "image, 4 px beyond"),
 )
+IMAGE_VARIANTS = {
+    "image": {},
+    "image, no box filter": {"_COLOUR_BLUR": 1},
+    "image, 5x5 box": {"_COLOUR_BLUR": 5},
+    "image, 1 px beyond": {"_COLOUR_MARGIN": 1.0},
+    "image, 4 px beyond": {"_COLOUR_MARGIN": 4.0},
+}
+"""The image cue with one of its constants changed (``oasis_modules.anchors._COLOUR_BLUR`` / ``_COLOUR_MARGIN``)."""
 PAIR = ("Poisson prior", "Laplace fill")
 
 
@@ -203,7 +218,24 @@ def _colour(
     return valid & ~((votes >= min_votes) & ~((s_count > 0) & (d_same < d_near)))
 
 
+def _image_rule(t: dict, window, min_parallax: float, min_votes: int, variant: str) -> torch.Tensor:
+    """The library's image cue, with the constants of ``IMAGE_VARIANTS[variant]`` set for the call."""
+    import oasis_modules.anchors as anchors
+
+    saved = {k: getattr(anchors, k) for k in IMAGE_VARIANTS[variant]}
+    try:
+        for k, v in IMAGE_VARIANTS[variant].items():
+            setattr(anchors, k, v)
+        return trusted_anchors(t["sparse"], window=window, min_parallax=min_parallax, min_votes=min_votes,
+                               intrinsics=t.get("K"), image=t["image"])  # fmt: skip
+    finally:
+        for k, v in saved.items():
+            setattr(anchors, k, v)
+
+
 def _rule(t: dict, window, min_parallax: float, min_votes: int, variant: str | None) -> torch.Tensor:
+    if variant in IMAGE_VARIANTS:
+        return _image_rule(t, window, min_parallax, min_votes, variant)
     if variant and variant.startswith("colour"):
         return _colour(t["sparse"], t["image"], window, min_parallax, min_votes, t.get("K"), variant)
     if variant == "one-sided":
@@ -238,7 +270,8 @@ def _kitti_frames(root: pathlib.Path) -> list[dict]:
         sparse, gt = (
             _t(read_depth_png(root / "kitti_dc" / d / f"{frame}.png", 256.0)) for d in ("velodyne_raw", "groundtruth")
         )
-        frames.append(dict(name=frame, view="full", K=K_FULL, sparse=sparse, gt=gt, d_max=80.0, seed=i,
+        image = _t(read_rgb(root / "kitti_dc" / "image" / f"{frame}.png"))
+        frames.append(dict(name=frame, view="full", K=K_FULL, sparse=sparse, gt=gt, d_max=80.0, seed=i, image=image,
                            relative=surrogate_relative_map(sparse, 1.0, i)))  # fmt: skip
     return frames
 
@@ -262,8 +295,11 @@ def kitti_rows(frames: list[dict]) -> list[dict]:
         s, gt = t["sparse"], t["gt"]
         valid, has_gt = s > 0, gt > 0
         bad = valid & has_gt & (s - gt > 1.0)
+        image = t["image"]
         masks = {"all": valid, "filter (defaults)": trusted_anchors(s),
                  "filter (calibration)": trusted_anchors(s, intrinsics=t["K"], lidar_offset=KITTI_LIDAR_OFFSET),
+                 "filter + image": trusted_anchors(s, image=image),
+                 "filter + image (calibration)": trusted_anchors(s, intrinsics=t["K"], image=image),
                  "first rule (5x5, 1 vote)": trusted_anchors(s, window=5, min_votes=1, intrinsics=t["K"]),
                  "oracle (GT > 1 m nearer)": valid & ~bad}  # fmt: skip
         right = valid & ~masks["filter (defaults)"] & has_gt & ((s - gt).abs() < 0.5)
@@ -338,17 +374,19 @@ def _pair(t: dict, keep: torch.Tensor) -> dict:
     return out
 
 
-def exact_rows(tasks: list[dict]) -> list[dict]:
+def exact_rows(tasks: list[dict], image: bool = False) -> list[dict]:
+    """What the filter's defaults (``image``: with the image cue) cost on the exact samples."""
     rows = []
     for t in tasks:
         s = t["sparse"]
-        keep = trusted_anchors(s)
+        cue = t["image"] if image else None
+        keep = trusted_anchors(s, image=cue)
         centre = None if t["set"].startswith("kitti") else int(((s > 0) & ~trusted_anchors(s, lidar_offset=None)).sum())
         rows.append({"set": t["set"], "density": t["density"], "frame": t["name"], "points": int((s > 0).sum()),
                      "dropped": int(((s > 0) & ~keep).sum()), "dropped_centre": centre, **_pair(t, keep)})  # fmt: skip
         if t["set"].startswith("kitti"):  # the scored returns are LiDAR too: score only those the filter trusts
             scan = torch.where(s > 0, s, t["gt"])  # the whole scan (input and held-out returns are disjoint)
-            trusted_gt = torch.where(trusted_anchors(scan) & (t["gt"] > 0), t["gt"], torch.zeros_like(s))
+            trusted_gt = torch.where(trusted_anchors(scan, image=cue) & (t["gt"] > 0), t["gt"], torch.zeros_like(s))
             rows[-1]["trusted_scored"] = int((trusted_gt > 0).sum())
             rows[-1]["held_out"] = int((t["gt"] > 0).sum())
             rows[-1]["on_trusted"] = _pair(dict(t, gt=trusted_gt), keep)
@@ -431,7 +469,7 @@ def mae_gap_rows(frames: list[dict]) -> list[dict]:
     for t in frames:
         s, gt = t["sparse"], t["gt"]
         m = gt > 0
-        lap = laplace_fill(_keep(s, trusted_anchors(s)))
+        lap = laplace_fill(_keep(s, trusted_anchors(s, image=t["image"])))
         ipb = morphological_fill(s, d_max=100.0)
         hi = torch.nn.functional.max_pool2d(torch.where(m, gt, torch.zeros_like(gt)), 7, 1, 3)
         lo = -torch.nn.functional.max_pool2d(torch.where(m, -gt, torch.full_like(gt, -1e3)), 7, 1, 3)
@@ -464,6 +502,7 @@ def timing(t: dict, runs: int = 5) -> dict:
     """Medians of ``runs`` interleaved runs (after one warm-up) of the filter (with K) and of the prior, in ms."""
     prior = PoissonPrior(space="disparity", d_max=80.0)
     calls = {"trusted_anchors": lambda: trusted_anchors(t["sparse"], intrinsics=K_CROP),
+             "trusted_anchors + image": lambda: trusted_anchors(t["sparse"], intrinsics=K_CROP, image=t["image"]),
              "Poisson prior": lambda: prior(t["relative"], t["sparse"])}  # fmt: skip
     times: dict[str, list[float]] = {k: [] for k in calls}
     for _ in range(runs + 1):
@@ -496,23 +535,27 @@ def main() -> None:
     tasks = exact_tasks(args.root)
     exact = exact_rows(tasks)
     print("\n## Exact samples (every point right): what the filter's defaults cost\n\n" + format_exact(exact))
+    exact_image = exact_rows(tasks, image=True)
+    print("\n## Exact samples: what the filter's defaults with the image cue cost\n\n" + format_exact(exact_image))
     crop = [f for f in frames if f["view"] == "crop"]
     groups = {"KITTI-DC crop (K)": crop}
     for name, density in (("nyu_v2", "4 %"), ("diode_indoor", "4 %"), ("kitti_object (hold-out)", "hold-out")):
         groups[f"{name.split(' ')[0]} @ {density}"] = [t for t in tasks if (t["set"], t["density"]) == (name, density)]
     gap = mae_gap_rows(crop)
-    print("\n## The MAE gap to the morphological fill (crop, defaults): where it lies\n")
+    print("\n## The MAE gap to the morphological fill (crop, defaults with the image cue): where it lies\n")
     print(format_mae_gap(gap))
     rules = rules_rows(groups)
     print("\n## The rules tried (the defaults first; the first rule second)\n")
     print(format_rules(rules))
     times = timing(frames[0])
-    a, p = times["trusted_anchors"], times["Poisson prior"]
+    a, i, p = times["trusted_anchors"], times["trusted_anchors + image"], times["Poisson prior"]
     print(f"\ntiming: 352x1216 crop of frame {frames[0]['name']}, one thread, median of 5: trusted_anchors "
-          f"{a:.1f} ms, Poisson prior {p:.1f} ms ({a / p:.3f}x)")  # fmt: skip
+          f"{a:.1f} ms, with the image cue {i:.1f} ms, Poisson prior {p:.1f} ms ({a / p:.3f}x, "
+          f"{i / p:.3f}x)")  # fmt: skip
     if args.json:
         results = {"torch": torch.__version__, "kitti_dc_points": points,
-                   "kitti_dc": kitti, "exact": exact, "mae_gap": gap, "rules": rules, "timing_ms": times}  # fmt: skip
+                   "kitti_dc": kitti, "exact": exact, "exact_image": exact_image, "mae_gap": gap, "rules": rules,
+                   "timing_ms": times}  # fmt: skip
         args.json.parent.mkdir(parents=True, exist_ok=True)
         atomic_write(args.json, lambda f: f.write(json.dumps(results, indent=1, sort_keys=True).encode()))
         print(f"(stored in {args.json})")

@@ -52,9 +52,10 @@ def _anchor_options(p: argparse.ArgumentParser) -> None:
     """``--anchor-filter`` and ``--lidar-offset``, shared by ``complete`` and ``evaluate``."""
     p.add_argument(
         "--anchor-filter",
-        choices=("on", "off"),
+        choices=("on", "geometry", "off"),
         default=None,
-        help="drop sparse points seen through foreground edges (oasis_modules.trusted_anchors; docs/anchors.md); "
+        help="drop sparse points seen through foreground edges (oasis_modules.trusted_anchors; docs/anchors.md): "
+        "on: the sparse map, the LiDAR geometry and the image cue; geometry: without the image; "
         "default: a checkpoint's own setting, off for the training-free methods",
     )
     p.add_argument(
@@ -112,15 +113,16 @@ def _anchor_filter(p: argparse.ArgumentParser, args: argparse.Namespace):
     from oasis_modules.anchors import KITTI_LIDAR_OFFSET, TrustedAnchors
 
     if args.lidar_offset is not None:
-        if args.anchor_filter != "on":
-            p.error("--lidar-offset needs --anchor-filter on")
+        if args.anchor_filter not in ("on", "geometry"):
+            p.error("--lidar-offset needs --anchor-filter on (or geometry)")
         if not all(math.isfinite(v) for v in args.lidar_offset):
             p.error(f"--lidar-offset must be 3 finite numbers (metres), got {args.lidar_offset}")
     if args.anchor_filter is None:
         return None
     if args.anchor_filter == "off":
         return False
-    return TrustedAnchors(lidar_offset=tuple(args.lidar_offset or KITTI_LIDAR_OFFSET))
+    offset = tuple(args.lidar_offset or KITTI_LIDAR_OFFSET)
+    return TrustedAnchors(lidar_offset=offset, use_image=args.anchor_filter == "on")
 
 
 def complete_frame(
@@ -180,7 +182,7 @@ def complete_frame(
 
         with torch.no_grad():
             if anchor_filter:
-                sparse = torch.where(anchor_filter(sparse), sparse, torch.zeros_like(sparse))
+                sparse = torch.where(anchor_filter(sparse, image=image), sparse, torch.zeros_like(sparse))
             if method == "laplace":
                 out = laplace_fill(sparse)
             elif method == "nearest":
@@ -194,7 +196,7 @@ def complete_frame(
 
         with torch.no_grad():
             prior = PoissonPrior(space=space, d_max=d_max, anchor_filter=anchor_filter or None)
-            return prior(relative, sparse).clamp(0, d_max).cpu()
+            return prior(relative, sparse, image=image).clamp(0, d_max).cpu()
     from lightning_app.module import load_checkpoint
 
     model = load_checkpoint(checkpoint).model
@@ -350,7 +352,7 @@ def complete_main(argv: list[str]) -> int:
         mode = f"training-free {fills[args.method]} fill, no monocular map"
     points = f"{int((sparse > 0).sum())} sparse points"
     if anchor_filter:
-        dropped = int(((sparse > 0) & ~anchor_filter(sparse)).sum())
+        dropped = int(((sparse > 0) & ~anchor_filter(sparse, image=image)).sum())
         points += f", {dropped} dropped as seen through foreground edges"
     print(f"wrote {args.out} and {preview} ({mode}, {points})")
     return 0

@@ -77,7 +77,7 @@ def _filter_spec(f) -> dict | None:
     offset = None if f.lidar_offset is None else list(f.lidar_offset)
     k = None if f.intrinsics is None else f.intrinsics.tolist()
     return {"window": list(f.window), "min_parallax": f.min_parallax, "min_votes": f.min_votes, "lidar_offset": offset,
-            "intrinsics": k}  # fmt: skip
+            "intrinsics": k, "use_image": f.use_image}  # fmt: skip
 
 
 def build_model(spec: dict) -> OASISDC:
@@ -122,6 +122,7 @@ def build_model(spec: dict) -> OASISDC:
             filt["lidar_offset"],
             None if k is None else torch.tensor(k),
             min_votes=filt.get("min_votes", 1),  # checkpoints saved before min_votes existed ran the one-vote rule
+            use_image=filt.get("use_image", False),  # and those saved before the image cue, the sparse map alone
         )
     return OASISDC(prior, head, refiner, spec["use_residual"], spec["use_scale"], d_max=d_max, anchor_filter=filt)
 
@@ -204,10 +205,10 @@ class OASISLitModule(pl.LightningModule):
         train_residual: train the head's residual layer; ``False`` keeps it at its zero initialisation, so that
             ``D0 = P`` and only the features that guide the refiner are learned (what the recipe does with one
             labelled frame, where the residual overfits it: ``docs/results.md``). Our choice; the paper trains both.
-        anchor_filter: give the model a :class:`~oasis_modules.TrustedAnchors` (KITTI's LiDAR geometry) if it has
-            none, so that training, evaluation, prediction and the saved checkpoint drop the LiDAR points seen through
-            foreground edges (``docs/anchors.md``; our addition, off by default as in the paper). A dataset can filter
-            instead, with each frame's ``K``: ``dataset_args: {anchor_filter: true}``.
+        anchor_filter: give the model a :class:`~oasis_modules.TrustedAnchors` (KITTI's LiDAR geometry, the image cue
+            on) if it has none, so that training, evaluation, prediction and the saved checkpoint drop the LiDAR points
+            seen through foreground edges (``docs/anchors.md``; our addition, off by default as in the paper). A dataset
+            can filter instead, with each frame's ``K``: ``dataset_args: {anchor_filter: true}``.
         bad_frames: what a training step does with a batch it cannot learn from (a frame the prior refuses, such
             as one with fewer than 2 LiDAR points; a non-finite loss; a non-finite gradient): ``"skip"`` (default)
             warns, naming the frames, and takes no optimiser step, so no weight is touched; after
@@ -366,7 +367,7 @@ class OASISLitModule(pl.LightningModule):
 
     def _training_loss(self, batch: dict) -> tuple[torch.Tensor, dict]:
         # the anchors the model uses, before the flip (the anchor filter's geometry is not mirror-symmetric)
-        batch = {**batch, "sparse": self.model.filter_anchors(batch["sparse"])}
+        batch = {**batch, "sparse": self.model.filter_anchors(batch["sparse"], batch["image"])}
         flips = None
         if self.hparams.hflip:
             flips = torch.rand(batch["image"].shape[0], device=batch["image"].device) < 0.5

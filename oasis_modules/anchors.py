@@ -24,6 +24,11 @@ show such a band, :math:`q` is not trusted. The threshold grows with depth (it i
 passes while a point 30 m deep next to one 10 m deep (4 px) does not. A sensor at the camera centre
 (``lidar_offset=None``) has no parallax: every valid anchor is trusted.
 
+With the ``image`` (our image cue): were :math:`q` seen through, the camera would show the nearer surface at
+:math:`p_q` and the background beyond :math:`r`. So :math:`q` stays an anchor when its colour (CIE Lab, 3x3 box
+filter: the beam's footprint) is nearer the colour at :math:`p_q + (|p_q - r| + 2\,\text{px})\, \hat g` (past the
+band of its nearest voter, :math:`\hat g` the direction to :math:`r`) than its voters' mean colour.
+
 The mask is a selection (no gradient flows through it), computed from shifted copies of the map: batched, on the
 input's device, with no host synchronisation (it fits the ``sync_free`` path and CUDA graphs).
 """
@@ -47,6 +52,12 @@ KITTI_LIDAR_OFFSET = (0.06, -0.08, -0.27)
 
 DEFAULT_WINDOW = (5, 7)
 """KITTI's neighbourhood (rows, columns): one beam gap tall, one azimuth step to each side wide."""
+
+_COLOUR_BLUR = 3
+"""The image cue's box filter, pixels: the area a return hit (the beam's 2 mrad are 1.4 px at 721.5 px)."""
+
+_COLOUR_MARGIN = 2.0
+"""How far beyond the see-through band the image cue reads the background, pixels: the footprint rounded up."""
 
 _DEFAULT_FOCAL = 0.6
 """Without ``intrinsics``: the focal length as a fraction of the larger image side (KITTI: 721.5 px for 1216 px,
@@ -132,6 +143,46 @@ def _votes(value: object, window: tuple[int, int]) -> int:
     return value
 
 
+def _check_image(image: object, sparse: torch.Tensor) -> torch.Tensor:
+    """``image`` as a float ``(B, 3, H, W)`` RGB or ``(B, 1, H, W)`` grey tensor on the grid of ``sparse``."""
+    if not isinstance(image, torch.Tensor) or not image.is_floating_point():
+        kind = f"a {image.dtype} tensor" if isinstance(image, torch.Tensor) else type(image).__name__
+        raise TypeError(f"image must be a floating (B, 3, H, W) tensor in [0, 1] (or None), got {kind}.")
+    b, _, h, w = sparse.shape
+    if image.ndim != 4 or image.shape[1] not in (1, 3) or tuple(image.shape[-2:]) != (h, w) or image.shape[0] != b:
+        raise ValueError(f"image must have shape ({b}, 3, {h}, {w}) (or one channel) like sparse, got "
+                         f"{tuple(image.shape)}.")  # fmt: skip
+    return image
+
+
+def _lab(image: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """The image cue's colours, on ``like``'s device and dtype: CIE Lab of the box-filtered RGB (grey: lightness)."""
+    from kornia.color import rgb_to_lab
+    from kornia.filters import box_blur
+
+    x = box_blur(image.detach().to(like.device, like.dtype).contiguous(), (_COLOUR_BLUR, _COLOUR_BLUR))
+    return rgb_to_lab(x) if x.shape[1] == 3 else 100.0 * x
+
+
+def _looks_like_background(
+    lab: torch.Tensor, voted: torch.Tensor, votes: torch.Tensor, z_near: torch.Tensor, zq: torch.Tensor, geometry: tuple
+) -> torch.Tensor:
+    """Where q's colour is nearer the colour beyond its see-through band than its voters' mean colour (bool)."""
+    scale, gx, gy, bz, u, v = geometry
+    h, w = lab.shape[-2:]
+    has = votes > 0
+    z_n = torch.where(has, z_near, zq)  # the nearest vote gives the widest band; none: a band of 0 (not used)
+    band = scale * (zq - z_n) / ((zq - bz).clamp_min(1e-6) * z_n)
+    step = (band + _COLOUR_MARGIN) / scale.clamp_min(1e-12)  # along g, from p_q past r
+    x = (u + step * gx) * (2.0 / max(w - 1, 1)) - 1.0
+    y = (v + step * gy) * (2.0 / max(h - 1, 1)) - 1.0
+    grid = torch.stack(torch.broadcast_tensors(x, y), dim=-1)[:, 0]
+    beyond = torch.nn.functional.grid_sample(lab, grid, mode="bilinear", padding_mode="border", align_corners=True)
+    mean_voter = voted / votes.clamp_min(1).to(lab.dtype)
+    # squared distances, summed over the channels (a norm over dim 1 is 40x slower on the CPU)
+    return (beyond - lab).square().sum(1, keepdim=True) < (mean_voter - lab).square().sum(1, keepdim=True)
+
+
 def trusted_anchors(
     sparse: torch.Tensor,
     *,
@@ -140,6 +191,7 @@ def trusted_anchors(
     min_votes: int = 2,
     lidar_offset: Sequence[float] | torch.Tensor | None = KITTI_LIDAR_OFFSET,
     intrinsics: torch.Tensor | None = None,
+    image: torch.Tensor | None = None,
 ) -> torch.Tensor:
     r"""Mark the anchors of a sparse depth map that nearer neighbours show to be seen through a foreground edge.
 
@@ -154,6 +206,10 @@ def trusted_anchors(
     return, a mixed pixel at an edge, cannot delete a point); a one-pixel band. ``docs/anchors.md`` says how they
     were chosen and what the other rules measured.
 
+    With ``image`` (the image cue of the module's docstring, measured in ``docs/anchors.md``), a point the votes drop
+    is kept where the camera sees the background at its pixel. Where the image is not finite the votes decide; an
+    image on another device is copied to that of ``sparse``.
+
     Args:
         sparse: ``(B, 1, H, W)`` sparse depth in metres, 0 = missing.
         window: the neighbourhood: an odd size in pixels (a square), or a ``(rows, columns)`` pair of them; each
@@ -166,17 +222,21 @@ def trusted_anchors(
             dropped.
         intrinsics: optional ``(B, 3, 3)`` or ``(3, 3)`` camera matrix of ``sparse``'s pixel grid; default a
             principal point at the image centre and a focal length of 0.6 x max(H, W) pixels.
+        image: optional ``(B, 3, H, W)`` RGB in ``[0, 1]`` (or ``(B, 1, H, W)`` grey) on the grid of ``sparse``:
+            the image cue. ``None``: the sparse map and the geometry alone.
 
     Returns:
         ``(B, 1, H, W)`` bool: the anchors to trust (a subset of the valid pixels of ``sparse``).
 
     Raises:
-        TypeError: if ``sparse`` is not a floating tensor, or ``lidar_offset`` / ``intrinsics`` have the wrong type.
+        TypeError: if ``sparse`` or ``image`` is not a floating tensor, or ``lidar_offset`` / ``intrinsics`` have the
+            wrong type.
         ValueError: if a shape is wrong, ``window`` is not an odd integer >= 3 (or a pair of them), ``min_votes`` is
             not an integer between 1 and the window's size minus 1, or ``min_parallax`` is not positive.
 
     Shape:
         - sparse: :math:`(B, 1, H, W)`
+        - image: :math:`(B, 3, H, W)` or :math:`(B, 1, H, W)`
         - output: :math:`(B, 1, H, W)`, bool
 
     Examples:
@@ -188,8 +248,25 @@ def trusted_anchors(
         >>> bool(keep[..., 4, 5]), int(keep.sum()), int((sparse > 0).sum())
         (False, 25, 26)
 
+        With the image: the returns of a wall 30 m away above those of a plate 10 m away. Whether the wall's
+        lowest row was seen past the plate's top edge depends on where the camera sees that edge:
+
+        >>> sparse = torch.zeros(1, 1, 9, 9)
+        >>> sparse[..., 0:5:2, ::2] = 30.0  # the wall's returns on rows 0, 2, 4
+        >>> sparse[..., 6::2, ::2] = 10.0  # the plate's on rows 6, 8
+        >>> image = torch.zeros(1, 3, 9, 9)
+        >>> image[..., 5:, :] = 1.0  # the camera sees the (white) plate from row 5 down: row 4 shows the wall
+        >>> row_4 = lambda keep: int(keep[..., 4, :].sum())
+        >>> row_4(trusted_anchors(sparse, intrinsics=K)), row_4(trusted_anchors(sparse, intrinsics=K, image=image))
+        (0, 5)
+        >>> image[..., 3:, :] = 1.0  # the plate's edge on row 3: its row-4 wall returns were seen past it
+        >>> row_4(trusted_anchors(sparse, intrinsics=K, image=image))
+        0
+
     """
     check_depth_map(sparse, "sparse", min_size=1)
+    if image is not None:
+        image = _check_image(image, sparse)
     rows, cols = _window(window)
     min_votes = _votes(min_votes, (rows, cols))
     min_parallax = positive_float(min_parallax, "min_parallax")
@@ -222,12 +299,24 @@ def trusted_anchors(
         padded = torch.nn.functional.pad(far, (rx, rx, ry, ry), value=float("inf"))
         count = torch.uint8 if rows * cols - 1 <= 255 else torch.int32  # votes never wrap around
         votes = torch.zeros_like(z, dtype=count)
+        if image is not None:  # the voters' colour sum and the nearest voter's depth, for the image cue
+            lab = _lab(image, z)
+            padded_lab = torch.nn.functional.pad(lab, (rx, rx, ry, ry))
+            voted, z_near = torch.zeros_like(lab), torch.full_like(z, float("inf"))
         for dy in range(rows):
             for dx in range(cols):
                 if dy == ry and dx == rx:
                     continue
-                votes += padded[..., dy : dy + h, dx : dx + w] <= z_max
-    return valid & (votes < min_votes)
+                shifted = padded[..., dy : dy + h, dx : dx + w]
+                near = shifted <= z_max
+                votes += near
+                if image is not None:  # the running minimum is the nearest voter wherever there is a vote
+                    voted.addcmul_(near.to(dtype), padded_lab[..., dy : dy + h, dx : dx + w])
+                    z_near = torch.minimum(z_near, shifted)
+        drop = votes >= min_votes
+        if image is not None:
+            drop &= ~_looks_like_background(lab, voted, votes, z_near, zq, (scale, gx, gy, bz, u, v))
+    return valid & ~drop
 
 
 class TrustedAnchors(nn.Module):
@@ -240,9 +329,11 @@ class TrustedAnchors(nn.Module):
         lidar_offset: the LiDAR centre in the camera frame in metres (3 numbers), ``None`` for a sensor at the
             camera centre (nothing dropped).
         intrinsics: optional ``(3, 3)`` camera matrix (a buffer); ``forward`` can also take one per call.
+        use_image: apply the image cue when ``forward`` is given an ``image`` (``False``: the sparse map alone).
 
     Shape:
         - sparse: :math:`(B, 1, H, W)`
+        - image: :math:`(B, 3, H, W)` or :math:`(B, 1, H, W)`, optional
         - output: :math:`(B, 1, H, W)`, bool
 
     Examples:
@@ -262,6 +353,7 @@ class TrustedAnchors(nn.Module):
         lidar_offset: Sequence[float] | None = KITTI_LIDAR_OFFSET,
         intrinsics: torch.Tensor | None = None,
         min_votes: int = 2,
+        use_image: bool = True,
     ) -> None:
         super().__init__()
         probe = torch.zeros(1, 1, 1, 1)
@@ -269,14 +361,24 @@ class TrustedAnchors(nn.Module):
         self.window = _window(window)
         self.min_parallax = float(min_parallax)
         self.min_votes = int(min_votes)
+        if not isinstance(use_image, bool):
+            raise TypeError(f"use_image must be a bool, got {type(use_image).__name__}.")
+        self.use_image = use_image
         self.lidar_offset = None if lidar_offset is None else tuple(float(v) for v in lidar_offset)
         k = None if intrinsics is None else torch.as_tensor(intrinsics).float()
         self.register_buffer("intrinsics", k, persistent=False)  # configuration (saved in the model spec)
 
     def forward(
-        self, sparse: torch.Tensor, intrinsics: torch.Tensor | None = None, lidar_offset: torch.Tensor | None = None
+        self,
+        sparse: torch.Tensor,
+        intrinsics: torch.Tensor | None = None,
+        lidar_offset: torch.Tensor | None = None,
+        image: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """The mask of trusted anchors; ``intrinsics`` / ``lidar_offset`` given here override the stored ones."""
+        """The mask of trusted anchors; ``intrinsics`` / ``lidar_offset`` given here override the stored ones.
+
+        ``image`` is used with ``use_image`` (the image cue of :func:`trusted_anchors`), ignored without.
+        """
         return trusted_anchors(
             sparse,
             window=self.window,
@@ -284,13 +386,14 @@ class TrustedAnchors(nn.Module):
             min_votes=self.min_votes,
             lidar_offset=self.lidar_offset if lidar_offset is None else lidar_offset,
             intrinsics=self.intrinsics if intrinsics is None else intrinsics,
+            image=image if self.use_image else None,
         )
 
     def extra_repr(self) -> str:
         k = None if self.intrinsics is None else "(3, 3)"
         return (
             f"window={self.window}, min_parallax={self.min_parallax:g}, min_votes={self.min_votes}, "
-            f"lidar_offset={self.lidar_offset}, intrinsics={k}"
+            f"lidar_offset={self.lidar_offset}, intrinsics={k}, use_image={self.use_image}"
         )
 
     def __repr__(self) -> str:

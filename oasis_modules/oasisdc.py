@@ -115,7 +115,8 @@ class OASISDC(nn.Module):
             point): :meth:`filter_anchors` zeroes the points it does not trust (LiDAR returns seen through a
             foreground edge) at the start of ``forward``, so the prior's constraints, the alignment, the head's LiDAR
             mask and the refiner's learned ``alpha`` (which blends the sparse depth back in) all see the same
-            filtered map. ``None`` (default): every valid point is used. ``docs/anchors.md`` has the measurements.
+            filtered map; the filter gets ``forward``'s image (its image cue, with the filter's ``use_image``).
+            ``None`` (default): every valid point is used. ``docs/anchors.md`` has the measurements.
 
     Shape:
         - image: :math:`(B, 3, H, W)` in ``[0, 1]``
@@ -202,11 +203,12 @@ class OASISDC(nn.Module):
     def sync_free(self, value: bool) -> None:
         self.prior.sync_free = bool(value)
 
-    def filter_anchors(self, sparse: torch.Tensor) -> torch.Tensor:
+    def filter_anchors(self, sparse: torch.Tensor, image: torch.Tensor | None = None) -> torch.Tensor:
         """``sparse`` as the model uses it: 0 where a value is not an anchor or is not trusted.
 
         Not an anchor: not finite, or not in ``(MIN_DEPTH, d_max]`` (:func:`~oasis_modules.anchor_mask`); not
-        trusted: the ``anchor_filter`` drops it.
+        trusted: the ``anchor_filter`` drops it (with its image cue when ``image`` is given and the filter's
+        ``use_image`` is on).
 
         ``forward`` calls it; callers of :meth:`compute_prior` and :meth:`refine_prior` (a training loop with a
         cached prior) call it first, once per frame. No gradient flows through the selection, only through the kept
@@ -214,7 +216,7 @@ class OASISDC(nn.Module):
         """
         keep = _poisson._anchors(sparse, None, self.d_max)  # the package's rule: finite, in (MIN_DEPTH, d_max]
         if self.anchor_filter is not None:
-            keep = keep & self.anchor_filter(sparse)
+            keep = keep & self.anchor_filter(sparse, image=image)
         return torch.where(keep, sparse, torch.zeros_like(sparse))
 
     def compute_prior(self, sparse: torch.Tensor, relative: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -335,7 +337,7 @@ class OASISDC(nn.Module):
         self._check_maps(sparse, relative)
         if self._host_reads_allowed(image.device):  # one host read, never when captured
             chk.check_finite_all({"image": image, "relative": relative}, unit_range="image")
-        sparse = self.filter_anchors(sparse)
+        sparse = self.filter_anchors(sparse, image)
         prior, guide = self._prior_of(sparse, relative)
         return self._refine_checked(image, sparse, prior, guide)
 

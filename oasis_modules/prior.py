@@ -62,7 +62,8 @@ class PoissonPrior(nn.Module):
             before, in one host read each, except while ``torch.compile`` traces or a CUDA graph is captured.
         anchor_filter: an optional :class:`~oasis_modules.TrustedAnchors`: only the anchors it trusts enter the
             alignment and the Poisson constraints (LiDAR points seen through foreground edges are dropped, our
-            addition: the paper keeps every point). ``None`` (default, as the paper): every valid point is an anchor.
+            addition: the paper keeps every point); ``forward``'s ``image`` reaches it for its image cue. ``None``
+            (default, as the paper): every valid point is an anchor.
         few_anchors: a sample with fewer than 2 anchors (a random crop above the top LiDAR beam) cannot be aligned:
             ``"error"`` (default) raises for the batch, naming the sample (and ``few_anchors="batch"`` when other
             samples could lend their fit); ``"batch"`` aligns it with the median
@@ -122,11 +123,15 @@ class PoissonPrior(nn.Module):
         sparse: torch.Tensor,
         mask: torch.Tensor | None = None,
         return_aligned: bool = False,
+        image: torch.Tensor | None = None,
     ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
-        """Return the prior ``P`` (and, with ``return_aligned=True``, the aligned monocular map ``E``)."""
+        """Return the prior ``P`` (and, with ``return_aligned=True``, the aligned monocular map ``E``).
+
+        ``image`` (optional, ``(B, 3, H, W)`` in ``[0, 1]``) is read by the ``anchor_filter`` only (its image cue).
+        """
         check_depth_map(relative, "relative")  # the solve needs 3x3 pixels: say so of the caller's map
         if self.anchor_filter is not None:
-            trusted = self.anchor_filter(sparse)
+            trusted = self.anchor_filter(sparse, image=image)
             mask = trusted if mask is None else mask & trusted
         aligned = self._align(relative, sparse, mask)
         # with d_max, poisson_prior clamps to [0, d_max]: the solution can overshoot near a strong guide edge

@@ -165,6 +165,19 @@ def test_simulated_street_parallax():
     assert int((valid & ~bad & ~keep).sum()) <= 0.02 * int(valid.sum())
     centred = simulate_lidar(scene, offset=(0.0, 0.0, 0.0), seed=0)
     assert torch.equal(trusted_anchors(centred, lidar_offset=None), centred > 0)
+    seen = trusted_anchors(sparse, intrinsics=scene.intrinsics, lidar_offset=offset, image=scene.image)
+    assert int((bad & ~seen).sum()) >= 0.5 * int(bad.sum())  # the image cue keeps most see-through drops
+    assert int((valid & ~bad & ~seen).sum()) < int((valid & ~bad & ~keep).sum())  # and gives correct points back
+
+
+def test_plate_in_front_of_a_wall_with_its_image():
+    sparse, truth, K = _plate_scene(KITTI_LIDAR_OFFSET)
+    image = torch.where(truth == 10.0, 0.9, 0.2).expand(1, 3, *truth.shape[-2:])  # the camera's view: plate white
+    valid = sparse > 0
+    see_through, correct = valid & (sparse - truth > 1.0), valid & ((sparse - truth).abs() < 0.1)
+    keep, seen = trusted_anchors(sparse, intrinsics=K), trusted_anchors(sparse, intrinsics=K, image=image)
+    assert not bool((see_through & seen).any()), "every see-through return must still be dropped"
+    assert int((correct & seen).sum()) > int((correct & keep).sum()), "correct wall returns above the edge come back"
 
 
 def test_one_plane_nothing_dropped():
@@ -229,6 +242,16 @@ def test_dtypes_and_non_contiguous(dtype):
 def test_cuda_matches_cpu():
     sparse = _random_sparse(8, 30, 40)
     assert torch.equal(trusted_anchors(sparse.cuda()).cpu(), trusted_anchors(sparse))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+def test_image_cue_cuda_matches_cpu():
+    sparse = _random_sparse(8, 30, 40)
+    image = torch.nn.functional.interpolate(torch.rand(1, 3, 6, 8), size=(30, 40), mode="bilinear")
+    want = trusted_anchors(sparse, image=image)
+    for cue in (image.cuda(), image):  # a CPU image is copied over
+        got = trusted_anchors(sparse.cuda(), image=cue).cpu()
+        assert int((got != want).sum()) <= 1  # the Lab arithmetic may round a near-tie the other way
 
 
 def test_no_host_reads_and_no_gradient():
@@ -317,8 +340,15 @@ def test_prior_alignment_and_model_options():
     plain = OASISDC(d_max=80.0)
     model = OASISDC(d_max=80.0, anchor_filter=f)
     model.load_state_dict(plain.state_dict())
-    image = torch.rand(1, 3, *depth.shape[-2:])
-    torch.testing.assert_close(model(image, sparse, relative).depth, plain(image, filtered, relative).depth)
+    image = torch.zeros(1, 3, *depth.shape[-2:])
+    image[..., 8:16, 10:20] = 1.0  # the camera sees the box where the see-through return landed: still dropped
+    keep_seen = f(sparse, image=image)
+    geometric = TrustedAnchors(intrinsics=K_SCENE, use_image=False)
+    assert not bool(keep_seen[..., 9, 11]) and torch.equal(geometric(sparse, image=image), keep)
+    seen = torch.where(keep_seen, sparse, torch.zeros_like(sparse))  # the model and the prior pass their image on
+    torch.testing.assert_close(model(image, sparse, relative).depth, plain(image, seen, relative).depth)
+    torch.testing.assert_close(PoissonPrior(d_max=80.0, anchor_filter=f)(relative, sparse, image=image),
+                               PoissonPrior(d_max=80.0)(relative, seen))  # fmt: skip
     assert "anchor_filter=TrustedAnchors" in repr(model) and "anchor_filter=" in repr(PoissonPrior(anchor_filter=f))
     sparse = sparse.clone().requires_grad_()
     model(image, sparse, relative).depth.sum().backward()
@@ -335,7 +365,10 @@ def test_checkpoint_spec_round_trip():
     model = OASISDC(d_max=80.0, anchor_filter=TrustedAnchors(window=3, min_parallax=2.0, lidar_offset=(0, -0.1, 0)))
     spec = model_spec_of(model)
     rebuilt = build_model(spec)
-    assert repr(rebuilt.anchor_filter) == repr(model.anchor_filter)
+    assert repr(rebuilt.anchor_filter) == repr(model.anchor_filter) and rebuilt.anchor_filter.use_image
+    geometric = {**spec["anchor_filter"]}
+    del geometric["use_image"]  # a checkpoint from before the image cue: the filter it was trained with
+    assert not build_model({**spec, "anchor_filter": geometric}).anchor_filter.use_image
     old = {**spec["anchor_filter"], "window": 5}
     del old["min_votes"]  # a checkpoint from before min_votes: the one-vote rule it was trained with
     spec["anchor_filter"] = old
@@ -351,7 +384,8 @@ def _folder(tmp_path: Path) -> Path:
     depth, sparse = _scene(1, 24, 32)
     for sub in ("rgb", "sparse", "gt"):
         (tmp_path / sub).mkdir()
-    cv2.imwrite(str(tmp_path / "rgb" / "a.png"), np.zeros((24, 32, 3), np.uint8))
+    rgb = np.random.default_rng(1).integers(0, 256, (24, 32, 3), dtype=np.uint8)
+    cv2.imwrite(str(tmp_path / "rgb" / "a.png"), cv2.resize(rgb[::4, ::4], (32, 24), interpolation=cv2.INTER_LINEAR))
     cv2.imwrite(str(tmp_path / "sparse" / "a.png"), (sparse[0, 0].numpy() * 256).astype(np.uint16))
     cv2.imwrite(str(tmp_path / "gt" / "a.png"), (depth[0, 0].numpy() * 256).astype(np.uint16))
     return tmp_path
@@ -366,6 +400,12 @@ def test_dataset_pipeline(tmp_path):
     sample = DepthFolder(root, intrinsics=K, anchor_filter=True)[0]
     assert int(sample["untrusted"]) == int((plain["sparse"] > 0).sum() - (sample["sparse"] > 0).sum()) >= 1
     assert sample["sparse"][0, 9, 11] == 0 and plain["sparse"][0, 9, 11] > 0
+    s, image = plain["sparse"][None], plain["image"][None]  # the sample's own image reaches the filter
+    for option, cue in ((True, image), ({"use_image": False}, None)):
+        keep = trusted_anchors(s, intrinsics=K_SCENE, image=cue)
+        got = DepthFolder(root, intrinsics=K, anchor_filter=option)[0]["sparse"]
+        assert torch.equal(got, torch.where(keep, s, torch.zeros_like(s))[0])
+    assert not torch.equal(trusted_anchors(s, intrinsics=K_SCENE, image=image), trusted_anchors(s, intrinsics=K_SCENE))
     assert "anchor_filter=TrustedAnchors" in repr(DepthFolder(root, anchor_filter={"window": 3}))
     with pytest.raises(TypeError, match="anchor_filter must be None, a bool"):
         DepthFolder(root, anchor_filter="yes")
@@ -379,6 +419,9 @@ def test_cli_complete_option(tmp_path, capsys):
     np.save(rel, (1.0 / _scene(1)[0][0, 0]).numpy())
     args = ["--image", str(root / "rgb/a.png"), "--sparse", str(root / "sparse/a.png"), "--relative", str(rel)]
     assert complete_main([*args, "--out", str(tmp_path / "o.png"), "--anchor-filter", "on"]) == 0
+    assert "dropped as seen through foreground edges" in capsys.readouterr().out
+    offset = ["--lidar-offset", "0.06", "-0.08", "-0.27"]
+    assert complete_main([*args, "--out", str(tmp_path / "g.png"), "--anchor-filter", "geometry", *offset]) == 0
     assert "dropped as seen through foreground edges" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         complete_main([*args, "--out", str(tmp_path / "p.png"), "--lidar-offset", "0", "0", "0"])
@@ -405,6 +448,9 @@ def test_real_kitti_frames_prior_improves():
         dropped = int((s > 0).sum() - keep.sum())
         assert 0.002 * int((s > 0).sum()) < dropped < 0.03 * int((s > 0).sum())
         assert rmse(torch.where(keep, s, torch.zeros_like(s))) < 0.96 * rmse(s)
+        seen = trusted_anchors(s, intrinsics=K, image=task["image"])  # the image cue keeps some, drops none more
+        assert bool((keep & ~seen).sum() == 0) and int(seen.sum()) > int(keep.sum())
+        assert rmse(torch.where(seen, s, torch.zeros_like(s))) < 0.95 * rmse(s)
 
 
 def test_lightning_module_option_reaches_the_checkpoint(tmp_path):
@@ -419,7 +465,15 @@ def test_lightning_module_option_reaches_the_checkpoint(tmp_path):
     depth, sparse = _scene()
     batch = {"image": torch.rand(2, 3, 24, 32), "sparse": sparse.repeat(2, 1, 1, 1), "gt": depth.repeat(2, 1, 1, 1),
              "relative": (1.0 / depth).repeat(2, 1, 1, 1), "key": ["a", "b"]}  # fmt: skip
+    seen, forward = [], module.model.anchor_filter.forward
+
+    def spy(sparse, *args, image=None, **kwargs):
+        seen.append(image)
+        return forward(sparse, *args, image=image, **kwargs)
+
+    module.model.anchor_filter.forward = spy
     assert torch.isfinite(module.training_step(batch, 0))
+    assert seen and all(i is batch["image"] for i in seen)  # the training step filters with the frame's image
 
 
 def test_kitti_dataset_uses_each_drive_lidar_offset(tmp_path):
@@ -463,3 +517,133 @@ def test_model_with_the_filter_stays_sync_free(monkeypatch):
         out = model(image, sparse, 1 / depth).depth
     assert not names.ops & HOST_READS
     torch.testing.assert_close(out, ref)
+
+
+# --- the image cue -------------------------------------------------------------------------------------------------
+
+
+def _reference_image(sparse, lab, K, b, window, min_parallax: float, min_votes: int) -> np.ndarray:
+    """The image cue, pixel by pixel: where the votes drop q, keep it if its colour is nearer the colour 2 px beyond
+    the band of its nearest vote (bilinear, coordinates clamped to the image) than its voters' mean colour."""
+    h, w = sparse.shape
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    keep = _reference(sparse, K, b, window, min_parallax, min_votes)
+    valid = np.isfinite(sparse) & (sparse > 0)
+    ry, rx = window[0] // 2, window[1] // 2
+
+    def sample(x, y):
+        x, y = min(max(x, 0.0), w - 1.0), min(max(y, 0.0), h - 1.0)
+        x0, y0 = min(int(x), w - 2), min(int(y), h - 2)
+        ax, ay = x - x0, y - y0
+        return ((1 - ay) * ((1 - ax) * lab[:, y0, x0] + ax * lab[:, y0, x0 + 1])
+                + ay * ((1 - ax) * lab[:, y0 + 1, x0] + ax * lab[:, y0 + 1, x0 + 1]))  # fmt: skip
+
+    for y, x in zip(*np.nonzero(valid & ~keep), strict=True):
+        zq = float(sparse[y, x])
+        gx, gy = fx * (b[0] - b[2] * (x - cx) / fx), fy * (b[1] - b[2] * (y - cy) / fy)
+        g = math.hypot(gx, gy)
+        voters = []
+        for yy in range(max(0, y - ry), min(h, y + ry + 1)):
+            for xx in range(max(0, x - rx), min(w, x + rx + 1)):
+                if valid[yy, xx] and sparse[yy, xx] < zq:
+                    zn = float(sparse[yy, xx])
+                    if (zq - zn) / ((zq - b[2]) * zn) * g >= min_parallax:
+                        voters.append((yy, xx, zn))
+        zn = min(v[2] for v in voters)
+        reach = (zq - zn) / ((zq - b[2]) * zn) * g + 2.0
+        beyond = sample(x + reach * gx / g, y + reach * gy / g)
+        mean = np.mean([lab[:, yy, xx] for yy, xx, _ in voters], axis=0)
+        keep[y, x] = np.sum((beyond - lab[:, y, x]) ** 2) < np.sum((mean - lab[:, y, x]) ** 2)
+    return keep
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_image_cue_matches_numpy_transcription(seed):
+    from kornia.color import rgb_to_lab
+    from kornia.filters import box_blur
+
+    sparse = _random_sparse(seed, 16, 20, 0.4)
+    g = torch.Generator().manual_seed(seed + 10)
+    image = torch.nn.functional.interpolate(torch.rand(1, 3, 4, 5, generator=g), size=(16, 20), mode="bilinear")
+    K, b = _k(F_KITTI, 9.0, 7.5), (0.05, -0.1, -0.3)
+    got = trusted_anchors(sparse, lidar_offset=b, intrinsics=K, image=image)
+    lab = rgb_to_lab(box_blur(image, (3, 3)))[0].double().numpy()  # the documented colours: 3x3 box, CIE Lab
+    want = _reference_image(sparse[0, 0].double().numpy(), lab, K.double().numpy(), b, (5, 7), 1.0, 2)
+    np.testing.assert_array_equal(got[0, 0].numpy(), want)
+    plain = trusted_anchors(sparse, lidar_offset=b, intrinsics=K)
+    assert bool((got & ~plain).any()) and bool((plain & ~got).sum() == 0)  # it only keeps what the votes drop
+
+
+def _wall_over_plate(edge_row: int):
+    """A wall 30 m away seen by the LiDAR on rows 0-4, a plate 10 m away on rows 6-8; the camera sees the plate
+    (white) from ``edge_row`` down and the wall (dark) above."""
+    sparse = torch.zeros(1, 1, 9, 9)
+    sparse[..., 0:5:2, ::2] = 30.0
+    sparse[..., 6::2, ::2] = 10.0
+    image = torch.full((1, 3, 9, 9), 0.1)
+    image[..., edge_row:, :] = 0.9
+    return sparse, image
+
+
+def test_image_cue_tells_a_see_through_return_from_a_correct_one():
+    K = _k(F_KITTI, 4.0, 4.0)
+    sparse, above = _wall_over_plate(5)  # the camera sees the wall at row 4: its returns there are correct
+    assert not trusted_anchors(sparse, intrinsics=K)[..., 4, :].any()  # the votes alone drop them
+    assert trusted_anchors(sparse, intrinsics=K, image=above)[..., 4, ::2].all()
+    _, below = _wall_over_plate(3)  # the plate reaches row 3: row 4's wall returns were seen past its edge
+    assert not trusted_anchors(sparse, intrinsics=K, image=below)[..., 4, :].any()
+    grey = below.mean(1, keepdim=True)  # one channel: the lightness
+    assert torch.equal(trusted_anchors(sparse, intrinsics=K, image=grey), trusted_anchors(sparse, intrinsics=K,
+                                                                                         image=below))  # fmt: skip
+    flat = torch.full_like(above, 0.5)  # no colour difference: the votes decide (a tie never keeps)
+    assert torch.equal(trusted_anchors(sparse, intrinsics=K, image=flat), trusted_anchors(sparse, intrinsics=K))
+    nan = above.clone()
+    nan[..., 3:6, :] = float("nan")  # a non-finite image keeps the votes' decision, never an error or a NaN
+    assert torch.equal(trusted_anchors(sparse, intrinsics=K, image=nan), trusted_anchors(sparse, intrinsics=K))
+    assert torch.equal(trusted_anchors(sparse, lidar_offset=None, image=below), sparse > 0)
+
+
+def test_image_cue_batched_typed_and_without_host_reads():
+    (s1, i1), (s2, i2) = _wall_over_plate(5), _wall_over_plate(3)
+    s2 = s2.clone()
+    s2[..., 6, 0] = 0.0  # a different count per sample
+    Ks = torch.stack([_k(F_KITTI, 4.0, 4.0), _k(600.0, 4.5, 3.5)])
+    both = trusted_anchors(torch.cat([s1, s2]), intrinsics=Ks, image=torch.cat([i1, i2]))
+    one = [trusted_anchors(s, intrinsics=k, image=i) for s, k, i in zip((s1, s2), Ks, (i1, i2), strict=True)]
+    assert torch.equal(both, torch.cat(one)) and not torch.equal(one[0], one[1])
+    wide = torch.zeros(1, 3, 9, 18)
+    wide[..., ::2] = i1  # a non-contiguous image; a float64 sparse map with a float32 image
+    assert torch.equal(trusted_anchors(s1.double(), intrinsics=Ks[0], image=wide[..., ::2]), one[0])
+    sparse = s1.clone().requires_grad_()
+    image = i1.clone().requires_grad_()
+    with OpNames() as names:
+        keep = trusted_anchors(sparse, intrinsics=Ks[0], image=image)
+    assert not names.ops & HOST_READS and not keep.requires_grad
+
+
+def test_image_cue_errors_name_the_argument():
+    s = _random_sparse(0)
+    with pytest.raises(ValueError, match=r"image must have shape \(1, 3, 14, 18\) \(or one channel\) like sparse, "
+                                         r"got \(1, 3, 14, 17\)"):  # fmt: skip
+        trusted_anchors(s, image=torch.rand(1, 3, 14, 17))
+    with pytest.raises(ValueError, match=r"image must have shape .*, got \(1, 2, 14, 18\)"):
+        trusted_anchors(s, image=torch.rand(1, 2, 14, 18))
+    with pytest.raises(ValueError, match=r"image must have shape \(1, 3, 14, 18\) .*, got \(2, 3, 14, 18\)"):
+        trusted_anchors(s, image=torch.rand(2, 3, 14, 18))
+    with pytest.raises(TypeError, match=r"image must be a floating \(B, 3, H, W\) tensor in \[0, 1\] \(or None\), "
+                                        r"got a torch.uint8 tensor"):  # fmt: skip
+        trusted_anchors(s, image=torch.zeros(1, 3, 14, 18, dtype=torch.uint8))
+    with pytest.raises(TypeError, match="image must be .*, got ndarray"):
+        trusted_anchors(s, image=np.zeros((1, 3, 14, 18)))
+    with pytest.raises(TypeError, match="use_image must be a bool, got str"):
+        TrustedAnchors(use_image="yes")
+
+
+def test_module_passes_the_image_only_with_use_image():
+    K = _k(F_KITTI, 4.0, 4.0)
+    sparse, above = _wall_over_plate(5)
+    on, off = TrustedAnchors(intrinsics=K), TrustedAnchors(intrinsics=K, use_image=False)
+    assert torch.equal(on(sparse, image=above), trusted_anchors(sparse, intrinsics=K, image=above))
+    assert torch.equal(off(sparse, image=above), trusted_anchors(sparse, intrinsics=K))
+    assert torch.equal(on(sparse), off(sparse))
+    assert "use_image=True" in repr(on) and "use_image=False" in repr(off)

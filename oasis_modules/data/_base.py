@@ -81,12 +81,12 @@ class DepthCompletionDataset(Dataset):
         crop_size: ``(h, w)`` crop applied to every frame, or ``None``.
         crop_mode: ``"bottom"`` (KITTI) or ``"center"``.
         anchor_filter: drop the sparse points seen through foreground edges (:func:`~oasis_modules.trusted_anchors`,
-            with the sample's ``K`` when it is known): ``None`` / ``False`` (default) keeps every point, ``True``
-            uses :class:`~oasis_modules.TrustedAnchors` with KITTI's geometry, a dict gives its arguments, or a
-            :class:`~oasis_modules.TrustedAnchors`. A dataset that knows the LiDAR's calibration (KITTI with the
-            raw data's ``calib_velo_to_cam.txt``) uses that frame's LiDAR offset instead of the filter's own. The
-            dropped points are 0 in ``sample["sparse"]``; their number
-            is ``sample["untrusted"]``.
+            with the sample's ``K`` when it is known, and its image for the image cue unless ``use_image`` is off):
+            ``None`` / ``False`` (default) keeps every point, ``True`` uses :class:`~oasis_modules.TrustedAnchors`
+            with KITTI's geometry, a dict gives its arguments, or a :class:`~oasis_modules.TrustedAnchors`. A dataset
+            that knows the LiDAR's calibration (KITTI with the raw data's ``calib_velo_to_cam.txt``) uses that
+            frame's LiDAR offset instead of the filter's own. The dropped points are 0 in ``sample["sparse"]``; their
+            number is ``sample["untrusted"]``.
 
     """
 
@@ -192,7 +192,9 @@ class DepthCompletionDataset(Dataset):
             k = sample.get("K")
             sparse_t = sample["sparse"][None]
             offset = None if frame.lidar_offset is None else torch.from_numpy(frame.lidar_offset).float()
-            keep = self.anchor_filter(sparse_t, intrinsics=None if k is None else k[None], lidar_offset=offset)
+            keep = self.anchor_filter(
+                sparse_t, intrinsics=None if k is None else k[None], lidar_offset=offset, image=sample["image"][None]
+            )
             sample["untrusted"] = torch.tensor(int(((sparse_t > 0) & ~keep).sum()))
             sample["sparse"] = torch.where(keep, sparse_t, torch.zeros_like(sparse_t))[0]
         sample["key"] = frame.key
