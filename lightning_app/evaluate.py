@@ -513,7 +513,10 @@ def evaluate_main(argv: list[str]) -> int:
             given = "--sparse-dir" if args.sparse_dir is not None else "--sparse-glob"
             p.error(f"--sample-points draws the sparse input from the ground truth: drop {given}")
         if anchor_filter:
-            p.error("--anchor-filter on drops LiDAR points seen through edges; --sample-points draws none")
+            p.error(
+                f"--anchor-filter {args.anchor_filter} drops LiDAR points seen through edges; "
+                "--sample-points draws none"
+            )
         if not (args.data / args.gt_dir).is_dir():
             p.error(f"--sample-points draws from the ground truth, but {args.data / args.gt_dir} is not a folder")
     elif args.seed is not None:

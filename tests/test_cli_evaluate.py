@@ -192,6 +192,10 @@ def test_evaluate_samples_the_sparse_input_from_the_ground_truth(tmp_path, capsy
         capsys, ["evaluate", "--data", str(data), "--sample-points", "5", "--gt-dir", "nope", "--out", str(out)]
     )
     assert "draws from the ground truth" in err
+    for mode in ("on", "geometry"):  # no LiDAR, nothing seen through: the filter is refused, naming its mode
+        argv = ["evaluate", "--data", str(data), "--sample-points", "5", "--anchor-filter", mode, "--out", str(out)]
+        err = _one_line_error(capsys, argv)
+        assert f"--anchor-filter {mode} drops LiDAR points seen through edges; --sample-points draws none" in err
 
 
 # ---------------------------------------------------------------- the real KITTI samples
