@@ -86,7 +86,7 @@ IMAGE_VARIANTS = {
     "image, 1 px beyond": {"_COLOUR_MARGIN": 1.0},
     "image, 4 px beyond": {"_COLOUR_MARGIN": 4.0},
 }
-"""The image cue with one of its constants changed (``oasis_modules.anchors._COLOUR_BLUR`` / ``_COLOUR_MARGIN``)."""
+"""The image cue with one of its constants changed (``oasis_modules._image_cue._COLOUR_BLUR`` / ``_COLOUR_MARGIN``)."""
 PAIR = ("Poisson prior", "Laplace fill")
 
 
@@ -220,17 +220,17 @@ def _colour(
 
 def _image_rule(t: dict, window, min_parallax: float, min_votes: int, variant: str) -> torch.Tensor:
     """The library's image cue, with the constants of ``IMAGE_VARIANTS[variant]`` set for the call."""
-    import oasis_modules.anchors as anchors
+    import oasis_modules._image_cue as cue
 
-    saved = {k: getattr(anchors, k) for k in IMAGE_VARIANTS[variant]}
+    saved = {k: getattr(cue, k) for k in IMAGE_VARIANTS[variant]}
     try:
         for k, v in IMAGE_VARIANTS[variant].items():
-            setattr(anchors, k, v)
+            setattr(cue, k, v)
         return trusted_anchors(t["sparse"], window=window, min_parallax=min_parallax, min_votes=min_votes,
                                intrinsics=t.get("K"), image=t["image"])  # fmt: skip
     finally:
         for k, v in saved.items():
-            setattr(anchors, k, v)
+            setattr(cue, k, v)
 
 
 def _rule(t: dict, window, min_parallax: float, min_votes: int, variant: str | None) -> torch.Tensor:

@@ -205,10 +205,11 @@ class OASISLitModule(pl.LightningModule):
         train_residual: train the head's residual layer; ``False`` keeps it at its zero initialisation, so that
             ``D0 = P`` and only the features that guide the refiner are learned (what the recipe does with one
             labelled frame, where the residual overfits it: ``docs/results.md``). Our choice; the paper trains both.
-        anchor_filter: give the model a :class:`~oasis_modules.TrustedAnchors` (KITTI's LiDAR geometry, the image cue
-            on) if it has none, so that training, evaluation, prediction and the saved checkpoint drop the LiDAR points
-            seen through foreground edges (``docs/anchors.md``; our addition, off by default as in the paper). A dataset
-            can filter instead, with each frame's ``K``: ``dataset_args: {anchor_filter: true}``.
+        anchor_filter: give the model a :class:`~oasis_modules.TrustedAnchors` (KITTI's LiDAR geometry, the image cue on
+            for a 1- or 3-channel image) if it has none, so that training, evaluation, prediction and the saved
+            checkpoint drop the LiDAR points seen through foreground edges (``docs/anchors.md``; our addition, off by
+            default as in the paper). A dataset can filter instead, with each frame's ``K``: ``dataset_args:
+            {anchor_filter: true}``.
         bad_frames: what a training step does with a batch it cannot learn from (a frame the prior refuses, such
             as one with fewer than 2 LiDAR points; a non-finite loss; a non-finite gradient): ``"skip"`` (default)
             warns, naming the frames, and takes no optimiser step, so no weight is touched; after
@@ -261,7 +262,7 @@ class OASISLitModule(pl.LightningModule):
         if anchor_filter and model.anchor_filter is None:
             from oasis_modules import TrustedAnchors
 
-            model.anchor_filter = TrustedAnchors()
+            model.anchor_filter = TrustedAnchors(use_image=model.head.in_image_channels in (1, 3))
         self.save_hyperparameters(ignore=["model", "model_spec"])
         self.hparams["model_spec"] = model_spec_of(model)
         self.model = model

@@ -41,6 +41,7 @@ import torch
 from torch import nn
 
 from oasis_modules._checks import check_depth_map, positive_float
+from oasis_modules._image_cue import _check_image, _lab, _looks_like_background
 from oasis_modules.poisson import _anchors
 
 __all__ = ["KITTI_LIDAR_OFFSET", "TrustedAnchors", "lidar_offset_from_extrinsics", "trusted_anchors"]
@@ -52,12 +53,6 @@ KITTI_LIDAR_OFFSET = (0.06, -0.08, -0.27)
 
 DEFAULT_WINDOW = (5, 7)
 """KITTI's neighbourhood (rows, columns): one beam gap tall, one azimuth step to each side wide."""
-
-_COLOUR_BLUR = 3
-"""The image cue's box filter, pixels: the area a return hit (the beam's 2 mrad are 1.4 px at 721.5 px)."""
-
-_COLOUR_MARGIN = 2.0
-"""How far beyond the see-through band the image cue reads the background, pixels: the footprint rounded up."""
 
 _DEFAULT_FOCAL = 0.6
 """Without ``intrinsics``: the focal length as a fraction of the larger image side (KITTI: 721.5 px for 1216 px,
@@ -141,46 +136,6 @@ def _votes(value: object, window: tuple[int, int]) -> int:
         raise ValueError(f"min_votes must be an integer in [1, {most}] for a {window[0]}x{window[1]} window, got "
                          f"{value!r}.")  # fmt: skip
     return value
-
-
-def _check_image(image: object, sparse: torch.Tensor) -> torch.Tensor:
-    """``image`` as a float ``(B, 3, H, W)`` RGB or ``(B, 1, H, W)`` grey tensor on the grid of ``sparse``."""
-    if not isinstance(image, torch.Tensor) or not image.is_floating_point():
-        kind = f"a {image.dtype} tensor" if isinstance(image, torch.Tensor) else type(image).__name__
-        raise TypeError(f"image must be a floating (B, 3, H, W) tensor in [0, 1] (or None), got {kind}.")
-    b, _, h, w = sparse.shape
-    if image.ndim != 4 or image.shape[1] not in (1, 3) or tuple(image.shape[-2:]) != (h, w) or image.shape[0] != b:
-        raise ValueError(f"image must have shape ({b}, 3, {h}, {w}) (or one channel) like sparse, got "
-                         f"{tuple(image.shape)}.")  # fmt: skip
-    return image
-
-
-def _lab(image: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-    """The image cue's colours, on ``like``'s device and dtype: CIE Lab of the box-filtered RGB (grey: lightness)."""
-    from kornia.color import rgb_to_lab
-    from kornia.filters import box_blur
-
-    x = box_blur(image.detach().to(like.device, like.dtype).contiguous(), (_COLOUR_BLUR, _COLOUR_BLUR))
-    return rgb_to_lab(x) if x.shape[1] == 3 else 100.0 * x
-
-
-def _looks_like_background(
-    lab: torch.Tensor, voted: torch.Tensor, votes: torch.Tensor, z_near: torch.Tensor, zq: torch.Tensor, geometry: tuple
-) -> torch.Tensor:
-    """Where q's colour is nearer the colour beyond its see-through band than its voters' mean colour (bool)."""
-    scale, gx, gy, bz, u, v = geometry
-    h, w = lab.shape[-2:]
-    has = votes > 0
-    z_n = torch.where(has, z_near, zq)  # the nearest vote gives the widest band; none: a band of 0 (not used)
-    band = scale * (zq - z_n) / ((zq - bz).clamp_min(1e-6) * z_n)
-    step = (band + _COLOUR_MARGIN) / scale.clamp_min(1e-12)  # along g, from p_q past r
-    x = (u + step * gx) * (2.0 / max(w - 1, 1)) - 1.0
-    y = (v + step * gy) * (2.0 / max(h - 1, 1)) - 1.0
-    grid = torch.stack(torch.broadcast_tensors(x, y), dim=-1)[:, 0]
-    beyond = torch.nn.functional.grid_sample(lab, grid, mode="bilinear", padding_mode="border", align_corners=True)
-    mean_voter = voted / votes.clamp_min(1).to(lab.dtype)
-    # squared distances, summed over the channels (a norm over dim 1 is 40x slower on the CPU)
-    return (beyond - lab).square().sum(1, keepdim=True) < (mean_voter - lab).square().sum(1, keepdim=True)
 
 
 def trusted_anchors(

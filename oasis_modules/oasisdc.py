@@ -115,8 +115,9 @@ class OASISDC(nn.Module):
             point): :meth:`filter_anchors` zeroes the points it does not trust (LiDAR returns seen through a
             foreground edge) at the start of ``forward``, so the prior's constraints, the alignment, the head's LiDAR
             mask and the refiner's learned ``alpha`` (which blends the sparse depth back in) all see the same
-            filtered map; the filter gets ``forward``'s image (its image cue, with the filter's ``use_image``).
-            ``None`` (default): every valid point is used. ``docs/anchors.md`` has the measurements.
+            filtered map; the filter gets ``forward``'s image (its image cue, with the filter's ``use_image``, which
+            needs a head of 1 or 3 image channels: a ``ValueError`` otherwise). ``None`` (default): every valid point
+            is used. ``docs/anchors.md`` has the measurements.
 
     Shape:
         - image: :math:`(B, 3, H, W)` in ``[0, 1]``
@@ -184,6 +185,11 @@ class OASISDC(nn.Module):
             raise ValueError(
                 f"refiner.feature_channels ({refiner.feature_channels}) must equal the head's feature channels "
                 f"(head.out_channels = {head.out_channels})."
+            )
+        if anchor_filter is not None and anchor_filter.use_image and head.in_image_channels not in (1, 3):
+            raise ValueError(
+                f"anchor_filter's image cue reads an RGB or grey image, but the head takes "
+                f"{head.in_image_channels} image channels: give TrustedAnchors(use_image=False)."
             )
         self.prior = prior
         head.check_values = False  # forward checks the inputs once, here

@@ -624,7 +624,8 @@ def test_image_cue_batched_typed_and_without_host_reads():
 def test_image_cue_errors_name_the_argument():
     s = _random_sparse(0)
     with pytest.raises(ValueError, match=r"image must have shape \(1, 3, 14, 18\) \(or one channel\) like sparse, "
-                                         r"got \(1, 3, 14, 17\)"):  # fmt: skip
+                                         r"got \(1, 3, 14, 17\); without the image cue: image=None or "
+                                         r"use_image=False"):  # fmt: skip
         trusted_anchors(s, image=torch.rand(1, 3, 14, 17))
     with pytest.raises(ValueError, match=r"image must have shape .*, got \(1, 2, 14, 18\)"):
         trusted_anchors(s, image=torch.rand(1, 2, 14, 18))
@@ -647,3 +648,34 @@ def test_module_passes_the_image_only_with_use_image():
     assert torch.equal(off(sparse, image=above), trusted_anchors(sparse, intrinsics=K))
     assert torch.equal(on(sparse), off(sparse))
     assert "use_image=True" in repr(on) and "use_image=False" in repr(off)
+
+
+def test_model_with_a_non_rgb_head_needs_the_filter_without_the_image():
+    from lightning_app.module import OASISLitModule
+    from oasis_modules import ResidualHead
+
+    with pytest.raises(ValueError, match=r"anchor_filter's image cue reads an RGB or grey image, but the head takes 4 "
+                                         r"image channels: give TrustedAnchors\(use_image=False\)"):  # fmt: skip
+        OASISDC(head=ResidualHead(4, d_max=80.0), anchor_filter=TrustedAnchors(intrinsics=K_SCENE))
+    depth, sparse = _scene()
+    model = OASISDC(head=ResidualHead(4, d_max=80.0), anchor_filter=TrustedAnchors(intrinsics=K_SCENE, use_image=False))
+    assert torch.isfinite(model(torch.rand(1, 4, 24, 32), sparse, 1 / depth).depth).all()
+    module = OASISLitModule(model=OASISDC(head=ResidualHead(4, d_max=80.0)), anchor_filter=True)
+    assert not module.model.anchor_filter.use_image  # the Lightning option picks the rule the head can feed
+    assert OASISLitModule(d_max=80.0, anchor_filter=True).model.anchor_filter.use_image
+
+
+def test_image_cue_copies_no_host_data(monkeypatch):
+    """The cue builds no tensor from Python data (on CUDA a host-to-device copy, which a CUDA graph cannot capture)."""
+    sparse, image = _wall_over_plate(5)
+    want = trusted_anchors(sparse, intrinsics=_k(F_KITTI, 4.0, 4.0), image=image)
+    K = _k(F_KITTI, 4.0, 4.0)
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a tensor made from host data")
+
+    for name in ("tensor", "as_tensor", "from_numpy"):
+        monkeypatch.setattr(torch, name, refuse)
+    assert torch.equal(trusted_anchors(sparse, image=image, intrinsics=K), want)
+    batch = trusted_anchors(sparse.expand(4, 1, 9, 9), image=image.expand(4, 3, 9, 9), intrinsics=K)
+    assert torch.equal(batch[:1], want)
