@@ -2,8 +2,8 @@
 
 Where the geometric votes of :func:`~oasis_modules.trusted_anchors` would drop a point, the image decides which
 surface the camera sees at its pixel: the colour there against the background's, read just past the see-through
-band, and against the mean colour of the nearer voters. Everything here is a tensor operation on the input's device
-with Python constants: no host read and no host-to-device copy, so it stays capturable in a CUDA graph.
+band, and against the mean colour of the nearer voters. Everything here is a tensor operation with Python constants:
+given an image on the map's device, no host read and no host-to-device copy, so it stays capturable in a CUDA graph.
 """
 
 from __future__ import annotations
