@@ -61,8 +61,9 @@ class NYUArgs(TypedDict, total=False):
 
     num_samples: int
     seed: int | None
-    center_crop: bool
+    center_crop: bool | None
     split_file: str | None
+    resolution: str
 
 
 class FolderArgs(TypedDict, total=False):

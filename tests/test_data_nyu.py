@@ -82,6 +82,24 @@ def test_h5_layout_resize_crop_and_intrinsics(tmp_path):
     assert np.allclose(NYU_INTRINSICS, NYU_K)
 
 
+def test_the_papers_resolution_keeps_the_frames_as_stored(tmp_path):
+    write_h5_layout(tmp_path)
+    s = NYUv2DepthCompletion(tmp_path, "train", resolution="480x640")[1]
+    rgb, depth = frame(1)
+    assert s["image"].shape == (3, 480, 640) and s["gt"].shape == (1, 480, 640)
+    assert torch.equal(s["gt"][0], torch.from_numpy(depth))  # no resize, no crop
+    assert torch.equal(s["image"], torch.from_numpy(rgb).permute(2, 0, 1).float() / 255)
+    np.testing.assert_allclose(s["K"].numpy(), NYU_INTRINSICS, rtol=1e-6)  # the toolbox's camera as it is
+    mask = s["sparse"] > 0
+    assert int(mask.sum()) == 500 and torch.equal(s["sparse"][mask], s["gt"][mask])
+    assert "resolution='480x640'" in repr(NYUv2DepthCompletion(tmp_path, "train", resolution="480x640"))
+    assert NYUv2DepthCompletion(tmp_path, "train", center_crop=None)[1]["gt"].shape == (1, 228, 304)  # the default
+    with pytest.raises(ValueError, match=r"resolution must be one of \('240x320', '480x640'\), got '640x480'"):
+        NYUv2DepthCompletion(tmp_path, "train", resolution="640x480")
+    with pytest.raises(ValueError, match="center_crop crops the 240x320 frames to 228x304; resolution='480x640'"):
+        NYUv2DepthCompletion(tmp_path, "train", resolution="480x640", center_crop=True)
+
+
 def test_val_and_test_are_the_official_folder(tmp_path):
     write_h5_layout(tmp_path)
     val, test = NYUv2DepthCompletion(tmp_path, "val"), NYUv2DepthCompletion(tmp_path, "test")

@@ -27,7 +27,14 @@ from oasis_modules.data.lidar import (
     lidar_elevations,
     subsample_lidar_lines,
 )
-from oasis_modules.data.nyu import NYU_INTRINSICS, NYU_SPLITS, NYUv2DepthCompletion, read_nyu_splits, sample_sparse
+from oasis_modules.data.nyu import (
+    NYU_INTRINSICS,
+    NYU_RESOLUTIONS,
+    NYU_SPLITS,
+    NYUv2DepthCompletion,
+    read_nyu_splits,
+    sample_sparse,
+)
 
 __all__ = [
     "HDL64E_BLOCK_BOUNDARY",
@@ -39,6 +46,7 @@ __all__ = [
     "NYU_CROP",
     "NYU_INTRINSICS",
     "NYU_SIZE",
+    "NYU_RESOLUTIONS",
     "NYU_SPLITS",
     "VELODYNE_TO_CAMERA_AXES",
     "DepthCompletionDataset",

@@ -14,9 +14,19 @@ from oasis_modules.data._io import _check_not_empty, _file_error, check_dir, che
 from oasis_modules.data.crop import NYU_CROP, NYU_SIZE
 from oasis_modules.mde.errors import MissingDependencyError
 
-__all__ = ["NYU_INTRINSICS", "NYU_SPLITS", "NYUv2DepthCompletion", "read_nyu_splits", "sample_sparse"]
+__all__ = [
+    "NYU_INTRINSICS",
+    "NYU_RESOLUTIONS",
+    "NYU_SPLITS",
+    "NYUv2DepthCompletion",
+    "read_nyu_splits",
+    "sample_sparse",
+]
 
 NYU_SPLITS = ("train", "val", "test")
+NYU_RESOLUTIONS = ("240x320", "480x640")
+"""Rows x columns the frames are scored at: the depth-completion community's 240x320 (centre-cropped to 228x304 by
+default), or the labelled set's own 480x640, the paper's "640x480 resolution" (width x height)."""
 NYU_INTRINSICS = np.array([[518.8579, 0.0, 325.5825], [0.0, 519.4696, 253.7362], [0.0, 0.0, 1.0]])
 """The NYU Depth v2 RGB camera at 640x480 (the toolbox's ``camera_params.m``)."""
 
@@ -185,22 +195,24 @@ class NYUv2DepthCompletion(DepthCompletionDataset):
       with ``rgb`` (3, 480, 640) uint8 and ``depth`` (480, 640) float metres); ``"test"`` is ``"val"`` (the 654
       official test frames). Keys are paths without suffix (``train/<scene>/<frame>``), sequences the scene folders.
 
-    Each frame is resized to 240x320: the image by area averaging (``cv2.INTER_AREA``), the depth by nearest
-    neighbour (every second row and column from the first: no depth is interpolated), ``K`` accordingly; then, with
-    ``center_crop``, cropped to the central 228x304. This is the depth-completion community's NYUv2 protocol, and
-    **not the paper's words**: the paper writes that it adopts "the standard labeled subset at 640x480 resolution"
-    (our reading: the data it starts from; it gives no resize or crop). Scores at 228x304 and at 640x480 differ, so
-    compare with the paper's NYUv2 table knowing this. The sparse input is ``num_samples`` valid pixels of the result,
-    drawn uniformly without replacement (:func:`sample_sparse`) by a ``torch.Generator`` seeded with a
-    32-bit BLAKE2b hash of ``f"{seed}/{key}"``, so every run, worker and epoch scores the same points; ``seed=None``
-    draws new points on every read.
+    By default (``resolution="240x320"``) each frame is resized to 240x320: the image by area averaging
+    (``cv2.INTER_AREA``), the depth by nearest neighbour (every second row and column from the first: no depth is
+    interpolated), ``K`` accordingly; then, with ``center_crop``, cropped to the central 228x304. This is the
+    depth-completion community's NYUv2 protocol, and **not the paper's words**: the paper writes that it adopts "the
+    standard labeled subset at 640x480 resolution" (it gives no resize or crop). ``resolution="480x640"`` keeps the
+    frames as the labelled set stores them, the paper's words read literally: no resize, no crop, the toolbox's ``K``.
+    Scores at the two resolutions differ, so compare with the paper's NYUv2 table at the one it used. The sparse input
+    is ``num_samples`` valid pixels of the result, drawn uniformly without replacement (:func:`sample_sparse`) by a
+    ``torch.Generator`` seeded with a 32-bit BLAKE2b hash of ``f"{seed}/{key}"``, so every run, worker and epoch scores
+    the same points; ``seed=None`` draws new points on every read.
 
     Args:
         root: the ``.mat`` file, a folder holding it, or the root of the ``.h5`` layout.
         split: ``"train"``, ``"val"`` or ``"test"``.
         num_samples: sparse points per frame.
         seed: seed of the sparse points, ``None`` for fresh draws.
-        center_crop: crop the resized frames to 228x304.
+        center_crop: crop the 240x320 frames to 228x304 (``None``, the default: at 240x320 only).
+        resolution: ``"240x320"`` (resize, the community's protocol) or ``"480x640"`` (the frames as stored).
         split_file: ``splits.mat`` for the ``.mat`` layout.
         relative: a relative-map source; a folder of maps is looked up by ``key``.
         relative_space: the space of ``relative``.
@@ -231,12 +243,24 @@ class NYUv2DepthCompletion(DepthCompletionDataset):
         *,
         num_samples: int = 500,
         seed: int | None = 0,
-        center_crop: bool = True,
+        center_crop: bool | None = None,
         split_file: str | os.PathLike | None = None,
         relative: object = None,
         relative_space: str | None = None,
+        resolution: str = "240x320",
     ) -> None:
+        if resolution not in NYU_RESOLUTIONS:
+            raise ValueError(f"resolution must be one of {NYU_RESOLUTIONS}, got {resolution!r}.")
+        full = resolution == "480x640"
+        if center_crop is None:
+            center_crop = not full
+        elif full and center_crop:
+            raise ValueError("center_crop crops the 240x320 frames to 228x304; resolution='480x640' scores the whole "
+                             "frame: leave center_crop unset or False.")  # fmt: skip
         super().__init__(relative, relative_space, NYU_CROP if center_crop else None, "center")
+        self.resolution = resolution
+        if full:
+            self.resize_to = None
         if split not in NYU_SPLITS:
             raise ValueError(f"split must be one of {NYU_SPLITS}, got {split!r}.")
         if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
@@ -353,4 +377,4 @@ class NYUv2DepthCompletion(DepthCompletionDataset):
 
     def _describe(self) -> list[str]:
         return [f"root={str(self.root)!r}", f"split={self.split!r}", f"layout={self.layout!r}",
-                f"num_samples={self.num_samples}", f"seed={self.seed}"]  # fmt: skip
+                f"num_samples={self.num_samples}", f"seed={self.seed}", f"resolution={self.resolution!r}"]  # fmt: skip
