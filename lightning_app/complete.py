@@ -329,6 +329,11 @@ def complete_main(argv: list[str]) -> int:
             p.error(f"--space {args.space} contradicts the model's output, which is {space}")
     if relative is not None and relative.shape[-2:] != image.shape[-2:]:
         p.error(f"the relative map is {tuple(relative.shape[-2:])} but the image is {tuple(image.shape[-2:])} (H, W)")
+    points = f"{int((sparse > 0).sum())} sparse points"
+    if anchor_filter:  # filter once, here, to count what it drops: the method then runs on the filtered map
+        keep = anchor_filter(sparse, image=image)
+        points += f", {int(((sparse > 0) & ~keep).sum())} dropped as seen through foreground edges"
+        sparse, anchor_filter = torch.where(keep, sparse, torch.zeros_like(sparse)), False
     depth = complete_frame(
         image,
         sparse,
@@ -350,9 +355,5 @@ def complete_main(argv: list[str]) -> int:
     mode = "OASIS-DC checkpoint" if args.checkpoint else "training-free Poisson prior"
     if args.method != "prior":
         mode = f"training-free {fills[args.method]} fill, no monocular map"
-    points = f"{int((sparse > 0).sum())} sparse points"
-    if anchor_filter:
-        dropped = int(((sparse > 0) & ~anchor_filter(sparse, image=image)).sum())
-        points += f", {dropped} dropped as seen through foreground edges"
     print(f"wrote {args.out} and {preview} ({mode}, {points})")
     return 0

@@ -261,8 +261,9 @@ class OASISLitModule(pl.LightningModule):
             model = build_model(model_spec) if model_spec is not None else OASISDC(d_max=d_max)
         if anchor_filter and model.anchor_filter is None:
             from oasis_modules import TrustedAnchors
+            from oasis_modules._image_cue import IMAGE_CHANNELS
 
-            model.anchor_filter = TrustedAnchors(use_image=model.head.in_image_channels in (1, 3))
+            model.anchor_filter = TrustedAnchors(use_image=model.head.in_image_channels in IMAGE_CHANNELS)
         self.save_hyperparameters(ignore=["model", "model_spec"])
         self.hparams["model_spec"] = model_spec_of(model)
         self.model = model

@@ -10,6 +10,9 @@ from __future__ import annotations
 
 import torch
 
+IMAGE_CHANNELS = (1, 3)
+"""The images the cue reads: grey or RGB."""
+
 _COLOUR_BLUR = 3
 """The image cue's box filter, pixels: the area a return hit (the beam's 2 mrad are 1.4 px at 721.5 px)."""
 
@@ -23,7 +26,7 @@ def _check_image(image: object, sparse: torch.Tensor) -> torch.Tensor:
         kind = f"a {image.dtype} tensor" if isinstance(image, torch.Tensor) else type(image).__name__
         raise TypeError(f"image must be a floating (B, 3, H, W) tensor in [0, 1] (or None), got {kind}.")
     b, _, h, w = sparse.shape
-    if image.ndim != 4 or image.shape[1] not in (1, 3) or tuple(image.shape[-2:]) != (h, w) or image.shape[0] != b:
+    if image.ndim != 4 or image.shape[1] not in IMAGE_CHANNELS or tuple(image.shape) != (b, image.shape[1], h, w):
         raise ValueError(f"image must have shape ({b}, 3, {h}, {w}) (or one channel) like sparse, got "
                          f"{tuple(image.shape)}; without the image cue: image=None or use_image=False.")  # fmt: skip
     return image

@@ -10,6 +10,7 @@ from torch import nn
 
 from oasis_modules import _checks as chk
 from oasis_modules import poisson as _poisson
+from oasis_modules._image_cue import IMAGE_CHANNELS
 from oasis_modules.alignment import MIN_DEPTH
 from oasis_modules.anchors import TrustedAnchors
 from oasis_modules.hyperbolic import _no_autocast
@@ -186,7 +187,7 @@ class OASISDC(nn.Module):
                 f"refiner.feature_channels ({refiner.feature_channels}) must equal the head's feature channels "
                 f"(head.out_channels = {head.out_channels})."
             )
-        if anchor_filter is not None and anchor_filter.use_image and head.in_image_channels not in (1, 3):
+        if anchor_filter is not None and anchor_filter.use_image and head.in_image_channels not in IMAGE_CHANNELS:
             raise ValueError(
                 f"anchor_filter's image cue reads an RGB or grey image, but the head takes "
                 f"{head.in_image_channels} image channels: give TrustedAnchors(use_image=False)."

@@ -420,6 +420,14 @@ def test_cli_complete_option(tmp_path, capsys):
     args = ["--image", str(root / "rgb/a.png"), "--sparse", str(root / "sparse/a.png"), "--relative", str(rel)]
     assert complete_main([*args, "--out", str(tmp_path / "o.png"), "--anchor-filter", "on"]) == 0
     assert "dropped as seen through foreground edges" in capsys.readouterr().out
+    from lightning_app.complete import _read_image, _read_sparse, complete_frame
+    from oasis_modules.data._io import read_depth
+
+    image, sparse = _read_image(root / "rgb/a.png"), _read_sparse(root / "sparse/a.png", 256.0)
+    relative = torch.from_numpy(np.load(rel)).float()[None, None]
+    inside = complete_frame(image, sparse, relative, anchor_filter=TrustedAnchors())  # the filter within the method
+    written = torch.from_numpy(read_depth(tmp_path / "o.png", 256.0))
+    assert (written - inside[0, 0]).abs().max() <= 1 / 256  # the CLI's own filtered map gives the same depth
     offset = ["--lidar-offset", "0.06", "-0.08", "-0.27"]
     assert complete_main([*args, "--out", str(tmp_path / "g.png"), "--anchor-filter", "geometry", *offset]) == 0
     assert "dropped as seen through foreground edges" in capsys.readouterr().out
