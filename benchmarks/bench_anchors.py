@@ -220,17 +220,15 @@ def _colour(
 
 def _image_rule(t: dict, window, min_parallax: float, min_votes: int, variant: str) -> torch.Tensor:
     """The library's image cue, with the constants of ``IMAGE_VARIANTS[variant]`` set for the call."""
+    import contextlib
+    from unittest import mock
+
     import oasis_modules._image_cue as cue
 
-    saved = {k: getattr(cue, k) for k in IMAGE_VARIANTS[variant]}
-    try:
-        for k, v in IMAGE_VARIANTS[variant].items():
-            setattr(cue, k, v)
+    changed = IMAGE_VARIANTS[variant]
+    with mock.patch.multiple(cue, **changed) if changed else contextlib.nullcontext():
         return trusted_anchors(t["sparse"], window=window, min_parallax=min_parallax, min_votes=min_votes,
                                intrinsics=t.get("K"), image=t["image"])  # fmt: skip
-    finally:
-        for k, v in saved.items():
-            setattr(cue, k, v)
 
 
 def _rule(t: dict, window, min_parallax: float, min_votes: int, variant: str | None) -> torch.Tensor:
