@@ -42,7 +42,7 @@ import torch
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from lightning_app.evaluate import CLASSICAL_METHODS, evaluate_dataset, method_table  # noqa: E402
+from lightning_app.evaluation import CLASSICAL_METHODS, evaluate_dataset, method_table  # noqa: E402
 from lightning_app.recipe import finetune, recipe_steps  # noqa: E402
 from lightning_app.writer import atomic_write  # noqa: E402
 from oasis_modules import OASISDC, ResidualHead  # noqa: E402

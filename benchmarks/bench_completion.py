@@ -26,7 +26,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from lightning_app.evaluate import evaluate_dataset, method_table  # noqa: E402
+from lightning_app.evaluation import evaluate_dataset, method_table  # noqa: E402
 from lightning_app.recipe import finetune  # noqa: E402
 from oasis_modules.synthetic import SyntheticDepthCompletion  # noqa: E402
 

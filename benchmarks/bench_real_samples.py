@@ -10,8 +10,9 @@ simulated (no network can run here) by :func:`oasis_modules.synthetic.surrogate_
   monocular map with the scene's true structure would give, not a method result.
 
 Methods: nearest-neighbour fill, Laplace interpolation, morphological fill, the aligned monocular map, the Poisson
-prior (all from :func:`lightning_app.evaluate.method_table`, scored by :func:`lightning_app.evaluate.evaluate_dataset`:
-the KITTI devkit convention, per image then averaged, in metres). No training: the learned rows are not here.
+prior (all from :func:`lightning_app.evaluation.method_table`, scored by
+:func:`lightning_app.evaluation.evaluate_dataset`: the KITTI devkit convention, per image then averaged, in metres).
+No training: the learned rows are not here.
 
 Run: ``OMP_NUM_THREADS=1 python benchmarks/bench_real_samples.py`` (about a minute on one core); it prints a Markdown
 table for docs/results.md, or a note when ``../shared/data`` is absent.
@@ -32,7 +33,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from real_samples import SHARED, real_tasks  # noqa: E402
 
-from lightning_app.evaluate import evaluate_dataset, method_table  # noqa: E402
+from lightning_app.evaluation import evaluate_dataset, method_table  # noqa: E402
 
 ORACLE = " [oracle structure, upper bound]"
 MAP_METHODS = ("aligned monocular map", "Poisson prior (training-free)")

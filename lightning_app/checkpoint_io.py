@@ -7,7 +7,7 @@ full disk leaves a truncated ``last.ckpt`` or ``step=N.ckpt`` under a valid name
 and ``os.replace``-s it onto the name: a reader sees the old file or the new one, never part of one. A save also
 removes the temporary files a killed run (``kill -9``) left in that folder, as the map writers do
 (:mod:`oasis_modules.mde.maps_io`: only ``.<name>.<8 characters>.tmp`` regular files older than an hour). The
-OASIS-DC command line (:mod:`lightning_app.train_cli`) and the fine-tuning recipe (:mod:`lightning_app.recipe`) use
+OASIS-DC command line (:mod:`lightning_app.commands.train`) and the fine-tuning recipe (:mod:`lightning_app.recipe`) use
 it for every run.
 """
 
@@ -149,3 +149,99 @@ class AtomicCheckpointIO(TorchCheckpointIO):
             message = f"could not save the checkpoint {str(dest)!r} ({reason}); the file under that name is unchanged"
             raise OSError(cause.errno, message) from err
         _fsync_folder(dest.parent)
+
+
+_FOUND_BY_LIGHTNING = ("last", "best", "hpc")  # names Lightning resolves itself, not files
+_LIGHTNING_KEYS = ("pytorch-lightning_version", "state_dict")
+_DEPTH_ANYTHING_PREFIXES = ("pretrained.", "depth_head.", "backbone.embeddings.")  # official and transformers layouts
+_DEPTH_ANYTHING_TIP = (
+    "Depth Anything V2 weights go to `oasis-dc precompute-mde --weights` (its maps then to --data.relative) or "
+    "`oasis-dc convert-weights`"
+)
+
+
+def _what_it_is(ckpt: Any) -> str | None:
+    """``None`` for a Lightning checkpoint of ``OASISLitModule``, else what ``ckpt`` is, for the error message."""
+    import torch
+
+    if not isinstance(ckpt, dict):
+        return f"a pickled {type(ckpt).__name__}, not a checkpoint of `oasis-dc fit`"
+    hparams = ckpt.get("hyper_parameters")
+    has_spec = isinstance(hparams, dict) and isinstance(hparams.get("model_spec"), dict)
+    missing = [k for k in _LIGHTNING_KEYS if k not in ckpt]
+    if not missing:
+        if has_spec:
+            return None
+        return (
+            "a Lightning checkpoint of another model (no 'model_spec' in its hyper_parameters), not of `oasis-dc fit`"
+        )
+    tensors = sum(isinstance(v, torch.Tensor) for v in ckpt.values())
+    if ckpt and tensors == len(ckpt):
+        layout = any(str(k).startswith(_DEPTH_ANYTHING_PREFIXES) for k in ckpt)
+        kind = " in the layout of Depth Anything V2 weights" if layout else ""
+        lacking = ", ".join(map(repr, missing))
+        return (
+            f"a state dict of {tensors} tensor{'s' * (tensors != 1)}{kind}, without Lightning's keys ({lacking}): not "
+            f"a checkpoint of `oasis-dc fit`; {_DEPTH_ANYTHING_TIP}"
+        )
+    keys = sorted(map(str, ckpt))
+    shown = ", ".join(map(repr, keys[:5])) + (", ..." if len(keys) > 5 else "")
+    if has_spec:
+        return (
+            f"OASIS-DC weights without Lightning's keys ({', '.join(map(repr, missing))}), so not saved by `oasis-dc "
+            "fit`'s Trainer: `oasis-dc complete --checkpoint` and `evaluate` read it, --ckpt_path cannot resume from it"
+        )
+    return (
+        f"a dict of {len(keys)} entries ({shown or 'empty'}) without Lightning's keys: no checkpoint of `oasis-dc fit`"
+    )
+
+
+def check_ckpt_path(value: str | os.PathLike | None) -> None:
+    """Refuse a ``--ckpt_path`` that is not a checkpoint of ``oasis-dc fit``, before any Trainer is built.
+
+    Lightning would read it only once the Trainer runs (so after a ``version_N`` folder was made) and report a
+    Depth Anything state dict as ``KeyError: 'pytorch-lightning_version'``, and a corrupt file with torch's advice to
+    load it unsafely. This reads the file as :func:`~lightning_app.module.load_checkpoint` does (weights only, sizes
+    checked first), says what it is when it is not a checkpoint of ``oasis-dc fit``, and runs the checks of
+    ``load_checkpoint`` on that same read (its weights fit this ``oasis-dc``). ``None`` and the names Lightning
+    resolves itself (``last``, ``best``, ``hpc``, ``registry...``, a URL) pass unchecked.
+
+    Args:
+        value: the ``--ckpt_path`` of ``fit``, ``validate``, ``test`` or ``predict``.
+
+    Raises:
+        FileNotFoundError: if ``value`` names no file.
+        ValueError: if the file is not a readable PyTorch checkpoint, not a Lightning checkpoint of
+            ``OASISLitModule`` (a Depth Anything V2 state dict, say), or its weights do not fit; the message names
+            ``--ckpt_path`` and the file.
+
+    """
+    if value is None or os.fspath(value) == "":
+        return
+    text = os.fspath(value)
+    path = Path(text)
+    if not path.exists() and (text in _FOUND_BY_LIGHTNING or text.startswith("registry") or "://" in text):
+        return
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"--ckpt_path {text!r} does not exist or is not a file; expected a checkpoint of `oasis-dc fit` "
+            "(<trainer.default_root_dir>/lightning_logs/version_N/checkpoints/last.ckpt)."
+        )
+    if path.stat().st_size == 0:
+        raise ValueError(
+            f"--ckpt_path {text!r} is an empty file (0 bytes: an interrupted copy or save?); expected a checkpoint of "
+            "`oasis-dc fit`."
+        )
+    from lightning_app.module import _check_read, _read_checkpoint
+
+    try:  # the reader of load_checkpoint: never torch's weights_only=False advice, never code from the file
+        ckpt, source = _read_checkpoint(path)
+    except ValueError as err:  # CheckpointError: too large, unreadable or a pickle asking for code; names the file
+        raise ValueError(f"--ckpt_path: {err}; expected a checkpoint of `oasis-dc fit`.") from None
+    what = _what_it_is(ckpt)
+    if what is not None:
+        raise ValueError(f"--ckpt_path {text!r} is {what}.")
+    try:
+        _check_read(ckpt, source)  # load_checkpoint's checks on the same read: the weights fit this oasis-dc
+    except ValueError as err:
+        raise ValueError(f"--ckpt_path: {err}") from None

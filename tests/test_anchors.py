@@ -412,7 +412,7 @@ def test_dataset_pipeline(tmp_path):
 
 
 def test_cli_complete_option(tmp_path, capsys):
-    from lightning_app.complete import complete_main
+    from lightning_app.commands.complete import complete_main
 
     root = _folder(tmp_path)
     rel = tmp_path / "rel.npy"
@@ -420,7 +420,7 @@ def test_cli_complete_option(tmp_path, capsys):
     args = ["--image", str(root / "rgb/a.png"), "--sparse", str(root / "sparse/a.png"), "--relative", str(rel)]
     assert complete_main([*args, "--out", str(tmp_path / "o.png"), "--anchor-filter", "on"]) == 0
     assert "dropped as seen through foreground edges" in capsys.readouterr().out
-    from lightning_app.complete import _read_image, _read_sparse, complete_frame
+    from lightning_app.commands.complete import _read_image, _read_sparse, complete_frame
     from oasis_modules.data._io import read_depth
 
     image, sparse = _read_image(root / "rgb/a.png"), _read_sparse(root / "sparse/a.png", 256.0)

@@ -4,7 +4,7 @@ import sys
 import cv2
 import pytest
 
-from lightning_app.cli import main
+from lightning_app.commands.cli import main
 
 
 def test_demo_fast_runs_end_to_end(capsys, tmp_path):
@@ -22,12 +22,12 @@ def test_demo_fast_runs_end_to_end(capsys, tmp_path):
 def test_help_and_unknown_command(capsys):
     assert main(["--help"]) == 0
     assert "demo" in capsys.readouterr().out
-    proc = subprocess.run([sys.executable, "-m", "lightning_app.cli", "nope"], capture_output=True, text=True)
+    proc = subprocess.run([sys.executable, "-m", "lightning_app.commands.cli", "nope"], capture_output=True, text=True)
     assert proc.returncode == 2 and "unknown command" in proc.stderr
 
 
 def test_version_overview_and_typo_tip(capsys):
-    from lightning_app.cli import _COMMANDS, main
+    from lightning_app.commands.cli import _COMMANDS, main
     from oasis_modules import __version__
 
     assert main(["--version"]) == 0 and capsys.readouterr().out.strip() == f"oasis-dc {__version__}"
@@ -55,7 +55,7 @@ def _python(code: str, env: dict | None = None) -> subprocess.CompletedProcess:
 _RUN_MAIN = """
 import sys
 {before}
-from lightning_app.cli import main
+from lightning_app.commands.cli import main
 try:
     code = main({argv!r})
 except SystemExit as exit_:
@@ -80,7 +80,7 @@ def test_help_and_version_do_not_import_torch(argv):
 def test_version_comes_from_the_installed_metadata_and_falls_back_to_the_source(monkeypatch):
     import importlib.metadata
 
-    from lightning_app import cli
+    from lightning_app.commands import cli
     from oasis_modules import __version__
 
     assert cli._version() == importlib.metadata.version("oasis-dc") == __version__
@@ -106,7 +106,7 @@ def test_a_missing_extra_is_one_line_naming_it_and_exit_2(tmp_path):
 
 
 def test_only_an_import_error_that_names_an_extra_is_a_user_error(monkeypatch, capsys):
-    from lightning_app import cli
+    from lightning_app.commands import cli
     from oasis_modules.mde import MissingDependencyError
 
     def extra(argv):
@@ -152,7 +152,7 @@ def test_help_shows_the_defaults(capsys):
 
 
 def test_a_missing_dependency_error_is_a_set_up_error_without_string_matching(monkeypatch, capsys):
-    from lightning_app import cli
+    from lightning_app.commands import cli
     from oasis_modules.mde import MissingDependencyError
 
     def missing(argv):
@@ -169,7 +169,7 @@ def test_a_missing_dependency_error_is_a_set_up_error_without_string_matching(mo
 def test_a_warning_prints_as_one_clean_line_and_the_handler_is_restored(monkeypatch, capsys):
     import warnings
 
-    from lightning_app import cli
+    from lightning_app.commands import cli
 
     def warns(argv):
         message = "'x.pth' holds a metric model, but kind='relative' was asked; pass kind='metric'"
@@ -188,7 +188,7 @@ def test_a_warning_prints_as_one_clean_line_and_the_handler_is_restored(monkeypa
 
 
 def test_cli_names_writes_the_loader_arguments_as_options():
-    from lightning_app.cli import cli_names
+    from lightning_app.commands._args import cli_names
 
     text = "max_depth applies to kind='metric' only; kind='relative' got max_depth=5.0."
     assert (
@@ -208,7 +208,7 @@ def test_cli_names_writes_the_loader_arguments_as_options():
 def test_lightning_misconfiguration_is_a_user_error_in_one_line(monkeypatch, capsys):
     from lightning.fabric.utilities.exceptions import MisconfigurationException
 
-    from lightning_app import cli
+    from lightning_app.commands import cli
 
     def refused(argv):
         raise MisconfigurationException("`max_steps` must be a non-negative integer or -1. You passed -5.")
@@ -233,7 +233,7 @@ def test_fit_with_a_negative_max_steps_is_one_line_exit_2(tmp_path):
 def test_a_full_disk_is_a_user_error_in_one_line(monkeypatch, capsys, code):
     import errno
 
-    from lightning_app import cli
+    from lightning_app.commands import cli
 
     def full(argv):
         raise OSError(getattr(errno, code), "could not save the checkpoint 'last.ckpt': No space left on device")
@@ -247,7 +247,7 @@ def test_a_full_disk_is_a_user_error_in_one_line(monkeypatch, capsys, code):
 def test_other_exceptions_keep_their_traceback(monkeypatch):
     import errno
 
-    from lightning_app import cli
+    from lightning_app.commands import cli
 
     def bug(argv):
         raise OSError(errno.EIO, "input/output error")

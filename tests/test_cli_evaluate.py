@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import torch
 
-from lightning_app.cli import main
-from lightning_app.evaluate import CLASSICAL_METHODS
+from lightning_app.commands.cli import main
+from lightning_app.evaluation import CLASSICAL_METHODS
 from oasis_modules.baselines import laplace_fill, morphological_fill, nearest_fill
 from oasis_modules.data.crop import KITTI_CROP, crop_window
 
@@ -378,7 +378,7 @@ def test_complete_names_out_not_the_hidden_temporary_when_the_write_fails(tmp_pa
 
 
 def test_complete_refuses_a_non_finite_result_and_writes_nothing(tmp_path, capsys, monkeypatch):
-    import lightning_app.complete as complete
+    import lightning_app.commands.complete as complete
 
     def nan_model(image, sparse, relative, **kwargs):  # what a checkpoint with NaN weights gives
         return torch.full_like(sparse, float("nan"))
@@ -429,7 +429,7 @@ def test_a_constant_relative_map_suggests_the_commands_own_option(tmp_path, caps
 
 
 def test_complete_refuses_to_overwrite_an_existing_preview_without_overwrite(tmp_path, capsys, monkeypatch):
-    import lightning_app.complete as complete
+    import lightning_app.commands.complete as complete
 
     def no_work(*args, **kwargs):  # the refusal comes before any work
         raise AssertionError("complete_frame ran")

@@ -12,8 +12,9 @@ import pytest
 import yaml
 from lightning.pytorch.callbacks import ModelCheckpoint
 
-from lightning_app.cli import main
-from lightning_app.train_cli import CONFIG_DIR, MetricsProgressBar, checkpoint_summary
+from lightning_app.callbacks import MetricsProgressBar, checkpoint_summary
+from lightning_app.commands._args import CONFIG_DIR
+from lightning_app.commands.cli import main
 
 TINY = "--data.dataset_args={kind: street, height: 48, width: 160, size: 12}"
 NO_BAR = ["--trainer.enable_progress_bar=false", "--trainer.enable_model_summary=false"]

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from lightning_app.cli import main
+from lightning_app.commands.cli import main
 from lightning_app.data_paths import check_data_paths, stages_read
 
 QUIET = ["--trainer.enable_progress_bar=false", "--trainer.enable_model_summary=false", "--trainer.logger=false"]

@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from lightning_app import demo
-from lightning_app.writer import _MISSING_BGR, colorize_depth
+from lightning_app.commands import demo
+from lightning_app.figures import MISSING_BGR, colorize_depth
 from oasis_modules.synthetic import SyntheticDepthCompletion
 
 H, W = 48, 160  # the --fast scenes
@@ -53,11 +53,11 @@ def test_colorize_depth_stacks_a_colour_bar_in_metres_under_the_map():
 
 def test_missing_pixels_are_neutral_grey_not_black():
     preview = colorize_depth(_depth_map(), 80.0, colorbar=False)
-    assert tuple(preview[0, 0]) == _MISSING_BGR != (0, 0, 0) and tuple(preview[20, 20]) == _MISSING_BGR
+    assert tuple(preview[0, 0]) == MISSING_BGR != (0, 0, 0) and tuple(preview[20, 20]) == MISSING_BGR
     for colormap in (cv2.COLORMAP_TURBO, cv2.COLORMAP_INFERNO):  # the depth and the error colours never give it
         lut = cv2.applyColorMap(np.arange(256, dtype=np.uint8)[None], colormap)[0].astype(int)
-        assert np.abs(lut - np.array(_MISSING_BGR)).max(axis=1).min() > 20
-    assert tuple(colorize_depth(np.full((4, 4), 80.0), 80.0, colorbar=False)[0, 0]) != _MISSING_BGR
+        assert np.abs(lut - np.array(MISSING_BGR)).max(axis=1).min() > 20
+    assert tuple(colorize_depth(np.full((4, 4), 80.0), 80.0, colorbar=False)[0, 0]) != MISSING_BGR
 
 
 def test_demo_figure_has_a_ground_truth_panel_rmse_titles_and_colour_bars(fast_run):
@@ -67,7 +67,7 @@ def test_demo_figure_has_a_ground_truth_panel_rmse_titles_and_colour_bars(fast_r
     titles = text.split("figure, frame")[1].splitlines()[0].split(" | ")
     assert len(titles) == 8 and "ground truth (simulated)" in titles
     gt = SyntheticDepthCompletion("street", "test", 2, height=H, width=W, seed=0)[0]["gt"][0].numpy()
-    grey = (figure == _MISSING_BGR).all(axis=2)
+    grey = (figure == MISSING_BGR).all(axis=2)
     below_title = np.arange(H)[:, None] >= 24  # the titles' anti-aliased text has greys too
     gt_grey, prior_grey = grey[H : 2 * H, W : 2 * W], grey[2 * H : 3 * H, :W]  # row 2 right, row 3 left
     assert np.array_equal(gt_grey & below_title, (gt <= 0) & below_title) and (gt_grey & (gt <= 0)).sum() > 100
@@ -127,7 +127,7 @@ def test_demo_output_is_free_of_the_trainers_chatter(tmp_path):
 
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     run = subprocess.run(
-        [sys.executable, "-m", "lightning_app.cli", "demo", "--fast", "--out", str(tmp_path)],
+        [sys.executable, "-m", "lightning_app.commands.cli", "demo", "--fast", "--out", str(tmp_path)],
         capture_output=True, text=True, timeout=300, env=env,
     )  # fmt: skip
     out, err = run.stdout, run.stderr
@@ -158,7 +158,7 @@ def test_step_counter_prints_every_tenth_and_stops_with_its_block():
 
 
 def test_demo_out_must_be_a_folder(tmp_path, capsys):
-    from lightning_app.cli import main
+    from lightning_app.commands.cli import main
 
     (tmp_path / "r.npy").write_bytes(b"x")
     assert main(["demo", "--fast", "--out", str(tmp_path / "r.npy")]) == 2

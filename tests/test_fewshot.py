@@ -163,7 +163,7 @@ def test_on_a_kitti_tree(tmp_path):
 
 
 def test_fewshot_table_says_n_a_for_one_seed_and_resume_is_keyed_on_overrides(tmp_path, monkeypatch, capsys):
-    import lightning_app.fewshot as fewshot
+    import lightning_app.commands.fewshot as fewshot
 
     one = [{"regime": "1shot", "seed": "1", "test/rmse_mm": "1500", "overrides": ""}]
     assert "± n/a" in fewshot.summarize(one) and "± 0.0" not in fewshot.summarize(one)
@@ -185,8 +185,8 @@ def test_fewshot_table_says_n_a_for_one_seed_and_resume_is_keyed_on_overrides(tm
 
 # --------------------------------------------------------------------------------------- pass-through options
 def _fewshot_without_runs(monkeypatch):
-    """``lightning_app.fewshot`` whose runs are recorded instead of trained (the option checks stay real)."""
-    import lightning_app.fewshot as fewshot
+    """``lightning_app.commands.fewshot`` whose runs are recorded instead of trained (the option checks stay real)."""
+    import lightning_app.commands.fewshot as fewshot
 
     calls = []
 
@@ -207,7 +207,7 @@ def _fewshot_without_runs(monkeypatch):
     ],
 )
 def test_fewshot_checks_the_pass_through_options_before_the_first_run(tmp_path, monkeypatch, capsys, option, named):
-    from lightning_app.cli import main
+    from lightning_app.commands.cli import main
 
     _, calls = _fewshot_without_runs(monkeypatch)
     argv = ["fewshot", "--config", "synthetic_street", "--seeds", "0", "--shots", "1", "10", "--out", str(tmp_path),
@@ -222,7 +222,7 @@ def test_fewshot_checks_the_pass_through_options_before_the_first_run(tmp_path, 
 
 
 def test_fewshot_refuses_a_stray_value_and_the_options_that_print_and_exit(tmp_path, monkeypatch, capsys):
-    from lightning_app.cli import main
+    from lightning_app.commands.cli import main
 
     _, calls = _fewshot_without_runs(monkeypatch)
     base = ["fewshot", "--config", "synthetic_street", "--seeds", "0", "--shots", "1", "--out", str(tmp_path)]
@@ -236,7 +236,7 @@ def test_fewshot_refuses_a_stray_value_and_the_options_that_print_and_exit(tmp_p
 
 
 def test_fewshot_takes_the_space_form_and_resumes_whatever_the_order(tmp_path, monkeypatch, capsys):
-    from lightning_app.cli import main
+    from lightning_app.commands.cli import main
 
     fewshot, calls = _fewshot_without_runs(monkeypatch)
     base = ["fewshot", "--config", "synthetic_street", "--seeds", "0", "--shots", "1", "--out", str(tmp_path)]
@@ -254,7 +254,7 @@ def test_fewshot_takes_the_space_form_and_resumes_whatever_the_order(tmp_path, m
 
 
 def test_normalised_overrides_and_their_order_free_key():
-    from lightning_app.fewshot import normalise_overrides, overrides_key
+    from lightning_app.commands.fewshot import normalise_overrides, overrides_key
 
     assert normalise_overrides(["--data.root", "/d", "--model.lr", "-1e-3", "--x=1", "--data.relative"]) == [
         "--data.root=/d", "--model.lr=-1e-3", "--x=1", "--data.relative"]  # fmt: skip
@@ -270,7 +270,7 @@ def test_normalised_overrides_and_their_order_free_key():
 def test_fewshot_help_imports_neither_torch_nor_lightning():
     code = (
         "import sys\n"
-        "from lightning_app.fewshot import build_parser\n"
+        "from lightning_app.commands.fewshot import build_parser\n"
         "text = ' '.join(build_parser().format_help().split())\n"
         "assert 'pass through' in text and 'oasis-dc fit --help' in text, text\n"
         "heavy = sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'lightning', 'jsonargparse'))\n"
@@ -289,7 +289,7 @@ def test_fewshot_help_imports_neither_torch_nor_lightning():
     ],
 )
 def test_fewshot_refuses_a_missing_data_path_before_any_run_folder(tmp_path, monkeypatch, capsys, extra, named):
-    from lightning_app.cli import main
+    from lightning_app.commands.cli import main
 
     _, calls = _fewshot_without_runs(monkeypatch)
     monkeypatch.chdir(tmp_path)
@@ -305,7 +305,7 @@ def test_fewshot_refuses_a_missing_data_path_before_any_run_folder(tmp_path, mon
 
 
 def test_a_fewshot_run_checks_its_data_paths_before_its_trainer(tmp_path, monkeypatch):
-    import lightning_app.fewshot as fewshot
+    import lightning_app.commands.fewshot as fewshot
 
     monkeypatch.chdir(tmp_path)  # the run itself, without the protocol's up-front check: still no version_N
     config = fewshot._config_for("kitti", "1shot")
@@ -316,7 +316,7 @@ def test_a_fewshot_run_checks_its_data_paths_before_its_trainer(tmp_path, monkey
 
 @pytest.mark.parametrize(("seed", "named"), [("-1", "got -1"), (str(2**32), f"got {2**32}"), ("1.5", "'1.5'")])
 def test_fewshot_checks_the_seeds_at_parse_time_and_creates_nothing(tmp_path, monkeypatch, capsys, seed, named):
-    from lightning_app.cli import main
+    from lightning_app.commands.cli import main
 
     _, calls = _fewshot_without_runs(monkeypatch)
     out = tmp_path / "X"

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from lightning_app.cli import main
+from lightning_app.commands.cli import main
+from lightning_app.commands.fewshot import summarize
 from lightning_app.datamodule import DepthCompletionDataModule
-from lightning_app.fewshot import summarize
 from lightning_app.module import OASISLitModule, _warmup_cosine
 from oasis_modules.synthetic import SyntheticDepthCompletion
 
@@ -150,7 +150,7 @@ def test_datamodule_errors():
 
 
 def test_a_folder_whose_files_are_named_differently_trains_by_name_patterns(tmp_path):
-    from lightning_app.train_cli import fit_options_error
+    from lightning_app.commands.train import fit_options_error
 
     for sub in ("rgb", "sparse", "gt"):
         (tmp_path / sub).mkdir()
@@ -213,7 +213,7 @@ def test_complete_training_free_and_with_a_checkpoint(fitted, tmp_path):
 @pytest.mark.skipif(sys.platform == "win32", reason="DDP on CPU via gloo")
 def test_fit_with_two_cpu_processes(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "lightning_app.cli", "fit", "--config", "synthetic_street_1shot", TINY,
+    cmd = [sys.executable, "-m", "lightning_app.commands.cli", "fit", "--config", "synthetic_street_1shot", TINY,
            "--trainer.max_steps=2", "--data.steps_per_epoch=2", "--trainer.accelerator=cpu", "--trainer.devices=2",
            "--trainer.strategy=ddp", f"--trainer.default_root_dir={tmp_path}", *QUIET]  # fmt: skip
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env, cwd=tmp_path)
@@ -318,7 +318,8 @@ def _perturb_gt_off_sparse(root: Path):
 def test_evaluate_surrogate_is_the_library_recipe_and_leak_free(tmp_path):
     import json
 
-    from lightning_app.evaluate import _surrogate, evaluate_dataset, method_table
+    from lightning_app.commands.evaluate import _surrogate
+    from lightning_app.evaluation import evaluate_dataset, method_table
     from oasis_modules.data import DepthFolder
     from oasis_modules.synthetic import surrogate_relative_map
 
@@ -400,7 +401,7 @@ def test_a_ckpt_path_that_is_no_fit_checkpoint_is_one_line_before_any_trainer(tm
 
 
 def test_a_ckpt_path_of_oasis_dc_fit_still_passes(fitted):
-    from lightning_app.train_cli import check_ckpt_path
+    from lightning_app.checkpoint_io import check_ckpt_path
 
     check_ckpt_path(next(p for p in _ckpts(fitted) if p.name == "last.ckpt"))
     for name in (None, "last", "best"):  # Lightning resolves these itself
@@ -423,7 +424,7 @@ def test_the_help_of_the_lightning_commands_has_no_rest_markup(capsys, command):
 
 
 def test_plain_text_of_rest_markup():
-    from lightning_app.train_cli import plain_text
+    from lightning_app.commands.train import plain_text
 
     assert (
         plain_text(":class:`~oasis_modules.TrustedAnchors` and :func:`model_spec`") == "TrustedAnchors and model_spec"
@@ -443,7 +444,7 @@ def test_a_tiny_run_is_free_of_harmless_lightning_noise(tmp_path):
     # fit a 1-shot (an empty validation list), then validate and predict from its checkpoint in another folder
     script = (
         "import sys\n"
-        "from lightning_app.cli import main\n"
+        "from lightning_app.commands.cli import main\n"
         "tiny, root = sys.argv[1], sys.argv[2]\n"
         "q = ['--trainer.enable_progress_bar=false', '--trainer.enable_model_summary=false']\n"
         "base = ['--config', 'synthetic_street_1shot', tiny, *q]\n"
@@ -484,7 +485,7 @@ def test_a_dataset_args_typo_is_one_short_line_naming_the_dataset(capsys, option
 
 
 def test_a_section_or_dataset_args_that_is_no_mapping_is_one_short_line(tmp_path, capsys):
-    from lightning_app.cli import main as cli_main
+    from lightning_app.commands.cli import main as cli_main
 
     (tmp_path / "bad.yaml").write_text("model: [1, 2]\n")
     base = ["fit", "--config", "synthetic_street_1shot", f"--trainer.default_root_dir={tmp_path / 'runs'}"]
@@ -609,7 +610,7 @@ def test_a_missing_data_path_is_one_line_naming_the_option_before_any_trainer(tm
 
 
 def test_predict_without_a_ckpt_path_warns_in_one_line_first(fitted, tmp_path, capsys):
-    from lightning_app.train_cli import untrained_warning
+    from lightning_app.commands.train import untrained_warning
 
     base = ["predict", "--config", "synthetic_street_1shot", TINY, "--trainer.limit_predict_batches=1",
             "--writer.preview=false"]  # fmt: skip
@@ -630,7 +631,7 @@ def test_a_resumed_fit_reports_the_score_of_the_best_checkpoint_it_inherited(fit
 
     from lightning.pytorch.callbacks import ModelCheckpoint
 
-    from lightning_app.train_cli import checkpoint_summary
+    from lightning_app.callbacks import checkpoint_summary
 
     best = next(p for p in _ckpts(fitted) if p.name.startswith("best-"))
     state = next(v for k, v in torch.load(best, map_location="cpu", weights_only=False)["callbacks"].items()
@@ -646,7 +647,7 @@ def test_a_resumed_fit_reports_the_score_of_the_best_checkpoint_it_inherited(fit
 
 
 def test_validate_and_test_print_their_metrics_rounded(fitted, tmp_path, capsys):
-    from lightning_app.train_cli import metrics_table
+    from lightning_app.evaluation import metrics_table
 
     assert metrics_table({"test/rmse_mm": 1537.6268310546875, "test/imae_1km": 3.14159}, "test").splitlines() == [
         "test metric     value",

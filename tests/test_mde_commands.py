@@ -10,8 +10,8 @@ import safetensors.torch
 import torch
 from _mde_helpers import random_model
 
-import lightning_app.mde_commands as commands
-from lightning_app.cli import main
+import lightning_app.commands.precompute_mde as commands
+from lightning_app.commands.cli import main
 from oasis_modules import mde
 from oasis_modules.mde import MANIFEST_NAME, PrecomputedSource, load_depth_anything_v2, read_map
 
@@ -188,9 +188,10 @@ def test_convert_weights_records_the_kind_the_user_states(metric_named, tmp_path
 
 
 def test_the_cli_kinds_are_the_packages(capsys):
+    from lightning_app.commands._args import MDE_KINDS
     from oasis_modules.mde import KINDS
 
-    assert commands._KINDS == KINDS
+    assert MDE_KINDS == KINDS
 
 
 @pytest.mark.skipif(not pathlib.Path("/proc/self").is_dir(), reason="needs /proc, where no file can be created")

@@ -17,7 +17,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 from real_samples import SHARED, real_tasks  # noqa: E402
 
-from lightning_app.evaluate import method_table  # noqa: E402
+from lightning_app.evaluation import method_table  # noqa: E402
 from oasis_modules.data.formats import (  # noqa: E402
     read_diode_depth,
     read_nyu_raw_depth,

@@ -399,7 +399,7 @@ def _cli_files(tmp_path):
     ],
 )
 def test_cli_user_errors_are_one_line(tmp_path, capsys, extra, message):
-    from lightning_app.cli import main
+    from lightning_app.commands.cli import main
 
     args = _cli_files(tmp_path) + [str(tmp_path / a) if a.endswith((".npy", ".ckpt", ".pth")) else a for a in extra]
     assert main(args) == 2
@@ -411,7 +411,7 @@ def test_cli_user_errors_are_one_line(tmp_path, capsys, extra, message):
 
 @pytest.mark.parametrize("value", ["0", "-256", "nan"])
 def test_cli_depth_scale_is_validated(tmp_path, capsys, value):
-    from lightning_app.cli import main
+    from lightning_app.commands.cli import main
 
     with pytest.raises(SystemExit) as exit_info:
         main([*_cli_files(tmp_path), "--relative", str(tmp_path / "r.npy"), "--depth-scale", value])
@@ -419,7 +419,7 @@ def test_cli_depth_scale_is_validated(tmp_path, capsys, value):
 
 
 def test_evaluate_names_a_bad_frame_or_skips_it_for_every_method():
-    from lightning_app.evaluate import evaluate_dataset, method_table
+    from lightning_app.evaluation import evaluate_dataset, method_table
 
     frames = []
     for i in range(3):
@@ -457,7 +457,7 @@ def test_dataset_names_a_non_finite_relative_map(tmp_path):
 
 
 def test_typed_options_fail_at_parse_time(capsys):
-    from lightning_app.cli import main
+    from lightning_app.commands.cli import main
     from lightning_app.datamodule import DepthCompletionDataModule
 
     with pytest.raises(ValueError, match=r"dataset_args has 'hieght'.*did you mean 'height'\?"):

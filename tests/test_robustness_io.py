@@ -18,8 +18,8 @@ import pytest
 import torch
 from test_mde_commands import images, weights  # noqa: F401 - the fixtures: a random-weight checkpoint, 3 images
 
-import lightning_app.mde_commands as commands
-from lightning_app.cli import main
+import lightning_app.commands.precompute_mde as commands
+from lightning_app.commands.cli import main
 from lightning_app.writer import write_png_atomic
 from oasis_modules.data import NYUv2DepthCompletion, read_nyu_splits
 from oasis_modules.data._io import calib_entry, read_calib, read_depth_npy, read_numbers, read_rgb

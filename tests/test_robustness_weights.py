@@ -23,7 +23,7 @@ import torch
 from _mde_helpers import random_model
 
 from lightning_app.checkpoint_io import AtomicCheckpointIO
-from lightning_app.cli import main
+from lightning_app.commands.cli import main
 from oasis_modules.mde import CheckpointError, convert_checkpoint, load_depth_anything_v2, read_state_dict, reading
 
 TINY = "--data.dataset_args={kind: street, height: 48, width: 160, size: 12}"

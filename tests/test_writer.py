@@ -4,7 +4,8 @@ import cv2
 import numpy as np
 import torch
 
-from lightning_app.writer import DepthPredictionWriter, colorize_depth, preview_with_ground_truth
+from lightning_app.figures import colorize_depth, preview_with_ground_truth
+from lightning_app.writer import DepthPredictionWriter
 
 H, W = 40, 96
 

@@ -12,8 +12,8 @@ import math
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from lightning_app.cli import DefaultsHelpFormatter, check_input_file, check_output_path
-from lightning_app.mde_commands import _KINDS as KINDS
+from lightning_app.commands._args import MDE_KINDS as KINDS
+from lightning_app.commands._args import CommandParser, DefaultsHelpFormatter, check_input_file, check_output_path
 
 if TYPE_CHECKING:  # torch is imported where it is used: ``oasis-dc complete --help`` does not wait for it
     import torch
@@ -217,7 +217,7 @@ def complete_frame(
 
 def complete_main(argv: list[str]) -> int:
     """Parse the options of ``oasis-dc complete`` and write the completed depth map."""
-    p = argparse.ArgumentParser(
+    p = CommandParser(
         prog="oasis-dc complete",
         description=__doc__.splitlines()[0].replace("``", ""),
         formatter_class=DefaultsHelpFormatter,
@@ -296,7 +296,8 @@ def complete_main(argv: list[str]) -> int:
     import numpy as np
     import torch
 
-    from lightning_app.writer import colorize_depth, write_depth_png, write_png_atomic
+    from lightning_app.figures import colorize_depth
+    from lightning_app.writer import write_depth_png, write_png_atomic
 
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     try:

@@ -16,13 +16,12 @@ import math
 import re
 from pathlib import Path
 
+from lightning_app.commands._args import CONFIG_DIR, CommandParser
+
 # Nothing here imports torch or Lightning at module level (``oasis-dc fewshot --help`` stays fast): the runs import
-# lightning_app.train_cli, .module and .datamodule inside the functions that need them.
+# lightning_app.commands.train, lightning_app.module and .datamodule inside the functions that need them.
 
 __all__ = ["REGIMES", "build_parser", "fewshot_main", "normalise_overrides", "overrides_key", "summarize"]
-
-CONFIG_DIR = Path(__file__).resolve().parent / "configs"
-"""The bundled configs (``lightning_app.train_cli.CONFIG_DIR``, without importing it)."""
 
 REGIMES = {"1": "1shot", "10": "10shot", "100": "100shot", "seq": "1seq"}
 _LABELS = {"1shot": "1-shot", "10shot": "10-shot", "100shot": "100-shot", "1seq": "1-sequence"}
@@ -187,7 +186,7 @@ def _check_overrides(configs: dict[str, Path], overrides: list[str]) -> None:
         FileNotFoundError: naming the path option (``--data.root``) whose file or folder is missing, in one line.
 
     """
-    from lightning_app.train_cli import fit_options_error
+    from lightning_app.commands.train import fit_options_error
 
     for regime, config in configs.items():
         base = ["--config", str(config)]
@@ -206,9 +205,10 @@ def _check_overrides(configs: dict[str, Path], overrides: list[str]) -> None:
 
 
 def _run_one(config: Path, regime: str, seed: int, out: Path, overrides: list[str]) -> dict[str, str]:
+    from lightning_app.commands._quiet import quiet_lightning
+    from lightning_app.commands.train import OASISCLI
     from lightning_app.datamodule import DepthCompletionDataModule
     from lightning_app.module import OASISLitModule
-    from lightning_app.train_cli import OASISCLI, quiet_lightning
 
     run_dir = out / regime / f"seed{seed}"
     args = [
@@ -261,7 +261,7 @@ def _seed(text: str) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The parser of ``oasis-dc fewshot``'s own options (importing neither torch nor Lightning)."""
-    parser = argparse.ArgumentParser(
+    parser = CommandParser(
         prog="oasis-dc fewshot",
         description=__doc__.splitlines()[0].replace("``", ""),
         epilog="Further options, --section.key=value or --section.key value (--trainer.max_steps=100, --data.root "

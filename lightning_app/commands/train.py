@@ -2,22 +2,24 @@
 
 from __future__ import annotations
 
-import contextlib
-import logging
 import os
 import re
 import sys
-import warnings
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from jsonargparse import DefaultHelpFormatter
-from lightning.pytorch.callbacks import BasePredictionWriter, ModelCheckpoint, ProgressBar, TQDMProgressBar
+from lightning.pytorch.callbacks import BasePredictionWriter, ProgressBar
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
+from lightning_app.callbacks import MetricsProgressBar, checkpoint_summary
+from lightning_app.checkpoint_io import check_ckpt_path
+from lightning_app.commands._args import CONFIG_DIR
+from lightning_app.commands._quiet import EVALUATION_COMMANDS, quiet_lightning
 from lightning_app.data_paths import check_data_paths, stages_read
 from lightning_app.datamodule import DepthCompletionDataModule
+from lightning_app.evaluation import metrics_table
 from lightning_app.module import OASISLitModule
 from lightning_app.writer import DepthPredictionWriter
 
@@ -38,9 +40,6 @@ __all__ = [
     "untrained_warning",
 ]
 
-CONFIG_DIR = Path(__file__).resolve().parent / "configs"
-
-_EVALUATION_COMMANDS = ("validate", "test", "predict")
 
 # ------------------------------------------------------------------------------------------------ readable help
 _ROLE = re.compile(r":(?:[a-z]+:)?[a-z]+:`(?P<tilde>~?)(?P<body>[^`]*)`")  # :class:`~a.b.C`, :py:func:`f`
@@ -106,153 +105,6 @@ class PlainArgumentParser(LightningArgumentParser):
         super().__init__(*args, formatter_class=formatter_class, **kwargs)
 
 
-# ------------------------------------------------------------------------------------------------ quiet runs
-class _DropLitLoggerTip(logging.Filter):
-    """Drop Lightning's advertisement for its cloud logger (a tip printed on every run, about a service)."""
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        return "try installing [litlogger]" not in record.getMessage()
-
-
-_RANK_ZERO_LOGGERS = ("lightning.pytorch.utilities.rank_zero", "lightning.fabric.utilities.rank_zero")
-
-
-@contextlib.contextmanager
-def quiet_lightning(subcommand: str | None) -> Iterator[None]:
-    """Silence, while a command runs, the Lightning messages that are harmless for this command line.
-
-    Each is matched by its message, only inside this context (the library and other programs see them all):
-
-    * the "Tip: ... litlogger" line (an advertisement, printed whether or not a logger is declared);
-    * the ``isinstance(treespec, LeafSpec)`` deprecation (Lightning's own use of a torch API: nothing a user of
-      ``oasis-dc`` can change, and the call still works);
-    * "Total length of ``list`` across ranks is zero": a 1-shot subset holds no frame out, so the DataModule's
-      validation loader is ``[]`` on purpose (an empty ``DataLoader`` is a different message and still warns);
-    * on ``validate``, ``test`` and ``predict`` only, "The dirpath has changed ...": those commands save no
-      checkpoint, so the checkpoint callback's bookkeeping they do not reload is never used (on ``fit`` it is
-      kept: a resumed run in another folder restarts its best-k bookkeeping, which a user should know);
-    * "LightningCLI's args parameter is intended ...": we pass the parsed ``sys.argv`` on as ``args`` on purpose
-      (after resolving bundled config names).
-
-    Args:
-        subcommand: ``"fit"``, ``"validate"``, ``"test"``, ``"predict"``, or ``None`` for a run built with
-            ``run=False`` (``oasis-dc fewshot``, which fits and tests).
-
-    """
-    tip = _DropLitLoggerTip()
-    loggers = [logging.getLogger(name) for name in _RANK_ZERO_LOGGERS]
-    for logger in loggers:
-        logger.addFilter(tip)
-    try:
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated")
-            warnings.filterwarnings("ignore", message=r"Total length of `list` across ranks is zero\.")
-            warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended")
-            if subcommand in _EVALUATION_COMMANDS:
-                warnings.filterwarnings("ignore", message="The dirpath has changed from")
-            yield
-    finally:
-        for logger in loggers:
-            logger.removeFilter(tip)
-
-
-# ------------------------------------------------------------------------------------------------ --ckpt_path
-_FOUND_BY_LIGHTNING = ("last", "best", "hpc")  # names Lightning resolves itself, not files
-_LIGHTNING_KEYS = ("pytorch-lightning_version", "state_dict")
-_DEPTH_ANYTHING_PREFIXES = ("pretrained.", "depth_head.", "backbone.embeddings.")  # official and transformers layouts
-_DEPTH_ANYTHING_TIP = (
-    "Depth Anything V2 weights go to `oasis-dc precompute-mde --weights` (its maps then to --data.relative) or "
-    "`oasis-dc convert-weights`"
-)
-
-
-def _what_it_is(ckpt: Any) -> str | None:
-    """``None`` for a Lightning checkpoint of ``OASISLitModule``, else what ``ckpt`` is, for the error message."""
-    import torch
-
-    if not isinstance(ckpt, dict):
-        return f"a pickled {type(ckpt).__name__}, not a checkpoint of `oasis-dc fit`"
-    hparams = ckpt.get("hyper_parameters")
-    has_spec = isinstance(hparams, dict) and isinstance(hparams.get("model_spec"), dict)
-    missing = [k for k in _LIGHTNING_KEYS if k not in ckpt]
-    if not missing:
-        if has_spec:
-            return None
-        return (
-            "a Lightning checkpoint of another model (no 'model_spec' in its hyper_parameters), not of `oasis-dc fit`"
-        )
-    tensors = sum(isinstance(v, torch.Tensor) for v in ckpt.values())
-    if ckpt and tensors == len(ckpt):
-        layout = any(str(k).startswith(_DEPTH_ANYTHING_PREFIXES) for k in ckpt)
-        kind = " in the layout of Depth Anything V2 weights" if layout else ""
-        lacking = ", ".join(map(repr, missing))
-        return (
-            f"a state dict of {tensors} tensor{'s' * (tensors != 1)}{kind}, without Lightning's keys ({lacking}): not "
-            f"a checkpoint of `oasis-dc fit`; {_DEPTH_ANYTHING_TIP}"
-        )
-    keys = sorted(map(str, ckpt))
-    shown = ", ".join(map(repr, keys[:5])) + (", ..." if len(keys) > 5 else "")
-    if has_spec:
-        return (
-            f"OASIS-DC weights without Lightning's keys ({', '.join(map(repr, missing))}), so not saved by `oasis-dc "
-            "fit`'s Trainer: `oasis-dc complete --checkpoint` and `evaluate` read it, --ckpt_path cannot resume from it"
-        )
-    return (
-        f"a dict of {len(keys)} entries ({shown or 'empty'}) without Lightning's keys: no checkpoint of `oasis-dc fit`"
-    )
-
-
-def check_ckpt_path(value: str | os.PathLike | None) -> None:
-    """Refuse a ``--ckpt_path`` that is not a checkpoint of ``oasis-dc fit``, before any Trainer is built.
-
-    Lightning would read it only once the Trainer runs (so after a ``version_N`` folder was made) and report a
-    Depth Anything state dict as ``KeyError: 'pytorch-lightning_version'``, and a corrupt file with torch's advice to
-    load it unsafely. This reads the file as :func:`~lightning_app.module.load_checkpoint` does (weights only, sizes
-    checked first), says what it is when it is not a checkpoint of ``oasis-dc fit``, and runs the checks of
-    ``load_checkpoint`` on that same read (its weights fit this ``oasis-dc``). ``None`` and the names Lightning
-    resolves itself (``last``, ``best``, ``hpc``, ``registry...``, a URL) pass unchecked.
-
-    Args:
-        value: the ``--ckpt_path`` of ``fit``, ``validate``, ``test`` or ``predict``.
-
-    Raises:
-        FileNotFoundError: if ``value`` names no file.
-        ValueError: if the file is not a readable PyTorch checkpoint, not a Lightning checkpoint of
-            ``OASISLitModule`` (a Depth Anything V2 state dict, say), or its weights do not fit; the message names
-            ``--ckpt_path`` and the file.
-
-    """
-    if value is None or os.fspath(value) == "":
-        return
-    text = os.fspath(value)
-    path = Path(text)
-    if not path.exists() and (text in _FOUND_BY_LIGHTNING or text.startswith("registry") or "://" in text):
-        return
-    if not path.is_file():
-        raise FileNotFoundError(
-            f"--ckpt_path {text!r} does not exist or is not a file; expected a checkpoint of `oasis-dc fit` "
-            "(<trainer.default_root_dir>/lightning_logs/version_N/checkpoints/last.ckpt)."
-        )
-    if path.stat().st_size == 0:
-        raise ValueError(
-            f"--ckpt_path {text!r} is an empty file (0 bytes: an interrupted copy or save?); expected a checkpoint of "
-            "`oasis-dc fit`."
-        )
-    from lightning_app.module import _check_read, _read_checkpoint
-
-    try:  # the reader of load_checkpoint: never torch's weights_only=False advice, never code from the file
-        ckpt, source = _read_checkpoint(path)
-    except ValueError as err:  # CheckpointError: too large, unreadable or a pickle asking for code; names the file
-        raise ValueError(f"--ckpt_path: {err}; expected a checkpoint of `oasis-dc fit`.") from None
-    what = _what_it_is(ckpt)
-    if what is not None:
-        raise ValueError(f"--ckpt_path {text!r} is {what}.")
-    try:
-        _check_read(ckpt, source)  # load_checkpoint's checks on the same read: the weights fit this oasis-dc
-    except ValueError as err:
-        raise ValueError(f"--ckpt_path: {err}") from None
-
-
 def check_shots(value: Any) -> None:
     """Refuse a ``--data.shots`` under 1 when the options are parsed, before a Trainer makes ``version_N``.
 
@@ -273,140 +125,6 @@ def check_shots(value: Any) -> None:
             f"--data.shots must be a positive number of labelled frames (1, 10, 100, ...) or null for the whole "
             f"training split, got {value!r}."
         )
-
-
-class MetricsProgressBar(TQDMProgressBar):
-    """Lightning's tqdm bar with a short postfix: a few metrics, lengths in metres.
-
-    ``OASISLitModule`` logs seven values to the progress bar (the training loss and every validation metric, lengths
-    in millimetres), which tqdm shows as ``val/rmse_mm=2.31e+3, ...``. This bar shows only ``metrics``, in that
-    order, with a ``*_mm`` value converted to metres for display (``val_rmse=2.310 m``, 3 decimals: millimetres); the
-    logged metrics (loggers, checkpoints, ``trainer.callback_metrics``) keep their names and units. A metric that is
-    not logged yet (before the first validation) is left out. ``oasis-dc fit`` uses this bar unless
-    ``--trainer.callbacks`` holds a progress bar or ``--trainer.enable_progress_bar=false``.
-
-    Args:
-        metrics: the logged names to show (``train/loss`` shows as ``loss``, ``val/rmse_mm`` as ``val_rmse``).
-        refresh_rate: as :class:`~lightning.pytorch.callbacks.TQDMProgressBar`.
-        process_position: as :class:`~lightning.pytorch.callbacks.TQDMProgressBar`.
-        leave: as :class:`~lightning.pytorch.callbacks.TQDMProgressBar`.
-
-    """
-
-    def __init__(
-        self,
-        metrics: Sequence[str] = ("val/rmse_mm", "val/mae_mm", "train/loss"),
-        refresh_rate: int = 1,
-        process_position: int = 0,
-        leave: bool = False,
-    ) -> None:
-        super().__init__(refresh_rate=refresh_rate, process_position=process_position, leave=leave)
-        self.metrics = tuple(metrics)
-
-    @staticmethod
-    def label(name: str) -> str:
-        """The postfix label of a logged name: ``train/loss`` -> ``loss``, ``val/rmse_mm`` -> ``val_rmse``."""
-        name = name.removeprefix("train/").removesuffix("_mm")
-        return name.replace("/", "_")
-
-    @staticmethod
-    def display(name: str, value: float) -> str:
-        """A value as shown: ``*_mm`` in metres with 3 decimals (``2.310 m``), anything else to 3 significant digits."""
-        value = float(value)
-        return f"{value / 1000.0:.3f} m" if name.endswith("_mm") else f"{value:.3g}"
-
-    def get_metrics(self, trainer, pl_module) -> dict[str, int | str | float | dict[str, float]]:
-        items = super().get_metrics(trainer, pl_module)
-        shown: dict[str, int | str | float | dict[str, float]] = {
-            self.label(name): self.display(name, items[name]) for name in self.metrics if name in items
-        }
-        if "v_num" in items:  # the logger's version: the run's folder
-            shown["v_num"] = items["v_num"]
-        return shown
-
-
-def _saved_best_score(callback: ModelCheckpoint) -> float | None:
-    """The score of ``callback.best_model_path`` as its own file recorded it, or ``None`` if it cannot be read.
-
-    A fit resumed in another folder (``--ckpt_path`` of an earlier run) reloads only the best checkpoint's path,
-    not its score (Lightning's "The dirpath has changed" case): the checkpoint callback state saved in that file,
-    when it was the best one, holds the score.
-    """
-    from lightning_app.module import _read_checkpoint
-
-    try:  # the reader of load_checkpoint and --ckpt_path: sizes first, weights only
-        ckpt, _ = _read_checkpoint(callback.best_model_path)
-    except (OSError, ValueError, RuntimeError):
-        return None
-    states = ckpt.get("callbacks", {}) if isinstance(ckpt, dict) else {}
-    for state in states.values() if isinstance(states, dict) else ():
-        if (
-            isinstance(state, dict)
-            and state.get("monitor") == callback.monitor
-            and os.fspath(state.get("best_model_path", "")) == os.fspath(callback.best_model_path)
-            and state.get("best_model_score") is not None
-        ):
-            return float(state["best_model_score"])
-    return None
-
-
-def checkpoint_summary(trainer) -> list[str]:
-    """Two lines: the best checkpoint (with its monitored metric) and the last one, or ``none`` for either.
-
-    "Best" is only said of a checkpoint chosen on a monitored metric: a ``ModelCheckpoint`` without ``monitor``
-    (the 1-shot configs, which hold no frames out) keeps the latest steps, so such a run has no best checkpoint. The
-    score of a best checkpoint that a resumed run inherited from its ``--ckpt_path`` (Lightning reloads its path
-    only) is read from that checkpoint's file; where the file does not hold it, the line says so.
-    """
-    callbacks = [c for c in trainer.checkpoint_callbacks if isinstance(c, ModelCheckpoint)]
-    best = next((c for c in callbacks if c.monitor and c.best_model_path), None)
-    last = next((c.last_model_path for c in callbacks if c.last_model_path), None)
-    if best is not None:
-        value = best.best_model_score if best.best_model_score is not None else _saved_best_score(best)
-        score = " = (not recorded in the checkpoint)" if value is None else f" = {float(value):.6g}"
-        best_line = f"best checkpoint ({best.monitor}{score}): {best.best_model_path}"
-    elif any(c.monitor for c in callbacks):
-        best_line = "best checkpoint: none (no checkpoint was saved on the monitored metric)"
-    else:
-        best_line = "best checkpoint: none (no checkpoint monitors a metric)"
-    return [best_line, f"last checkpoint: {last or 'none'}"]
-
-
-def _rounded(name: str, value: float) -> str:
-    """``1537.6`` for a ``*_mm`` metric (0.1 mm), ``12.35`` for ``*_1km``, 4 significant digits for anything else."""
-    if name.endswith("_mm"):
-        return f"{value:.1f}"
-    if name.endswith("_1km"):
-        return f"{value:.2f}"
-    return f"{value:.4g}"
-
-
-def metrics_table(metrics: dict[str, Any], stage: str) -> str:
-    """The metrics of ``validate`` or ``test`` as a short table, rounded (lengths in mm to 0.1 mm, also in metres).
-
-    Args:
-        metrics: the logged metrics (``trainer.callback_metrics``); those of other stages are left out.
-        stage: ``"val"`` or ``"test"``.
-
-    Examples:
-        >>> print(metrics_table({"val/rmse_mm": 1537.6268, "val/irmse_1km": 3.14159, "train/loss": 1.0}, "val"))
-        val metric      value
-        val/irmse_1km    3.14
-        val/rmse_mm    1537.6  (1.538 m)
-
-    """
-    rows = []
-    for name in sorted(k for k in metrics if k.startswith(f"{stage}/")):
-        value = float(metrics[name])
-        metres = f"  ({value / 1000.0:.3f} m)" if name.endswith("_mm") else ""
-        rows.append((name, _rounded(name, value), metres))
-    if not rows:
-        return f"{stage}: no metrics were logged"
-    width = max(len(f"{stage} metric"), *(len(n) for n, _, _ in rows))
-    digits = max(len("value"), *(len(v) for _, v, _ in rows))
-    lines = [f"{f'{stage} metric':<{width}}  {'value':>{digits}}"]
-    lines += [f"{n:<{width}}  {v:>{digits}}{m}" for n, v, m in rows]
-    return "\n".join(lines)
 
 
 def untrained_warning(ckpt_path: Any) -> str | None:
@@ -540,7 +258,7 @@ class OASISCLI(LightningCLI):
         )
 
     def before_instantiate_classes(self) -> None:
-        if self.subcommand in _EVALUATION_COMMANDS and not self._logger_on_command_line():
+        if self.subcommand in EVALUATION_COMMANDS and not self._logger_on_command_line():
             self.config[self.subcommand].trainer.logger = False
 
     def instantiate_trainer(self, **kwargs):

@@ -1,6 +1,5 @@
-"""``oasis-dc convert-weights`` and ``oasis-dc precompute-mde``: Depth Anything V2 weights and maps, offline.
+"""``oasis-dc precompute-mde``: the Depth Anything V2 maps of a folder of images, offline.
 
-``convert-weights IN OUT.safetensors`` checks a checkpoint against the model and rewrites it as safetensors.
 ``precompute-mde --weights W --images DIR --out DIR`` writes the monocular map of every image of a folder, one file
 per image named after it, with a progress bar. It is resumable: maps already written are skipped, and each map is
 written to a temporary file and moved into place, so an interrupted run never leaves a partial map (a temporary
@@ -12,8 +11,7 @@ read them: 8-bit images are scaled by 1/255, 16-bit ones by 1/65535; a float or 
 that cannot be read (empty, corrupt, a float TIFF) or whose map cannot be written is reported and skipped: the other
 maps are written, and the command ends with one ``failed: <image>: <reason>`` line per bad file and exit status 1.
 A user error before any map is written (a bad option, a missing or unreadable checkpoint, an output that cannot be
-written) prints one line and exits with status 2, as every ``oasis-dc`` command; so does ``convert-weights``, whose
-warnings (a kind guessed from the file name only) print as one ``warning: ...`` line.
+written) prints one line and exits with status 2, as every ``oasis-dc`` command.
 """
 
 from __future__ import annotations
@@ -25,101 +23,28 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from lightning_app import cli
-from lightning_app.cli import DefaultsHelpFormatter, check_input_file, check_output_path
+from lightning_app.commands._args import (
+    MDE_ENCODERS,
+    MDE_KINDS,
+    CommandParser,
+    DefaultsHelpFormatter,
+    check_input_file,
+    check_output_path,
+    fail,
+    mde_input_errors,
+)
 
 if TYPE_CHECKING:  # torch and the package are imported where they are used: ``--help`` does not wait for them
     import torch
 
     from oasis_modules.mde import DepthAnythingV2
 
-__all__ = ["IMAGE_SUFFIXES", "convert_weights_main", "list_images", "precompute_mde_main", "read_rgb"]
+__all__ = ["IMAGE_SUFFIXES", "list_images", "precompute_mde_main", "read_rgb"]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".pgm", ".tif", ".tiff", ".webp")
 _FORMATS = {"npy": ".npy", "png": ".png", "pfm": ".pfm"}
 _DTYPES = ("bfloat16", "float16", "float32")  # torch dtypes, by name
-_KINDS = ("relative", "metric")  # oasis_modules.mde.KINDS, without importing torch to build the parser
-_ENCODERS = ("vits", "vitb", "vitl", "vitg")
 _MANIFEST_VERSION = 1
-
-
-def _errors() -> tuple[type[BaseException], ...]:
-    """What a user's input can raise here: a bad checkpoint, a missing or unwritable file, a bad value."""
-    from oasis_modules.mde import CheckpointError
-
-    return (CheckpointError, FileNotFoundError, FileExistsError, ValueError, OSError)
-
-
-def _fail(prog: str, err: BaseException | str) -> int:
-    """Print ``err`` as one ``<prog>: error: ...`` line on stderr; return 2, the status of a user error.
-
-    The library's argument names (``kind='metric'``, ``max_depth``) are written as the options (``--kind metric``,
-    ``--max-depth``): :func:`~lightning_app.cli.cli_names`.
-    """
-    print(f"{prog}: error: {cli._one_line(err, prog.split()[-1])}", file=sys.stderr)
-    return 2
-
-
-def convert_weights_main(argv: list[str]) -> int:
-    """``oasis-dc convert-weights IN OUT.safetensors``: check a checkpoint and rewrite it as safetensors.
-
-    A user error prints one line and returns 2. A warning of the conversion (the file's name suggests a kind, but
-    nothing in the file says so, so none is recorded: ``--kind`` states it) prints, under ``oasis-dc``
-    (:func:`lightning_app.cli.main`), as one ``warning: ...`` line on stderr, as every command's warnings do.
-    """
-    parser = argparse.ArgumentParser(
-        prog="oasis-dc convert-weights",
-        description="Check a Depth Anything V2 checkpoint (.pth/.pt/.safetensors, official or transformers layout) "
-        "against the model and rewrite it as .safetensors, with its encoder, kind and source SHA-256 as metadata.",
-        formatter_class=DefaultsHelpFormatter,
-    )
-    parser.add_argument("src", type=Path, help="the checkpoint to convert")
-    parser.add_argument("dst", type=Path, help="the .safetensors file to write")
-    parser.add_argument("--encoder", choices=_ENCODERS, help="expected encoder (default: detected from the shapes)")
-    parser.add_argument(
-        "--kind",
-        choices=_KINDS,
-        help="record the kind (default: what the file's metadata or config says, if anything; a guess from the "
-        "file name alone is only a warning)",
-    )
-    parser.add_argument(
-        "--max-depth",
-        type=float,
-        help="record the range of a metric model, metres (default: what the file's metadata or config says; with "
-        "--kind metric and an official file name, its range, hypersim 20 or vkitti 80, recorded with a warning that "
-        "it is a guess from the name)",
-    )
-    parser.add_argument("--sha256", help="expected SHA-256 of the source file (default: not checked)")
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing destination")
-    args = parser.parse_args(argv)
-    error: BaseException | str | None = None
-    try:
-        check_input_file("src", args.src, "a checkpoint file (.pth/.pt/.safetensors)")
-        check_output_path("dst", args.dst, "the .safetensors file to write")
-        from oasis_modules.mde import convert_checkpoint
-
-        # its warnings (a kind guessed from the name) print as `oasis-dc`'s one warning line (cli.main)
-        meta = convert_checkpoint(
-            args.src,
-            args.dst,
-            encoder=args.encoder,
-            kind=args.kind,
-            max_depth=args.max_depth,
-            sha256=args.sha256,
-            overwrite=args.overwrite,
-        )
-    except OSError as err:
-        error = err
-        if err.errno is not None and err.filename is not None and Path(err.filename) != args.src:
-            # the system names the hidden temporary file beside the destination: name the destination instead
-            error = f"dst: cannot write {str(args.dst)!r} ({err.strerror or err})"
-    except _errors() as err:
-        error = err
-    if error is not None:
-        return _fail(parser.prog, error)
-    kind = meta.get("kind", "unrecorded")
-    print(f"wrote {args.dst} (encoder {meta['encoder']}, kind {kind}, from {meta['source']} {meta['source_sha256']})")
-    return 0
 
 
 def read_rgb(path: str | Path) -> torch.Tensor:
@@ -233,7 +158,7 @@ def precompute_mde_main(argv: list[str]) -> int:
     Returns 0 when every map is written (or was there), 1 when some images failed (each is listed; the other maps are
     written), 2 for a user error before any map is written.
     """
-    parser = argparse.ArgumentParser(
+    parser = CommandParser(
         prog="oasis-dc precompute-mde",
         description="Run Depth Anything V2 on every image of a folder and write one map per image "
         "(OUT/<image name>.<format>), skipping maps already written. Relative models write disparity "
@@ -243,8 +168,8 @@ def precompute_mde_main(argv: list[str]) -> int:
     parser.add_argument("--weights", type=Path, required=True, help="the checkpoint (.pth/.pt/.safetensors)")
     parser.add_argument("--images", type=Path, required=True, help="the folder of images")
     parser.add_argument("--out", type=Path, required=True, help="the folder of maps (created)")
-    parser.add_argument("--encoder", choices=_ENCODERS, help="expected encoder (default: detected from the shapes)")
-    parser.add_argument("--kind", choices=_KINDS, default="relative", help="relative (default) or metric")
+    parser.add_argument("--encoder", choices=MDE_ENCODERS, help="expected encoder (default: detected from the shapes)")
+    parser.add_argument("--kind", choices=MDE_KINDS, default="relative", help="relative (default) or metric")
     parser.add_argument(
         "--max-depth",
         type=float,
@@ -278,7 +203,7 @@ def precompute_mde_main(argv: list[str]) -> int:
             raise NotADirectoryError(f"--images: expected a folder of images, got the file {str(args.images)!r}.")
         check_output_path("--out", args.out, "a folder for the maps (created if missing)", folder=True)
     except OSError as err:
-        return _fail(parser.prog, err)
+        return fail(parser.prog, err)
     import torch
     from tqdm import tqdm
 
@@ -308,9 +233,9 @@ def precompute_mde_main(argv: list[str]) -> int:
         except OSError as err:  # the system names a folder above --out or a hidden temporary file
             if err.errno is None:
                 raise
-            return _fail(parser.prog, f"--out: cannot write the maps in {str(args.out)!r} ({err.strerror or err})")
-    except _errors() as err:
-        return _fail(parser.prog, err)
+            return fail(parser.prog, f"--out: cannot write the maps in {str(args.out)!r} ({err.strerror or err})")
+    except mde_input_errors() as err:
+        return fail(parser.prog, err)
     targets = {rel: args.out / (mde.map_key(rel) + suffix) for rel in images}
     pending = [rel for rel in images if not targets[rel].is_file()]
     done, failed = len(images) - len(pending), []

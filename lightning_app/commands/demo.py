@@ -22,7 +22,6 @@ Everything here is a simulation: the numbers show that the machinery works, not 
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import statistics
@@ -31,7 +30,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from lightning_app.cli import DefaultsHelpFormatter, check_output_path
+from lightning_app.commands._args import CommandParser, DefaultsHelpFormatter, check_output_path
 
 if TYPE_CHECKING:  # numpy, OpenCV and torch are imported where they are used: ``demo --help`` does not wait for them
     import numpy as np
@@ -102,14 +101,14 @@ def _quiet_trainer() -> Iterator[None]:
 
     The demo prints its phases and a step counter; Lightning would add, per fine-tuning, its accelerator lines ("GPU
     available: False ..."), "`Trainer.fit` stopped: `max_steps=...` reached." (info messages: the counter already
-    says both) and the messages the command line silences too (:func:`~lightning_app.train_cli.quiet_lightning`).
+    says both) and the messages the command line silences too (:func:`~lightning_app.commands._quiet.quiet_lightning`).
     Warnings Lightning raises at warning level and above still show.
     """
     import logging
 
-    from lightning_app.train_cli import _RANK_ZERO_LOGGERS, quiet_lightning
+    from lightning_app.commands._quiet import RANK_ZERO_LOGGERS, quiet_lightning
 
-    loggers = [logging.getLogger(name) for name in (*_RANK_ZERO_LOGGERS, "lightning.pytorch.accelerators.cuda")]
+    loggers = [logging.getLogger(name) for name in (*RANK_ZERO_LOGGERS, "lightning.pytorch.accelerators.cuda")]
     levels = [logger.level for logger in loggers]
     for logger in loggers:
         logger.setLevel(logging.WARNING)
@@ -188,12 +187,12 @@ def _error_map(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     import cv2
     import numpy as np
 
-    from lightning_app.writer import _MISSING_BGR
+    from lightning_app.figures import MISSING_BGR
 
     valid = np.isfinite(gt) & (gt > 0)
     err = np.where(valid, np.abs(pred - gt), 0.0)
     color = cv2.applyColorMap(np.clip(err / _ERROR_MAX_M * 255, 0, 255).astype(np.uint8), cv2.COLORMAP_INFERNO)
-    color[~valid] = _MISSING_BGR
+    color[~valid] = MISSING_BGR
     return color
 
 
@@ -212,7 +211,7 @@ def _figure(
     import cv2
     import numpy as np
 
-    from lightning_app.writer import _colorbar_strip, _depth_strip, colorize_depth
+    from lightning_app.figures import colorbar_strip, colorize_depth, depth_strip
 
     gt = item["gt"][0].numpy()
     valid = np.isfinite(gt) & (gt > 0)
@@ -236,11 +235,11 @@ def _figure(
     err = _error_map(preds[names[-1]][0, 0].numpy(), gt)
     panels.append((err, f"|error| of OASIS-DC 10-shot, 0-{_ERROR_MAX_M:.0f} m"))
     width = rgb.shape[1]
-    depth_bar = _depth_strip(
+    depth_bar = depth_strip(
         width, d_min, d_max, " (sparse, ground truth, prior, OASIS-DC)", "no value / no ground truth"
     )
     error_ticks = [(k / _ERROR_MAX_M, f"{k}") for k in range(int(_ERROR_MAX_M) + 1)]
-    error_bar = _colorbar_strip(
+    error_bar = colorbar_strip(
         width,
         cv2.COLORMAP_INFERNO,
         error_ticks,
@@ -255,7 +254,7 @@ def _figure(
 
 def _finetune_and_score(seed: int, args, settings: dict, progress: _Progress) -> tuple[dict, dict, list]:
     """One seed's fine-tuning and scoring: ``(results, methods, per_frame)``, see ``evaluate_dataset``."""
-    from lightning_app.evaluate import evaluate_dataset, method_table
+    from lightning_app.evaluation import evaluate_dataset, method_table
     from lightning_app.recipe import finetune
     from oasis_modules.synthetic import SyntheticDepthCompletion
 
@@ -282,7 +281,7 @@ def _finetune_and_score(seed: int, args, settings: dict, progress: _Progress) ->
 
 def main(argv: list[str] | None = None) -> int:
     """Run the demo; returns the process exit code."""
-    parser = argparse.ArgumentParser(
+    parser = CommandParser(
         prog="oasis-dc demo",
         description=__doc__.splitlines()[0].replace("``", ""),
         formatter_class=DefaultsHelpFormatter,
@@ -360,7 +359,7 @@ def main(argv: list[str] | None = None) -> int:
     note = one_shot_note()
     frames = f"{n_test} held-out generated street frames ({h}x{w})"
     if len(seeds) == 1:
-        from lightning_app.evaluate import format_table
+        from lightning_app.evaluation import format_table
 
         table, summary = format_table(runs[0]), runs[0]
         spread = f"seed {seeds[0]}, one seed: no spread (--seeds gives mean ± std)"
