@@ -29,9 +29,11 @@ import torch
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests"))  # the SciPy oracle of the tests
+
+from _poisson_reference import laplacian_system, poisson_prior_scipy  # noqa: E402
 
 from oasis_modules import align_scale_shift, poisson_prior  # noqa: E402
-from oasis_modules.reference import laplacian_system, poisson_prior_scipy  # noqa: E402
 from oasis_modules.synthetic import (  # noqa: E402
     indoor_scene,
     simulate_lidar,

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from kornia.core.check import KORNIA_CHECK
 from kornia.core.exceptions import DeviceError, ShapeError, TypeCheckError
@@ -97,26 +98,53 @@ def check_finite_all(tensors: dict[str, torch.Tensor], unit_range: str | None = 
             and the range of its values.
 
     """
+    counts = torch.stack(value_counts(tensors, unit_range)).tolist()
+    raise_for_value_counts(tensors, counts, unit_range)
+
+
+def value_counts(tensors: dict[str, torch.Tensor], unit_range: str | None = None) -> list[torch.Tensor]:
+    """The device-side counts :func:`check_finite_all` reads: non-finite values per tensor, then out-of-range ones.
+
+    For a caller that adds counts of its own to the same host read, then calls :func:`raise_for_value_counts`.
+    """
     counts = [(~torch.isfinite(t)).sum() for t in tensors.values()]
     if unit_range is not None:
         x = tensors[unit_range].detach()
         counts.append(((x < -UNIT_RANGE_SLACK) | (x > 1.0 + UNIT_RANGE_SLACK)).sum())
-    counts = torch.stack(counts).tolist()
+    return counts
+
+
+def raise_for_value_counts(tensors: dict[str, torch.Tensor], counts: list[int], unit_range: str | None = None) -> None:
+    """The errors of :func:`check_finite_all` from the counts of :func:`value_counts`, read on the host.
+
+    ``counts`` may go on beyond them (a caller's own counts); they are ignored here.
+    """
     for name, count in zip(tensors, counts, strict=False):
         if count:
             raise not_finite_error(name, count)
-    if unit_range is not None and counts[-1]:
+    if unit_range is not None and counts[len(tensors)]:
         lo, hi = (float(v) for v in torch.aminmax(tensors[unit_range].detach().float()))
         hint = " (it looks like 8-bit values: divide by 255)" if hi > 1.5 else ""
         raise ValueError(
-            f"{unit_range} must be in [0, 1], but {counts[-1]} value(s) lie outside it (values in [{lo:.4g}, "
-            f"{hi:.4g}]){hint}."
+            f"{unit_range} must be in [0, 1], but {counts[len(tensors)]} value(s) lie outside it (values in "
+            f"[{lo:.4g}, {hi:.4g}]){hint}."
         )
 
 
 def not_finite_error(name: str, count: int) -> ValueError:
     """The error of :func:`check_finite`, for callers that counted the bad values themselves."""
     return ValueError(f"{name} must be finite everywhere, but it holds {count} NaN or infinite value(s).")
+
+
+SPACES = ("disparity", "depth")
+"""The spaces in which a relative monocular map can be affine to the truth (inverse depth, or depth)."""
+
+
+def check_space(space: object) -> str:
+    """``space`` if it is one of :data:`SPACES`, else a ``ValueError`` naming it."""
+    if space not in SPACES:
+        raise ValueError(f"space must be one of {SPACES}, got {space!r}.")
+    return str(space)
 
 
 def check_positive(value: float | None, name: str, allow_none: bool = True) -> None:
@@ -179,6 +207,18 @@ def open_unit(value: object, name: str) -> float:
     if not _is_finite_number(value) or not 0 < value < 1:
         raise ValueError(f"{name} must be a number in (0, 1), got {value!r}.")
     return float(value)
+
+
+def size_pair(size: object, name: str) -> tuple[int, int]:
+    """``size`` as a ``(height, width)`` pair of positive integers (NumPy integers accepted), else a ``ValueError``."""
+    ok = isinstance(size, (tuple, list)) and len(size) == 2
+    ok = ok and all(
+        isinstance(s, (int, np.integer)) and not isinstance(s, bool) and s > 0
+        for s in size  # type: ignore[union-attr]
+    )
+    if not ok:
+        raise ValueError(f"{name} must be a pair of positive integers (height, width), got {size!r}.")
+    return int(size[0]), int(size[1])  # type: ignore[index]
 
 
 def kernel_sizes(value: object, name: str = "kernel_sizes") -> tuple[int, ...]:
@@ -259,3 +299,29 @@ def same_grid(ref: torch.Tensor, x: torch.Tensor, ref_name: str, name: str) -> N
             actual_devices=[ref.device, x.device],
             expected_device=ref.device,
         )
+
+
+def rgb_images(images: object, name: str = "images") -> torch.Tensor:
+    """Check a ``(B, 3, H, W)`` RGB batch: uint8, or floating in ``[0, 1]``; return it as a floating tensor.
+
+    The floating range check is one host read; it allows :data:`UNIT_RANGE_SLACK` of overshoot.
+    """
+    tensor_4d(images, name, 3, " (RGB)", floating=False)
+    if images.shape[0] == 0 or images.shape[-1] == 0 or images.shape[-2] == 0:
+        raise ShapeError(
+            f"{name} must not be empty, got shape {tuple(images.shape)}.",
+            actual_shape=list(images.shape),
+            expected_shape=["B>=1", "3", "H>=1", "W>=1"],
+        )
+    if images.dtype == torch.uint8:
+        return images.float() / 255.0
+    if not images.is_floating_point():
+        raise TypeCheckError(f"{name} must be uint8 or a floating tensor in [0, 1], got dtype {images.dtype}.")
+    lo, hi = torch.aminmax(images.detach().float())
+    lo, hi = float(lo), float(hi)
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise ValueError(f"{name} must be finite everywhere, but it holds NaN or infinite values.")
+    if lo < -UNIT_RANGE_SLACK or hi > 1.0 + UNIT_RANGE_SLACK:
+        hint = " (it looks like 8-bit values: divide by 255, or pass the uint8 tensor)" if hi > 1.5 else ""
+        raise ValueError(f"{name} must be RGB in [0, 1], got values in [{lo:.4g}, {hi:.4g}]{hint}.")
+    return images

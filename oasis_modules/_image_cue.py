@@ -20,7 +20,7 @@ _COLOUR_MARGIN = 2.0
 """How far beyond the see-through band the image cue reads the background, pixels: the footprint rounded up."""
 
 
-def _check_image(image: object, sparse: torch.Tensor) -> torch.Tensor:
+def check_image(image: object, sparse: torch.Tensor) -> torch.Tensor:
     """``image`` as a float ``(B, 3, H, W)`` RGB or ``(B, 1, H, W)`` grey tensor on the grid of ``sparse``."""
     if not isinstance(image, torch.Tensor) or not image.is_floating_point():
         kind = f"a {image.dtype} tensor" if isinstance(image, torch.Tensor) else type(image).__name__
@@ -32,7 +32,7 @@ def _check_image(image: object, sparse: torch.Tensor) -> torch.Tensor:
     return image
 
 
-def _lab(image: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+def lab_colours(image: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     """The image cue's colours, on ``like``'s device and dtype: CIE Lab (D65) of the box-filtered sRGB, grey: 100 x.
 
     kornia's ``box_blur`` (reflect border) and ``rgb_to_lab`` formulae, written out with Python constants: kornia
@@ -54,7 +54,7 @@ def _lab(image: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     return torch.cat([116.0 * fy - 16.0, 500.0 * (fx - fy), 200.0 * (fy - fz)], dim=1)
 
 
-def _looks_like_background(
+def looks_like_background(
     lab: torch.Tensor, voted: torch.Tensor, votes: torch.Tensor, z_near: torch.Tensor, zq: torch.Tensor, geometry: tuple
 ) -> torch.Tensor:
     """Where q's colour is nearer the colour beyond its see-through band than its voters' mean colour (bool)."""

@@ -6,9 +6,9 @@ temporary, so at KITTI size (one ``(1, 49, 352, 1216)`` float32 map is 84 MB) ea
 the kernel zero-fills page by page on first touch: ``torch.exp`` of such a map takes 82 ms into a new tensor and
 22 ms into an existing one (one thread, AVX2). :func:`retain_freed_memory` asks glibc (``mallopt``) to serve large
 blocks from its heap and not to trim that heap, so that a freed temporary is reused by the next one without page
-faults (after the first few: a repeatedly allocated 84 MB temporary stops faulting after 0-5 repetitions). Measured
-on the 2-core build machine at 352x1216, one thread (``benchmarks/bench_ops.py --allocator default retain``, against
-the tree before issue 11): the whole ``OASISDC`` forward takes 0.60 of that tree's time with it, 0.86 without.
+faults (after the first few: a repeatedly allocated 84 MB temporary stops faulting after 0-5 repetitions). At
+352x1216 on one thread of a 2-core machine (``benchmarks/bench_ops.py --allocator default retain``) the whole
+``OASISDC`` forward takes about 0.7 of its time without the setting.
 
 The cost: the process keeps its peak memory instead of returning it (an inference process at a fixed size reaches
 its peak on the first frame anyway), and it applies to the whole process, so the library never calls it on import:
@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
-import os
 import sys
 
 __all__ = ["retain_freed_memory"]
@@ -66,10 +65,3 @@ def retain_freed_memory(enable: bool = True) -> bool:
         return False
     mmap_max, trim = (0, _TRIM_THRESHOLD) if enable else (_DEFAULT_MMAP_MAX, _DEFAULT_TRIM_THRESHOLD)
     return bool(libc.mallopt(_M_MMAP_MAX, mmap_max)) and bool(libc.mallopt(_M_TRIM_THRESHOLD, trim))
-
-
-def _apply_from_environment() -> bool:
-    """What the command line calls: retain freed memory unless ``OASIS_DC_MALLOC=default``."""
-    if os.environ.get("OASIS_DC_MALLOC", "retain").strip().lower() == "default":
-        return False
-    return retain_freed_memory()

@@ -6,8 +6,8 @@ the foreground while its depth is the background's. As a hard Dirichlet value of
 spreads a wrong depth over the foreground. :func:`trusted_anchors` marks the anchors to keep, from the sparse map
 and the camera-LiDAR geometry (a KITTI-like default, or the calibration when it is known).
 
-The test (``docs/anchors.md`` has the derivation and the measurements): for an anchor :math:`q` at pixel
-:math:`p_q` with depth :math:`z_q`, and a nearer anchor :math:`n` (depth :math:`z_n < z_q`) in the
+The test (``docs/anchors.md`` has the derivation, ``docs/results/anchors.md`` the measurements): for an anchor
+:math:`q` at pixel :math:`p_q` with depth :math:`z_q`, and a nearer anchor :math:`n` (depth :math:`z_n < z_q`) in the
 ``window`` x ``window`` neighbourhood, the ray from the LiDAR centre :math:`b` (camera frame, metres) to :math:`q`
 crosses depth :math:`z_n` at the camera pixel :math:`r`, and
 
@@ -40,9 +40,9 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from oasis_modules._anchor_rule import valid_anchors
 from oasis_modules._checks import check_depth_map, positive_float
-from oasis_modules._image_cue import _check_image, _lab, _looks_like_background
-from oasis_modules.poisson import _anchors
+from oasis_modules._image_cue import check_image, lab_colours, looks_like_background
 
 __all__ = ["KITTI_LIDAR_OFFSET", "TrustedAnchors", "lidar_offset_from_extrinsics", "trusted_anchors"]
 
@@ -158,12 +158,12 @@ def trusted_anchors(
     reaches the next beam, where the ground alone is several metres nearer) by 7 columns (one azimuth step of the
     HDL-64E at 10 Hz is 0.17 deg, 2.2 px, 2-3 px between the projected returns of a row: +-3 px holds the next
     return of the same beam on each side); two votes (an occluder must be seen by two returns, so one stray nearer
-    return, a mixed pixel at an edge, cannot delete a point); a one-pixel band. ``docs/anchors.md`` says how they
-    were chosen and what the other rules measured.
+    return, a mixed pixel at an edge, cannot delete a point); a one-pixel band. ``docs/results/anchors.md`` says how
+    they were chosen and what the other rules measured.
 
-    With ``image`` (the image cue of the module's docstring, measured in ``docs/anchors.md``), a point the votes drop
-    is kept where the camera sees the background at its pixel. Where the image is not finite the votes decide; an
-    image on another device is copied to that of ``sparse``.
+    With ``image`` (the image cue of the module's docstring, measured in ``docs/results/anchors.md``), a point the
+    votes drop is kept where the camera sees the background at its pixel. Where the image is not finite the votes
+    decide; an image on another device is copied to that of ``sparse``.
 
     Args:
         sparse: ``(B, 1, H, W)`` sparse depth in metres, 0 = missing.
@@ -221,11 +221,27 @@ def trusted_anchors(
     """
     check_depth_map(sparse, "sparse", min_size=1)
     if image is not None:
-        image = _check_image(image, sparse)
-    rows, cols = _window(window)
-    min_votes = _votes(min_votes, (rows, cols))
+        image = check_image(image, sparse)
+    window = _window(window)
+    min_votes = _votes(min_votes, window)
     min_parallax = positive_float(min_parallax, "min_parallax")
-    valid = _anchors(sparse, None)
+    return _trusted(
+        sparse, valid_anchors(sparse, None), window, min_parallax, min_votes, lidar_offset, intrinsics, image
+    )
+
+
+def _trusted(
+    sparse: torch.Tensor,
+    valid: torch.Tensor,
+    window: tuple[int, int],
+    min_parallax: float,
+    min_votes: int,
+    lidar_offset: Sequence[float] | torch.Tensor | None,
+    intrinsics: torch.Tensor | None,
+    image: torch.Tensor | None,
+) -> torch.Tensor:
+    """The votes of :func:`trusted_anchors` among the anchors ``valid`` of ``sparse``, its arguments checked."""
+    rows, cols = window
     if lidar_offset is None:
         return valid
     b, _, h, w = sparse.shape
@@ -255,7 +271,7 @@ def trusted_anchors(
         count = torch.uint8 if rows * cols - 1 <= 255 else torch.int32  # votes never wrap around
         votes = torch.zeros_like(z, dtype=count)
         if image is not None:  # the voters' colour sum and the nearest voter's depth, for the image cue
-            lab = _lab(image, z)
+            lab = lab_colours(image, z)
             padded_lab = torch.nn.functional.pad(lab, (rx, rx, ry, ry))
             voted, z_near = torch.zeros_like(lab), torch.full_like(z, float("inf"))
         for dy in range(rows):
@@ -270,7 +286,7 @@ def trusted_anchors(
                     z_near = torch.minimum(z_near, shifted)
         drop = votes >= min_votes
         if image is not None:
-            drop &= ~_looks_like_background(lab, voted, votes, z_near, zq, (scale, gx, gy, bz, u, v))
+            drop &= ~looks_like_background(lab, voted, votes, z_near, zq, (scale, gx, gy, bz, u, v))
     return valid & ~drop
 
 
@@ -342,6 +358,19 @@ class TrustedAnchors(nn.Module):
             lidar_offset=self.lidar_offset if lidar_offset is None else lidar_offset,
             intrinsics=self.intrinsics if intrinsics is None else intrinsics,
             image=image if self.use_image else None,
+        )
+
+    def forward_unchecked(
+        self, sparse: torch.Tensor, anchors: torch.Tensor, image: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """The trusted subset of ``anchors``, the stored geometry, without checking the inputs again.
+
+        For a caller that checked ``sparse`` and ``image`` (on its grid, 1 or 3 channels) and applied the anchor rule:
+        ``anchors`` is the ``(B, 1, H, W)`` bool mask of the anchors of ``sparse`` (:class:`~oasis_modules.OASISDC`).
+        """
+        image = image if self.use_image else None
+        return _trusted(
+            sparse, anchors, self.window, self.min_parallax, self.min_votes, self.lidar_offset, self.intrinsics, image
         )
 
     def extra_repr(self) -> str:

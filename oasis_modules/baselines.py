@@ -10,21 +10,14 @@ import cv2
 import numpy as np
 import torch
 
+from oasis_modules import _policy
+from oasis_modules._anchor_rule import anchor_mask, check_samples_have_anchors
 from oasis_modules._checks import check_depth_map, compute_dtype
 from oasis_modules._multigrid import MultigridHierarchy
 from oasis_modules._pcg import pcg_solve
-from oasis_modules.poisson import _check_every, _neighbour_sum, anchor_mask
+from oasis_modules._poisson_solve import neighbour_sum
 
 __all__ = ["laplace_fill", "morphological_fill", "nearest_fill"]
-
-
-def _samples_with_anchors(anchors: torch.Tensor, name: str) -> None:
-    counts = anchors.flatten(1).sum(1)
-    empty = (counts == 0).nonzero().flatten().tolist()
-    if empty:
-        raise ValueError(
-            f"{name} needs at least one valid (positive, finite) pixel per sample; sample(s) {empty} have none."
-        )
 
 
 def nearest_fill(sparse: torch.Tensor) -> torch.Tensor:
@@ -48,7 +41,7 @@ def nearest_fill(sparse: torch.Tensor) -> torch.Tensor:
     """
     check_depth_map(sparse, "sparse", min_size=1)
     anchors = anchor_mask(sparse)
-    _samples_with_anchors(anchors, "nearest_fill")
+    check_samples_have_anchors(anchors, "nearest_fill")
     values = torch.where(anchors, sparse, torch.zeros_like(sparse)).detach().cpu().float().numpy()
     masks = anchors.cpu().numpy()
     out = np.empty_like(values)
@@ -88,14 +81,14 @@ def laplace_fill(sparse: torch.Tensor, *, tol: float = 1e-6, max_iter: int = 500
     """
     check_depth_map(sparse, "sparse", min_size=1)
     anchors = anchor_mask(sparse)
-    _samples_with_anchors(anchors, "laplace_fill")
+    check_samples_have_anchors(anchors, "laplace_fill")
     work = torch.float64 if sparse.dtype == torch.float64 else torch.float32
     s = torch.where(anchors, sparse.to(work), torch.zeros((), dtype=work, device=sparse.device))
     unknown = ~anchors
-    rhs = torch.where(unknown, _neighbour_sum(s), torch.zeros_like(s))
+    rhs = torch.where(unknown, neighbour_sum(s), torch.zeros_like(s))
     with torch.no_grad():
         hierarchy = MultigridHierarchy(unknown[:, 0], work, free_border=True)
-        res = pcg_solve(hierarchy, rhs[:, 0], tol, max_iter, _check_every(sparse.device))
+        res = pcg_solve(hierarchy, rhs[:, 0], tol, max_iter, _policy.check_every(sparse.device))
     return torch.where(anchors, s, res.x.unsqueeze(1)).to(compute_dtype(sparse))
 
 

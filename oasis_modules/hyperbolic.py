@@ -28,14 +28,12 @@ which has no cancellation for nearby points.
 
 from __future__ import annotations
 
-import contextlib
-
 import torch
 
-__all__ = ["BALL_EPS", "expmap0", "logmap0", "mobius_add", "poincare_distance", "project"]
+from oasis_modules._ball import BALL_EPS, arcosh1p, ball_factor
+from oasis_modules._policy import no_autocast
 
-BALL_EPS = {torch.float32: 4e-3, torch.float64: 1e-5}
-"""Relative margin inside the ball kept by :func:`project`: points have :math:`\\sqrt c \\|x\\| \\le 1 - \\epsilon`."""
+__all__ = ["BALL_EPS", "expmap0", "logmap0", "mobius_add", "poincare_distance", "project"]
 
 _NORM_MIN = {torch.float32: 1e-15, torch.float64: 1e-30}  # smallest squared norm used in a division
 _ARTANH_MAX = {torch.float32: 1.0 - 1e-6, torch.float64: 1.0 - 1e-12}
@@ -48,13 +46,6 @@ def _work_dtype(*tensors: torch.Tensor) -> torch.dtype:
     if not dtype.is_floating_point:
         raise TypeError(f"Poincaré-ball operations need floating point tensors, got dtype {dtype}.")
     return torch.float64 if dtype == torch.float64 else torch.float32
-
-
-def _no_autocast(device: torch.device):
-    """A context that disables autocast on ``device`` when it is on (and costs nothing, traced or not, when off)."""
-    if torch.is_autocast_enabled(device.type):
-        return torch.autocast(device_type=device.type, enabled=False)
-    return contextlib.nullcontext()
 
 
 def _curvature(c: float | torch.Tensor, like: torch.Tensor) -> torch.Tensor:
@@ -107,7 +98,7 @@ def project(x: torch.Tensor, c: float | torch.Tensor = 1.0, dim: int = -1) -> to
 
     """
     x, c = _prepare(c, x)
-    with _no_autocast(x.device):
+    with no_autocast(x.device):
         norm = _safe_norm(x, dim)
         max_norm = (1.0 - BALL_EPS[x.dtype]) / c.sqrt()
         return torch.where(norm > max_norm, x / norm * max_norm, x)
@@ -134,7 +125,7 @@ def expmap0(v: torch.Tensor, c: float | torch.Tensor = 1.0, dim: int = -1) -> to
 
     """
     v, c = _prepare(c, v)
-    with _no_autocast(v.device):
+    with no_autocast(v.device):
         sqrt_c = c.sqrt()
         norm = _safe_norm(v, dim)
         out = torch.tanh(sqrt_c * norm) / (sqrt_c * norm) * v
@@ -152,7 +143,7 @@ def logmap0(x: torch.Tensor, c: float | torch.Tensor = 1.0, dim: int = -1) -> to
 
     """  # noqa: D205
     x, c = _prepare(c, x)
-    with _no_autocast(x.device):
+    with no_autocast(x.device):
         sqrt_c = c.sqrt()
         norm = _safe_norm(x, dim)
         arg = (sqrt_c * norm).clamp_max(_ARTANH_MAX[x.dtype])
@@ -188,7 +179,7 @@ def mobius_add(x: torch.Tensor, y: torch.Tensor, c: float | torch.Tensor = 1.0, 
 
     """
     x, y, c = _prepare(c, x, y)
-    with _no_autocast(x.device):
+    with no_autocast(x.device):
         xy = (x * y).sum(dim, keepdim=True)
         x2 = _sq_norm(x, dim)
         y2 = _sq_norm(y, dim)
@@ -197,31 +188,11 @@ def mobius_add(x: torch.Tensor, y: torch.Tensor, c: float | torch.Tensor = 1.0, 
         return num / den.clamp_min(_NORM_MIN[x.dtype])
 
 
-_SQRT_GUARD = {torch.float32: 2.0**-100, torch.float64: 2.0**-1000}  # powers of 2: their square roots are exact
-
-
-def _arcosh1p(z: torch.Tensor) -> torch.Tensor:
-    r""":math:`\operatorname{arcosh}(1 + z) = \log(1 + z + \sqrt{z (z + 2)})` for :math:`z \ge 0`, via ``log1p``.
-
-    No cancellation for small ``z``. The square root is shifted, :math:`\sqrt{q + g} - \sqrt g` with a tiny power
-    of two :math:`g`, so that it is exactly 0 at ``z = 0`` with a finite derivative there (and the chain rule then
-    gives a zero subgradient where ``x = y``), at a cost of :math:`\sqrt g` (1e-15 in float32) in absolute accuracy.
-    """
-    guard = _SQRT_GUARD[z.dtype]
-    return torch.log1p(z + ((z * (z + 2)) + guard).sqrt() - guard**0.5)
-
-
 def _distance_from_parts(
     diff_sq: torch.Tensor, x_factor: torch.Tensor, y_factor: torch.Tensor, c: torch.Tensor
 ) -> torch.Tensor:
     r""":math:`d_c` from :math:`\|x-y\|^2` and the factors :math:`1 - c\|x\|^2`, :math:`1 - c\|y\|^2` (clamped)."""
-    return _arcosh1p(2 * c * diff_sq / (x_factor * y_factor)) / c.sqrt()
-
-
-def _ball_factor(x_sq: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-    """``1 - c ||x||^2``, clamped to the margin :func:`project` keeps, so that points outside the ball stay finite."""
-    eps = BALL_EPS[x_sq.dtype]
-    return (1 - c * x_sq).clamp_min(eps * (2 - eps))
+    return arcosh1p(2 * c * diff_sq / (x_factor * y_factor)) / c.sqrt()
 
 
 def poincare_distance(
@@ -259,7 +230,7 @@ def poincare_distance(
 
     """
     x, y, c = _prepare(c, x, y)
-    with _no_autocast(x.device):
+    with no_autocast(x.device):
         diff_sq = _sq_norm(x - y, dim)
-        d = _distance_from_parts(diff_sq, _ball_factor(_sq_norm(x, dim), c), _ball_factor(_sq_norm(y, dim), c), c)
+        d = _distance_from_parts(diff_sq, ball_factor(_sq_norm(x, dim), c), ball_factor(_sq_norm(y, dim), c), c)
         return d if keepdim else d.squeeze(dim)

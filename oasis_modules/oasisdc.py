@@ -8,13 +8,12 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from oasis_modules import _align, _policy
 from oasis_modules import _checks as chk
-from oasis_modules import poisson as _poisson
+from oasis_modules._anchor_rule import MIN_DEPTH, valid_anchors
 from oasis_modules._image_cue import IMAGE_CHANNELS
-from oasis_modules.alignment import MIN_DEPTH
+from oasis_modules._poisson_solve import check_solver_options, solve_prior
 from oasis_modules.anchors import TrustedAnchors
-from oasis_modules.hyperbolic import _no_autocast
-from oasis_modules.poisson import poisson_prior
 from oasis_modules.prior import PoissonPrior
 from oasis_modules.refiner import HyperbolicAffinityRefiner
 from oasis_modules.residual_head import ResidualHead
@@ -111,14 +110,14 @@ class OASISDC(nn.Module):
             dtype (their convolutions; the refiner's distances and propagation stay float32), ``None`` (default):
             float32. The prior always runs in float32 (autocast is switched off around it, also when the caller
             turns it on): the solve needs the precision. The outputs are float32 either way. The accuracy cost and
-            the speed are measured in ``docs/performance.md`` (``benchmarks/bench_amp.py``).
+            the speed are measured in ``docs/results/performance.md`` (``benchmarks/bench_amp.py``).
         anchor_filter: an optional :class:`~oasis_modules.TrustedAnchors` (our addition; the paper keeps every
             point): :meth:`filter_anchors` zeroes the points it does not trust (LiDAR returns seen through a
             foreground edge) at the start of ``forward``, so the prior's constraints, the alignment, the head's LiDAR
             mask and the refiner's learned ``alpha`` (which blends the sparse depth back in) all see the same
             filtered map; the filter gets ``forward``'s image (its image cue, with the filter's ``use_image``, which
             needs a head of 1 or 3 image channels: a ``ValueError`` otherwise). ``None`` (default): every valid point
-            is used. ``docs/anchors.md`` has the measurements.
+            is used. ``docs/results/anchors.md`` has the measurements.
 
     Shape:
         - image: :math:`(B, 3, H, W)` in ``[0, 1]``
@@ -193,9 +192,7 @@ class OASISDC(nn.Module):
                 f"{head.in_image_channels} image channels: give TrustedAnchors(use_image=False)."
             )
         self.prior = prior
-        head.check_values = False  # forward checks the inputs once, here
         self.head = head
-        refiner.check_values = False
         self.refiner = refiner
         self.anchor_filter = anchor_filter
         if sync_free is not None:
@@ -217,14 +214,85 @@ class OASISDC(nn.Module):
         trusted: the ``anchor_filter`` drops it (with its image cue when ``image`` is given and the filter's
         ``use_image`` is on).
 
-        ``forward`` calls it; callers of :meth:`compute_prior` and :meth:`refine_prior` (a training loop with a
-        cached prior) call it first, once per frame. No gradient flows through the selection, only through the kept
-        values.
+        ``forward`` applies the same selection; callers of :meth:`compute_prior` and :meth:`refine_prior` (a
+        training loop with a cached prior) call it first, once per frame. No gradient flows through the selection,
+        only through the kept values.
         """
-        keep = _poisson._anchors(sparse, None, self.d_max)  # the package's rule: finite, in (MIN_DEPTH, d_max]
+        keep = valid_anchors(sparse, None, self.d_max)  # the package's rule: finite, in (MIN_DEPTH, d_max]
         if self.anchor_filter is not None:
-            keep = keep & self.anchor_filter(sparse, image=image)
-        return torch.where(keep, sparse, torch.zeros_like(sparse))
+            keep = keep & self.anchor_filter(sparse, image=image)  # its checks: a public method checks its inputs
+        return self._zero_off(sparse, keep)
+
+    def _anchors(self, sparse: torch.Tensor, image: torch.Tensor | None) -> torch.Tensor:
+        """The anchor rule (finite, in ``(MIN_DEPTH, d_max]``) and the ``anchor_filter``: the anchors the model uses."""
+        anchors = valid_anchors(sparse, None, self.d_max)
+        if self.anchor_filter is not None:
+            anchors = self.anchor_filter.forward_unchecked(sparse, anchors, image)
+        return anchors
+
+    @staticmethod
+    def _zero_off(sparse: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:
+        return torch.where(anchors, sparse, torch.zeros_like(sparse))
+
+    def _prior_anchors(self, sparse: torch.Tensor, anchors: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The anchors the prior uses and the mask that words its errors: narrowed by the prior's own filter, if any."""
+        if not self.use_scale or self.prior.anchor_filter is None:
+            return anchors, None
+        trusted = self.prior.anchor_filter.forward_unchecked(sparse, anchors)
+        return trusted, trusted
+
+    def check_inputs(
+        self, image: torch.Tensor, sparse: torch.Tensor, relative: torch.Tensor, values: bool = True
+    ) -> None:
+        """The checks of ``forward``, for a caller that runs it where no value may be read (a CUDA graph).
+
+        The shapes, types and devices of the three inputs; with ``values``, in one host read, a finite ``image`` and
+        ``relative``, an ``image`` in ``[0, 1]`` and (``sync_free`` with ``use_scale``) at least 2 anchors per sample
+        (the anchors ``forward`` uses: ``d_max`` and the ``anchor_filter`` applied) over which ``relative`` is not
+        constant. :class:`~oasis_modules.runner.FrameRunner` calls it before every replay.
+
+        Raises:
+            TypeError: if an input is not a floating tensor.
+            ValueError: on a wrong shape, a non-finite input, an image outside ``[0, 1]``, or a sample that cannot
+                be aligned.
+
+        """
+        self._check_shapes(image, sparse, relative)
+        if values:
+            anchors = self._anchors(sparse, image)
+            self._check_values(image, self._zero_off(sparse, anchors), relative, anchors)
+
+    def _check_shapes(self, image: torch.Tensor, sparse: torch.Tensor, relative: torch.Tensor) -> None:
+        """Types, shapes and devices of ``forward``'s inputs, each once (no host read)."""
+        chk.tensor_4d(image, "image", self.head.in_image_channels)
+        chk.tensor_4d(sparse, "sparse", 1)
+        chk.check_depth_map(relative, "relative")  # the solve needs 3x3 pixels
+        chk.same_grid(image, sparse, "image", "sparse")
+        chk.same_grid(image, relative, "image", "relative")
+
+    def _check_values(
+        self, image: torch.Tensor | None, sparse: torch.Tensor, relative: torch.Tensor, anchors: torch.Tensor
+    ) -> None:
+        """The value checks of the inputs, in one host read; ``sparse`` is zero off its ``anchors``.
+
+        A finite ``image`` (when given, also in ``[0, 1]``) and ``relative``; in the ``sync_free`` mode with
+        ``use_scale`` also what the alignment's default path would refuse (fewer than 2 anchors, a constant
+        ``relative`` over them), which that path reads on the host anyway and raises itself.
+        """
+        tensors = {"relative": relative} if image is None else {"image": image, "relative": relative}
+        unit_range = None if image is None else "image"
+        counts = chk.value_counts(tensors, unit_range)
+        aligned = self.use_scale and self.sync_free
+        if aligned:
+            prior_anchors, mask = self._prior_anchors(sparse, anchors)
+            n, constant, centre = _align.anchor_flags(relative, prior_anchors)
+            counts = torch.cat([torch.stack(counts), n, constant])
+        else:
+            counts = torch.stack(counts)
+        counts = counts.tolist()  # the one host read
+        chk.raise_for_value_counts(tensors, counts, unit_range)
+        if aligned:
+            _align.raise_for_anchor_flags(counts[len(counts) - 2 * n.numel() :], centre, sparse, mask, self.prior.d_max)
 
     def compute_prior(self, sparse: torch.Tensor, relative: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The prior ``P`` and the guide ``E`` it followed (aligned with ``use_scale``, else ``relative`` clamped).
@@ -240,9 +308,10 @@ class OASISDC(nn.Module):
 
         """
         self._check_maps(sparse, relative)
-        if not self.use_scale and self._host_reads_allowed(relative.device):
-            chk.check_finite(relative, "relative")  # (with use_scale the alignment checks it, naming it)
-        return self._prior_of(sparse, relative)
+        anchors = valid_anchors(sparse, None, self.d_max)
+        if self._host_reads_allowed(relative.device):
+            self._check_values(None, sparse, relative, anchors)
+        return self._prior_of(sparse, relative, anchors)
 
     def _check_maps(self, sparse: torch.Tensor, relative: torch.Tensor) -> None:
         """The shape checks of ``sparse`` and ``relative``, naming them (no host read)."""
@@ -256,26 +325,27 @@ class OASISDC(nn.Module):
         Never while compiling or capturing in the ``sync_free`` mode; always in the default mode, whose solve reads
         on the host anyway.
         """
-        return not self.sync_free or _poisson._host_reads_allowed(device)
+        return not self.sync_free or _policy.host_reads_allowed(device)
 
-    def _prior_of(self, sparse: torch.Tensor, relative: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        with _no_autocast(relative.device):
-            return self._compute_prior(sparse, relative)
-
-    def _compute_prior(self, sparse: torch.Tensor, relative: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        if self.use_scale:
-            prior, guide = self.prior(relative, sparse, return_aligned=True)
+    def _prior_of(
+        self, sparse: torch.Tensor, relative: torch.Tensor, anchors: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(P, E)`` from checked inputs; ``sparse`` is zero off ``anchors``. Autocast is off: the solve is float32."""
+        with _policy.no_autocast(relative.device):
+            if self.use_scale:
+                prior_anchors, mask = self._prior_anchors(sparse, anchors)
+                return self.prior.forward_unchecked(relative, sparse, prior_anchors, mask)
+            guide = relative.clamp(MIN_DEPTH, self.d_max)
+            prior, _ = solve_prior(
+                guide,
+                sparse,
+                anchors,
+                tol=self.prior.tol,
+                iters=check_solver_options(self.prior.tol, self.prior.max_iter, self.prior.sync_free),
+                sync_free=self.prior.sync_free,
+                d_max=self.d_max,  # the prior within [0, d_max]
+            )
             return prior, guide
-        guide = relative.clamp(MIN_DEPTH, self.d_max)
-        prior = poisson_prior(
-            guide,
-            sparse,
-            tol=self.prior.tol,
-            max_iter=self.prior.max_iter,
-            sync_free=self.prior.sync_free,
-            d_max=self.d_max,  # the anchor rule of filter_anchors, and the prior within [0, d_max]
-        )
-        return prior, guide
 
     def refine_prior(
         self, image: torch.Tensor, sparse: torch.Tensor, prior: torch.Tensor, guide: torch.Tensor
@@ -295,30 +365,32 @@ class OASISDC(nn.Module):
         for name, x in (("sparse", sparse), ("prior", prior), ("guide", guide)):
             chk.tensor_4d(x, name, 1)
             chk.same_grid(image, x, "image", name)
-        if _poisson._host_reads_allowed(image.device):  # one host read, never when compiled or captured
+        if _policy.host_reads_allowed(image.device):  # one host read, never when compiled or captured
             chk.check_finite_all({"image": image, "prior": prior, "guide": guide}, unit_range="image")
-        return self._refine_checked(image, sparse, prior, guide)
+        anchors = valid_anchors(sparse, None, self.d_max)
+        return self._refine(image, self._zero_off(sparse, anchors), prior, guide, anchors)
 
-    def _refine_checked(
-        self, image: torch.Tensor, sparse: torch.Tensor, prior: torch.Tensor, guide: torch.Tensor
+    def _refine(
+        self, image: torch.Tensor, sparse: torch.Tensor, prior: torch.Tensor, guide: torch.Tensor, anchors: torch.Tensor
     ) -> OASISDCOutput:
+        """The head and the refiner on checked inputs (under autocast with ``amp_dtype``); ``sparse`` is zero off
+        ``anchors``, which are the LiDAR mask of the head and the pixels the refiner blends back in.
+        """  # noqa: D205
         if self.amp_dtype is None:
-            return self._refine_prior(image, sparse, prior, guide)
+            return self._refine_unchecked(image, sparse, prior, guide, anchors)
         with torch.autocast(image.device.type, dtype=self.amp_dtype):
-            return self._refine_prior(image, sparse, prior, guide)
+            return self._refine_unchecked(image, sparse, prior, guide, anchors)
 
-    def _refine_prior(
-        self, image: torch.Tensor, sparse: torch.Tensor, prior: torch.Tensor, guide: torch.Tensor
+    def _refine_unchecked(
+        self, image: torch.Tensor, sparse: torch.Tensor, prior: torch.Tensor, guide: torch.Tensor, anchors: torch.Tensor
     ) -> OASISDCOutput:
-        mask = _poisson._anchors(sparse, None, self.d_max)
-        sparse = torch.where(mask, sparse, torch.zeros_like(sparse))  # the refiner blends only anchors back
         if self.use_residual:
-            init, feats, residual = self.head(image, prior, guide, mask, return_residual=True)
+            init, feats, residual = self.head.forward_unchecked(image, prior, guide, anchors, return_residual=True)
         else:
-            feats = self.head.encode(image, prior, guide, mask)
+            feats = self.head.encode_unchecked(image, prior, guide, anchors)
             init = prior.to(torch.promote_types(prior.dtype, torch.float32)).clamp(0.0, self.d_max)
             residual = torch.zeros_like(init)
-        depth, extras = self.refiner(feats, init, sparse, return_extras=True)
+        depth, extras = self.refiner.forward_unchecked(feats, init, sparse, anchors, return_extras=True)
         return OASISDCOutput(
             depth=depth,
             init=init,
@@ -332,21 +404,18 @@ class OASISDC(nn.Module):
     def forward(self, image: torch.Tensor, sparse: torch.Tensor, relative: torch.Tensor) -> OASISDCOutput:
         """Complete ``sparse`` into dense depth; see the class docstring.
 
-        The inputs are checked once: shapes (``relative`` at least 3x3 pixels), and in one host read (skipped in
+        Each input is checked once, here: shapes (``relative`` at least 3x3 pixels), and in one host read (skipped in
         the ``sync_free`` mode while ``torch.compile`` traces or a CUDA graph is captured) a finite ``image`` and
-        ``relative`` and an ``image`` in ``[0, 1]`` (up to 1e-3): a 0-255 image is refused, not completed.
+        ``relative`` and an ``image`` in ``[0, 1]`` (up to 1e-3): a 0-255 image is refused, not completed. The anchor
+        rule and the ``anchor_filter`` run once; the prior, the head and the refiner then run unchecked.
         """
-        chk.tensor_4d(image, "image", self.head.in_image_channels)
-        chk.tensor_4d(sparse, "sparse", 1)
-        chk.tensor_4d(relative, "relative", 1)
-        chk.same_grid(image, sparse, "image", "sparse")
-        chk.same_grid(image, relative, "image", "relative")
-        self._check_maps(sparse, relative)
+        self._check_shapes(image, sparse, relative)
+        anchors = self._anchors(sparse, image)
+        sparse = self._zero_off(sparse, anchors)
         if self._host_reads_allowed(image.device):  # one host read, never when captured
-            chk.check_finite_all({"image": image, "relative": relative}, unit_range="image")
-        sparse = self.filter_anchors(sparse, image)
-        prior, guide = self._prior_of(sparse, relative)
-        return self._refine_checked(image, sparse, prior, guide)
+            self._check_values(image, sparse, relative, anchors)
+        prior, guide = self._prior_of(sparse, relative, anchors)
+        return self._refine(image, sparse, prior, guide, anchors)
 
     def extra_repr(self) -> str:
         return (

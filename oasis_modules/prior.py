@@ -9,17 +9,13 @@ import warnings
 import torch
 from torch import nn
 
-from oasis_modules._checks import check_depth_map
-from oasis_modules.alignment import _FAR_FACTOR, _SPACES, _to_metric, align_scale_shift
+from oasis_modules import _align
+from oasis_modules._anchor_rule import check_d_max, valid_anchors
+from oasis_modules._checks import check_depth_map, check_space
+from oasis_modules._poisson_solve import DEFAULT_MAX_ITER, DEFAULT_SYNC_FREE_ITER, check_solver_options, solve_prior
+from oasis_modules.alignment import align_scale_shift
 from oasis_modules.anchors import TrustedAnchors
-from oasis_modules.poisson import (
-    DEFAULT_MAX_ITER,
-    DEFAULT_SYNC_FREE_ITER,
-    _anchors,
-    _check_d_max,
-    _check_solver_options,
-    poisson_prior,
-)
+from oasis_modules.poisson import poisson_prior
 
 __all__ = ["PoissonPrior"]
 
@@ -104,10 +100,9 @@ class PoissonPrior(nn.Module):
             raise ValueError(f"few_anchors must be 'error' or 'batch', got {few_anchors!r}.")
         if anchor_filter is not None and not isinstance(anchor_filter, TrustedAnchors):
             raise TypeError(f"anchor_filter must be a TrustedAnchors or None, got {type(anchor_filter).__name__}.")
-        if space not in _SPACES:
-            raise ValueError(f"space must be one of {_SPACES}, got {space!r}.")
-        d_max = _check_d_max(d_max)
-        _check_solver_options(tol, max_iter, sync_free)
+        check_space(space)
+        d_max = check_d_max(d_max)
+        check_solver_options(tol, max_iter, sync_free)
         self.space = space
         self.robust = bool(robust)
         self.d_max = d_max
@@ -140,22 +135,64 @@ class PoissonPrior(nn.Module):
         )
         return (prior, aligned) if return_aligned else prior
 
-    def _align(self, relative: torch.Tensor, sparse: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    def forward_unchecked(
+        self, relative: torch.Tensor, sparse: torch.Tensor, anchors: torch.Tensor, mask: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``forward(relative, sparse, mask, return_aligned=True)`` without the input checks: ``(P, E)``.
+
+        For a caller that checked ``relative`` and ``sparse`` (shapes, devices, finite values; in the ``sync_free``
+        mode also the anchor counts) and applied the anchor rule itself (:class:`~oasis_modules.OASISDC`):
+        ``anchors`` is the ``(B, 1, H, W)`` bool mask of the anchors the prior uses (within ``mask`` and the
+        ``anchor_filter``'s mask, when there are any); ``mask`` only words the error of a sample with fewer than 2
+        anchors, which the default mode still raises.
+        """
+        aligned = self._align(relative, sparse, mask, anchors)
+        iters = check_solver_options(self.tol, self.max_iter, self.sync_free)
+        prior, _ = solve_prior(
+            aligned, sparse, anchors, tol=self.tol, iters=iters, sync_free=self.sync_free, d_max=self.d_max
+        )
+        return prior, aligned
+
+    def _fit(
+        self, relative: torch.Tensor, sparse: torch.Tensor, mask: torch.Tensor | None, anchors: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The alignment: checked (:func:`~oasis_modules.align_scale_shift`) without ``anchors``, else trusted."""
         kwargs = {"space": self.space, "robust": self.robust, "d_max": self.d_max, "sync_free": self.sync_free}
+        if anchors is None:
+            return align_scale_shift(relative, sparse, mask, **kwargs)
+        return _align.align(relative, sparse, anchors, mask, **kwargs)
+
+    def _anchor_counts(
+        self, sparse: torch.Tensor, mask: torch.Tensor | None, anchors: torch.Tensor | None
+    ) -> torch.Tensor:
+        if anchors is None:
+            anchors = valid_anchors(sparse, mask, self.d_max)
+        return anchors.flatten(1).sum(1)
+
+    def _align(
+        self,
+        relative: torch.Tensor,
+        sparse: torch.Tensor,
+        mask: torch.Tensor | None,
+        anchors: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         if self.few_anchors == "error" or self.sync_free:
-            return self._align_all(relative, sparse, mask, kwargs)
-        counts = _anchors(sparse, mask, self.d_max).flatten(1).sum(1)
+            return self._align_all(relative, sparse, mask, anchors)
+        counts = self._anchor_counts(sparse, mask, anchors)
         few = counts < 2
         if not bool(few.any()) or bool(few.all()):  # all fine, or nothing to borrow from: the usual path (or error)
-            return self._align_all(relative, sparse, mask, kwargs)
+            return self._align_all(relative, sparse, mask, anchors)
         good = ~few
-        aligned_good, scale, shift = align_scale_shift(
-            relative[good], sparse[good], None if mask is None else mask[good], **kwargs
+        aligned_good, scale, shift = self._fit(
+            relative[good],
+            sparse[good],
+            None if mask is None else mask[good],
+            None if anchors is None else anchors[good],
         )
         a, b = scale.median(), shift.median()  # the other samples' fit, for the samples without one
         rel = relative[few].to(aligned_good.dtype)
-        far = self.d_max if self.d_max is not None else float(_FAR_FACTOR * sparse[good].nan_to_num(0.0).amax())
-        borrowed = _to_metric(a * rel + b, far, self.space)  # the alignment's own mapping and bounds
+        far = self.d_max if self.d_max is not None else float(_align.FAR_FACTOR * sparse[good].nan_to_num(0.0).amax())
+        borrowed = _align.to_metric(a * rel + b, far, self.space)  # the alignment's own mapping and bounds
         warnings.warn(
             f"PoissonPrior: sample(s) {few.nonzero().flatten().tolist()} have fewer than 2 anchors "
             f"({counts[few].tolist()}): aligned with the median scale and shift of the other samples "
@@ -169,13 +206,13 @@ class PoissonPrior(nn.Module):
         return out
 
     def _align_all(
-        self, relative: torch.Tensor, sparse: torch.Tensor, mask: torch.Tensor | None, kwargs: dict
+        self, relative: torch.Tensor, sparse: torch.Tensor, mask: torch.Tensor | None, anchors: torch.Tensor | None
     ) -> torch.Tensor:
-        """:func:`~oasis_modules.align_scale_shift` of the whole batch; a sample with < 2 anchors names the option."""
+        """The alignment of the whole batch; a sample with < 2 anchors names the option ``few_anchors``."""
         try:
-            return align_scale_shift(relative, sparse, mask, **kwargs)[0]
+            return self._fit(relative, sparse, mask, anchors)[0]
         except ValueError as err:
-            few = _anchors(sparse, mask, self.d_max).flatten(1).sum(1) < 2
+            few = self._anchor_counts(sparse, mask, anchors) < 2
             if self.sync_free or not bool(few.any()):
                 raise
             if bool(few.all()):  # no sample to borrow from: few_anchors="batch" would not help either

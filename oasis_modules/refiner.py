@@ -6,12 +6,13 @@ import math
 from typing import NamedTuple
 
 import torch
-from torch import nn
+from torch import Tensor, nn
 from torch.nn import functional as nnf
 
 from oasis_modules import _checks as chk
-from oasis_modules import poisson as _poisson
-from oasis_modules.hyperbolic import _arcosh1p, _ball_factor, _no_autocast, expmap0
+from oasis_modules import _policy
+from oasis_modules._ball import arcosh1p, ball_factor
+from oasis_modules.hyperbolic import expmap0
 
 __all__ = ["HyperbolicAffinityRefiner", "RefinerExtras"]
 
@@ -75,7 +76,8 @@ class HyperbolicAffinityRefiner(nn.Module):
 
     ``forward`` refuses non-finite ``features`` or ``init`` (one NaN would spread through the propagation): one host
     read per call, skipped while ``torch.compile`` traces or a CUDA graph is captured, and when the attribute
-    ``check_values`` is ``False`` (:class:`~oasis_modules.OASISDC` checks its own inputs and turns it off).
+    ``check_values`` is ``False``. :class:`~oasis_modules.OASISDC` checks its own inputs once and runs
+    :meth:`forward_unchecked`.
 
     Args:
         feature_channels: ``C``, channels of the guidance features.
@@ -171,7 +173,7 @@ class HyperbolicAffinityRefiner(nn.Module):
         chk.tensor_4d(sparse, "sparse", 1)
         chk.same_grid(features, init, "features", "init")
         chk.same_grid(features, sparse, "features", "sparse")
-        if self.check_values and _poisson._host_reads_allowed(features.device):  # one host read, never when captured
+        if self.check_values and _policy.host_reads_allowed(features.device):  # one host read, never when captured
             chk.check_finite_all({"features": features, "init": init})
 
     def affinity(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -186,9 +188,9 @@ class HyperbolicAffinityRefiner(nn.Module):
             gates = torch.softmax(self.gate(features).to(work), dim=1)
         else:
             gates = torch.ones(b, 1, h, w, dtype=work, device=features.device)
-        with _no_autocast(features.device):
+        with _policy.no_autocast(features.device):
             # sqrt(2c) / (1 - c |h|^2) per pixel: the argument of arcosh(1 + z) is z = |h_p - h_q|^2 inv_p inv_q
-            inv = (2 * c).sqrt() / _ball_factor(emb.square().sum(1, keepdim=True), c)
+            inv = (2 * c).sqrt() / ball_factor(emb.square().sum(1, keepdim=True), c)
             emb_pad = nnf.pad(emb, (r, r, r, r))
             inv_pad = nnf.pad(inv, (r, r, r, r))
 
@@ -214,7 +216,7 @@ class HyperbolicAffinityRefiner(nn.Module):
                         diff_sq = diff.copy_(emb).sub_(emb_pad[..., ys, xs]).square_().sum(1, keepdim=True)
                     args.append(diff_sq * inv * inv_pad[..., ys, xs])
                     bias.append(outside[..., ys, xs])
-                upper.append(_arcosh1p(torch.cat(args, 1)) + torch.cat(bias, 1))
+                upper.append(arcosh1p(torch.cat(args, 1)) + torch.cat(bias, 1))
             upper = torch.cat(upper, 1)  # (B, n^2 // 2, H, W)
             # u_{-o}(p) = u_o(p - o), and _FAR where p - o is outside the image
             upper_pad = nnf.pad(upper, (r, r, r, r), value=_FAR)
@@ -293,10 +295,22 @@ class HyperbolicAffinityRefiner(nn.Module):
     ) -> torch.Tensor | tuple[torch.Tensor, RefinerExtras]:
         """Refine ``init`` with ``iterations`` (default ``self.iterations``) steps; see the class docstring."""
         self._check(features, init, sparse)
-        steps = self.iterations if iterations is None else chk.int_at_least(iterations, "iterations", 0)
+        if iterations is not None:
+            chk.int_at_least(iterations, "iterations", 0)
+        anchors = (sparse > 0) & torch.isfinite(sparse)
+        return self.forward_unchecked(features, init, sparse, anchors, return_extras, iterations)
+
+    def forward_unchecked(self, features: Tensor, init: Tensor, sparse: Tensor, anchors: Tensor,
+                          return_extras: bool = False, iterations: int | None = None,
+                          ) -> Tensor | tuple[Tensor, RefinerExtras]:  # fmt: skip
+        """``forward`` without the input checks, for a caller that checked its inputs (:class:`~oasis_modules.OASISDC`).
+
+        ``anchors`` is the ``(B, 1, H, W)`` bool mask of the pixels of ``sparse`` blended back in (``forward``: its
+        positive finite values); ``iterations`` is ``None`` or a checked step count.
+        """
+        steps = self.iterations if iterations is None else iterations
         work = torch.float64 if init.dtype == torch.float64 else torch.float32
         d0 = init.to(work)
-        anchors = (sparse > 0) & torch.isfinite(sparse)
         s = torch.where(anchors, sparse, torch.zeros_like(sparse)).to(work)
         depth = d0
         if steps > 0 or return_extras:

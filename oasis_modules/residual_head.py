@@ -5,11 +5,11 @@ from __future__ import annotations
 import math
 
 import torch
-from torch import nn
+from torch import Tensor, nn
 from torch.nn import functional as nnf
 
 from oasis_modules import _checks as chk
-from oasis_modules import poisson as _poisson
+from oasis_modules import _policy
 
 __all__ = ["ResidualHead"]
 
@@ -76,9 +76,9 @@ class ResidualHead(nn.Module):
     encoder and skip connections", as the paper writes. The paper gives no widths, depths or activations: those are our
     choices (``docs/model.md``). The guidance features ``F`` the refiner reads are, as the paper defines them ("let
     :math:`F` denote encoder features at the image resolution"), the encoder's full-resolution output (level 0,
-    ``c_0`` channels; ``guidance="encoder"``, the default). ``guidance="decoder"`` (our variant, the default before
-    model spec version 3) gives the refiner the decoder's full-resolution output instead, which has seen every level
-    (``docs/results.md``, "Guidance features", has what it measured). A last 3x3 convolution ``r`` on the decoder's
+    ``c_0`` channels; ``guidance="encoder"``, the default). ``guidance="decoder"`` (our variant) gives the refiner the
+    decoder's full-resolution output instead, which has seen every level (``docs/results/index.md``, "Guidance
+    features", has what it measured). A last 3x3 convolution ``r`` on the decoder's
     full-resolution output :math:`F_{dec}` gives the residual (:math:`R = f_{dec}(F)`), **bounded**:
     :math:`R = g\, d_{max} \tanh(r(F_{dec}))`, with the fixed gain
     :math:`g` = ``residual_gain`` (so :math:`|R| < g\, d_{max}`: 8 m at KITTI's 80 m with the default 0.1). That last
@@ -101,7 +101,8 @@ class ResidualHead(nn.Module):
     ``forward`` and ``encode`` refuse a non-finite ``image``, ``prior`` or ``relative`` (one NaN pixel would make the
     whole output NaN) and an ``image`` outside ``[0, 1]`` (beyond a slack of 1e-3: a 0-255 image): one host read
     per call, skipped while ``torch.compile`` traces or a CUDA graph is captured, and when the attribute
-    ``check_values`` is ``False`` (:class:`~oasis_modules.OASISDC` checks its own inputs and turns it off).
+    ``check_values`` is ``False``. :class:`~oasis_modules.OASISDC` checks its own inputs once and runs
+    :meth:`forward_unchecked` / :meth:`encode_unchecked`.
 
     Args:
         in_image_channels: channels of the image (3 for RGB, 1 for grey).
@@ -176,7 +177,7 @@ class ResidualHead(nn.Module):
         chk.mask_4d(mask, "mask")
         for name, x in (("prior", prior), ("relative", relative), ("mask", mask)):
             chk.same_grid(image, x, "image", name)
-        if self.check_values and _poisson._host_reads_allowed(image.device):
+        if self.check_values and _policy.host_reads_allowed(image.device):
             chk.check_finite_all({"image": image, "prior": prior, "relative": relative}, unit_range="image")
 
     def encode(
@@ -187,6 +188,12 @@ class ResidualHead(nn.Module):
         With ``guidance="encoder"`` only the encoder's first level runs.
         """
         self._check(image, prior, relative, mask)
+        return self.encode_unchecked(image, prior, relative, mask)
+
+    def encode_unchecked(
+        self, image: torch.Tensor, prior: torch.Tensor, relative: torch.Tensor, mask: torch.Tensor
+    ) -> torch.Tensor:
+        """:meth:`encode` without the input checks, for a caller that checked them (:class:`~oasis_modules.OASISDC`)."""
         return self._features(image, prior, relative, mask, residual=False)[0]
 
     def _features(
@@ -229,6 +236,11 @@ class ResidualHead(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor] | tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Return ``(init, features)``, and the residual ``R`` (metres) too with ``return_residual=True``."""
         self._check(image, prior, relative, mask)
+        return self.forward_unchecked(image, prior, relative, mask, return_residual)
+
+    def forward_unchecked(self, image: Tensor, prior: Tensor, relative: Tensor, mask: Tensor,
+                          return_residual: bool = False) -> tuple[Tensor, ...]:  # fmt: skip
+        """``forward`` without the input checks, for a caller that checked them (:class:`~oasis_modules.OASISDC`)."""
         feats, decoded = self._features(image, prior, relative, mask, residual=True)
         residual = torch.tanh(self.residual(decoded)) * (self.residual_gain * self.d_max)
         out_dtype = torch.promote_types(prior.dtype, torch.float32)

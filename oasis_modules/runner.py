@@ -7,10 +7,11 @@ be captured once into a CUDA graph and replayed: one launch per frame. :class:`F
 shape, batch, dtype and device (one graph per combination it meets, at most ``max_graphs`` kept), or compiles the
 model instead (``mode="compile"``: ``torch.compile(fullgraph=True)``, on the CPU too), or runs it eagerly.
 
-What runs outside the captured region, on the host, before every replay (``check_inputs=True``): the
-value checks of the sync-free path (a finite ``relative`` and ``image``, at least 2 anchors per sample with scale
-alignment, positive anchors in disparity space), in two host reads. Shape checks cost nothing and always run. With
-``check_inputs=False`` bad values are not caught: they come out as NaN, never as a plausible number.
+What runs outside the captured (or compiled) region, on the host, before every frame: the model's own checks,
+:meth:`~oasis_modules.OASISDC.check_inputs` (shapes, and with ``check_inputs=True`` in one host read a finite
+``image`` and ``relative``, an image in ``[0, 1]``, at least 2 anchors per sample within ``d_max`` with scale
+alignment). Shape checks cost nothing and always run. With ``check_inputs=False`` bad values are not caught: they
+come out as NaN, never as a plausible number. In ``"eager"`` mode the model's forward makes these checks itself.
 """
 
 from __future__ import annotations
@@ -20,22 +21,12 @@ from collections import OrderedDict
 import torch
 
 from oasis_modules import _checks as chk
-from oasis_modules import alignment
 from oasis_modules.oasisdc import OASISDC, OASISDCOutput
 
 __all__ = ["RUNNER_MODES", "FrameRunner"]
 
 RUNNER_MODES = ("auto", "cuda-graph", "compile", "eager")
 """``auto``: a CUDA graph on a CUDA device, eager elsewhere; the others as named."""
-
-
-def _check_frame(model: OASISDC, image: torch.Tensor, sparse: torch.Tensor, relative: torch.Tensor) -> None:
-    """The value checks the captured forward cannot make (two host reads), with the default path's errors."""
-    chk.check_finite(image, "image")
-    if model.use_scale:
-        alignment._host_checks(relative, sparse, None, model.prior.space)
-    else:
-        chk.check_finite(relative, "relative")
 
 
 class FrameRunner:
@@ -115,16 +106,12 @@ class FrameRunner:
     def __call__(self, image: torch.Tensor, sparse: torch.Tensor, relative: torch.Tensor) -> OASISDCOutput:
         """Complete ``sparse``; the same outputs as ``model(image, sparse, relative)`` in its sync-free path."""
         chk.tensor_4d(image, "image", self.model.head.in_image_channels)
-        chk.tensor_4d(sparse, "sparse", 1)
-        chk.tensor_4d(relative, "relative", 1)
-        chk.same_grid(image, sparse, "image", "sparse")
-        chk.same_grid(image, relative, "image", "relative")
-        if self.check_inputs:
-            _check_frame(self.model, image, sparse, relative)
         mode = self.mode_for(image.device)
-        with torch.no_grad():
-            if mode == "eager":
+        if mode == "eager":  # the model's forward checks its inputs (and reads their values) itself
+            with torch.no_grad():
                 return self.model(image, sparse, relative)
+        self.model.check_inputs(image, sparse, relative, values=self.check_inputs)
+        with torch.no_grad():
             if mode == "compile":
                 if self._compiled is None:
                     self._compiled = torch.compile(self.model, **self.compile_options)

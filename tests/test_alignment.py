@@ -4,7 +4,7 @@ import torch
 from _host_reads import HOST_READS, OpNames
 from _scenes import smooth_depth, uniform_points
 
-from oasis_modules import MIN_DEPTH, align_scale_shift, alignment
+from oasis_modules import MIN_DEPTH, _align, _policy, align_scale_shift
 
 
 def _scene(b=3, h=40, w=50, seed=0, dtype=torch.float64):
@@ -92,7 +92,7 @@ def test_constant_relative_map_is_refused_or_gives_a_constant_fit(monkeypatch):
     with pytest.raises(ValueError, match="relative is constant"):
         align_scale_shift(torch.full_like(depth, 1e20), sparse, sync_free=True)
     # where no host read may run, the sync-free path fits the constant (the mean anchor), never a NaN
-    monkeypatch.setattr(alignment, "_host_reads_allowed", lambda device: False)
+    monkeypatch.setattr(_policy, "host_reads_allowed", lambda device: False)
     metric, scale, _ = align_scale_shift(torch.ones_like(depth), sparse, space="depth", robust=False, sync_free=True)
     assert scale.item() == 0.0
     torch.testing.assert_close(metric, torch.full_like(depth, float(sparse[mask].mean())))
@@ -199,8 +199,8 @@ def test_finite_difference_check_catches_constant_robust_weights(space, monkeypa
     # the old gradient (IRLS weights held constant in the final fit) fails the check above by far: it has teeth
     weight, loss = _upstream_problem(space)
     _, numeric = _autograd_and_finite_differences(weight, loss, True)
-    robust_weights = alignment._robust_weights
-    monkeypatch.setattr(alignment, "_robust_weights", lambda *args: robust_weights(*args).detach())
+    robust_weights = _align._robust_weights
+    monkeypatch.setattr(_align, "_robust_weights", lambda *args: robust_weights(*args).detach())
     constant_weights, numeric_again = _autograd_and_finite_differences(weight, loss, True)
     torch.testing.assert_close(numeric_again, numeric, rtol=0, atol=0)  # the same function
     assert _relative_error(constant_weights, numeric) > 0.05
@@ -251,7 +251,7 @@ def _realistic_gradient_checks(space, monkeypatch):
         down = _street_loss(relative - step * direction, sparse, loss_weights, space)
     finite_difference_error = abs(float(up - down) / (2 * step) - autograd) / abs(autograd)
     with monkeypatch.context() as patch:
-        patch.setattr(alignment, "_ROBUST_STEPS", alignment._L1_STEPS + 200)  # Cauchy steps to convergence
+        patch.setattr(_align, "_ROBUST_STEPS", _align._L1_STEPS + 200)  # Cauchy steps to convergence
         converged = _street_gradient(relative, sparse, loss_weights, space)
     return finite_difference_error, float(gradient.norm() / converged.norm()), _relative_error(gradient, converged)
 
@@ -272,8 +272,8 @@ def test_realistic_gradient_checks_catch_the_unfloored_iteration(space, monkeypa
     # without the floor of the L1 weights and with the exact median (the iteration before), finite differences were
     # off by 1.3 (disparity) and 1.8e-2 (depth), and the gradient differed from the converged one by 3.3 and 0.41 of
     # its norm
-    monkeypatch.setattr(alignment, "_L1_FLOOR", 0.0)
-    monkeypatch.setattr(alignment, "_MEDIAN_NEWTON_STEPS", 0)
+    monkeypatch.setattr(_align, "_L1_FLOOR", 0.0)
+    monkeypatch.setattr(_align, "_MEDIAN_NEWTON_STEPS", 0)
     finite_difference_error, _, difference = _realistic_gradient_checks(space, monkeypatch)
     assert finite_difference_error > 1e-3
     assert difference > 0.2
@@ -312,12 +312,11 @@ def test_constant_relative_map_has_a_finite_robust_gradient():
     depth, mask = _scene(b=1)
     sparse = torch.where(mask, depth, torch.zeros_like(depth))
     # the sync-free path where no host read is allowed (the default path refuses a constant map)
-    import oasis_modules.alignment as alignment
 
     for value in (1.0, 0.1):  # 0.1: the mean of the anchors' values is not exactly 0.1 in floating point
         rel = torch.full_like(depth, value).requires_grad_()
         with pytest.MonkeyPatch.context() as mp:
-            mp.setattr(alignment, "_host_reads_allowed", lambda device: False)
+            mp.setattr(_policy, "host_reads_allowed", lambda device: False)
             metric, scale, _ = align_scale_shift(rel, sparse, robust=True, sync_free=True)
         metric.sum().backward()
         assert scale.item() == 0.0 and torch.equal(rel.grad, torch.zeros_like(rel))
@@ -398,7 +397,7 @@ def test_sync_free_reads_nothing_on_the_host(monkeypatch):
     with OpNames() as default:
         align_scale_shift(rel, sparse)[0].sum().backward()
     assert default.ops & HOST_READS  # the recorder sees the default path's reads
-    monkeypatch.setattr(alignment, "_host_reads_allowed", lambda device: False)  # as while compiling / capturing
+    monkeypatch.setattr(_policy, "host_reads_allowed", lambda device: False)  # as while compiling / capturing
     with OpNames() as free:
         align_scale_shift(rel, sparse, sync_free=True)[0].sum().backward()
     assert not free.ops & HOST_READS
@@ -423,7 +422,7 @@ def test_sync_free_keeps_the_error_contract(monkeypatch):
     with pytest.raises(ValueError, match="sparse must be finite where mask is True, but 1 masked value"):
         align_scale_shift(depth, bad, mask | ~torch.isfinite(bad), sync_free=True)
     # where no host read is allowed, a sample without 2 anchors comes out NaN, never a silent number
-    monkeypatch.setattr(alignment, "_host_reads_allowed", lambda device: False)
+    monkeypatch.setattr(_policy, "host_reads_allowed", lambda device: False)
     metric, scale, _ = align_scale_shift(1 / depth, torch.where(torch.arange(3).view(3, 1, 1, 1) == 1, 0, few),
                                          sync_free=True)  # fmt: skip
     assert torch.isfinite(metric[[0, 2]]).all() and torch.isnan(metric[1]).all() and torch.isnan(scale[1])

@@ -39,17 +39,6 @@ def test_large_temporaries_stop_page_faulting():
     assert retained < default / 100
 
 
-@glibc
-def test_the_command_line_applies_it_unless_told_not_to(monkeypatch):
-    try:
-        monkeypatch.setenv("OASIS_DC_MALLOC", "default")
-        assert allocator._apply_from_environment() is False
-        monkeypatch.delenv("OASIS_DC_MALLOC")
-        assert allocator._apply_from_environment() is True
-    finally:
-        assert retain_freed_memory(False)  # glibc's default values again for the rest of the suite
-
-
 def test_does_nothing_without_glibc(monkeypatch):
     monkeypatch.setattr(allocator, "_glibc", lambda: None)
     assert retain_freed_memory() is False and retain_freed_memory(False) is False

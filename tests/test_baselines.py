@@ -1,11 +1,11 @@
 import numpy as np
 import pytest
 import torch
+from _poisson_reference import laplacian_system
 from _scenes import lidar_rows, smooth_depth, uniform_points
 from scipy import ndimage
 
 from oasis_modules.baselines import laplace_fill, morphological_fill, nearest_fill
-from oasis_modules.reference import laplacian_system
 
 
 def test_nearest_fill_matches_scipy_distance_transform():

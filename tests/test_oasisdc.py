@@ -275,7 +275,7 @@ def test_sync_free_switch():
 
 @pytest.mark.parametrize(("h", "w"), [(24, 40), (33, 47)])
 def test_sync_free_forward_and_backward_read_nothing_on_the_host(h, w, monkeypatch):
-    from oasis_modules import alignment, poisson
+    from oasis_modules import _policy
 
     image, sparse, relative, depth = _uneven_scene(h, w)
     model = _trained_looking(OASISDC(d_max=80.0))
@@ -291,8 +291,7 @@ def test_sync_free_forward_and_backward_read_nothing_on_the_host(h, w, monkeypat
     assert default.ops & HOST_READS  # the recorder sees the default path's host reads
     model.sync_free = True
     # as while torch.compile traces or a CUDA graph is captured: the one-read value checks are skipped too
-    monkeypatch.setattr(poisson, "_host_reads_allowed", lambda device: False)
-    monkeypatch.setattr(alignment, "_host_reads_allowed", lambda device: False)
+    monkeypatch.setattr(_policy, "host_reads_allowed", lambda device: False)
     with OpNames() as free:
         got = step()
     assert not free.ops & HOST_READS
@@ -339,3 +338,77 @@ def test_amp_runs_head_and_refiner_in_low_precision_and_the_prior_in_float32(amp
 def test_amp_dtype_is_checked():
     with pytest.raises(ValueError, match=r"amp_dtype must be one of \(None, torch.bfloat16, torch.float16\)"):
         OASISDC(amp_dtype=torch.float64)
+
+
+_TYPE_CHECKS = ("tensor_4d", "check_depth_map", "mask_4d", "check_mask")
+"""The package's checks of one tensor argument's type and shape (``oasis_modules._checks``)."""
+
+_PAIR_CHECKS = ("same_grid", "check_same_shape_device")
+"""The package's checks that two tensor arguments share a grid."""
+
+
+def _count_checks(monkeypatch, inputs: dict[str, torch.Tensor]) -> dict:
+    """Patch every binding of the checks and of the anchor rule in the package; count the calls on ``inputs``.
+
+    The counts: the type-and-shape checks of each input (by identity), the grid checks of each pair of inputs, and
+    the calls of the anchor rule.
+    """
+    import sys
+
+    from oasis_modules import _anchor_rule, _checks
+
+    counts: dict = {name: 0 for name in inputs} | {"pairs": {}, "anchor rule": 0}
+    depth = [0]  # a check that calls another counts once
+
+    def names(args) -> list[str]:
+        return [name for arg in args[:2] for name, x in inputs.items() if arg is x]
+
+    def counting(original, kind):
+        def wrapper(*args, **kwargs):
+            if kind == "rule":
+                counts["anchor rule"] += 1
+            elif depth[0] == 0 and kind == "type":
+                for name in names(args[:1]):
+                    counts[name] += 1
+            elif depth[0] == 0 and len(pair := tuple(sorted(names(args)))) == 2:
+                counts["pairs"][pair] = counts["pairs"].get(pair, 0) + 1
+            depth[0] += kind != "rule"
+            try:
+                return original(*args, **kwargs)
+            finally:
+                depth[0] -= kind != "rule"
+
+        return wrapper
+
+    wrapped = {getattr(_checks, n): counting(getattr(_checks, n), "type") for n in _TYPE_CHECKS}
+    wrapped |= {getattr(_checks, n): counting(getattr(_checks, n), "pair") for n in _PAIR_CHECKS}
+    wrapped[_anchor_rule.valid_anchors] = counting(_anchor_rule.valid_anchors, "rule")
+    for module in [m for name, m in sys.modules.items() if name.startswith("oasis_modules") and m is not None]:
+        for attr, value in list(vars(module).items()):
+            if callable(value) and value in wrapped:
+                monkeypatch.setattr(module, attr, wrapped[value])
+    return counts
+
+
+@pytest.mark.parametrize("filtered", [False, True], ids=["no filter", "anchor filter"])
+@pytest.mark.parametrize("sync_free", [False, True], ids=["default", "sync_free"])
+def test_forward_checks_each_input_once_and_applies_the_anchor_rule_once(monkeypatch, filtered, sync_free):
+    from oasis_modules import TrustedAnchors
+
+    image, sparse, relative, _ = _scene(b=1)
+    model = OASISDC(d_max=80.0, sync_free=sync_free, anchor_filter=TrustedAnchors() if filtered else None)
+    counts = _count_checks(monkeypatch, {"image": image, "sparse": sparse, "relative": relative})
+    model(image, sparse, relative)
+    assert counts["image"] == counts["sparse"] == counts["relative"] == 1
+    assert set(counts["pairs"].values()) <= {1}, counts["pairs"]
+    assert counts["anchor rule"] == 1
+
+
+def test_the_check_counter_sees_the_checks_of_a_public_function(monkeypatch):
+    _, sparse, relative, _ = _scene(b=1)
+    guide = relative.clamp_min(0.1)
+    counts = _count_checks(monkeypatch, {"sparse": sparse, "guide": guide})
+    poisson_prior(guide, sparse)  # a public function checks its inputs itself
+    assert counts["sparse"] == counts["guide"] == 1
+    assert counts["pairs"] == {("guide", "sparse"): 1}
+    assert counts["anchor rule"] == 1

@@ -3,14 +3,14 @@ from collections import Counter
 import numpy as np
 import pytest
 import torch
+from _poisson_reference import laplacian_system, poisson_prior_scipy
 from _scenes import MASKS, lidar_rows, smooth_depth, uniform_points
 from torch.utils._python_dispatch import TorchDispatchMode
 
-from oasis_modules import DEFAULT_MAX_ITER, PoissonInfo, poisson_prior
+from oasis_modules import DEFAULT_MAX_ITER, PoissonInfo, _policy, poisson_prior
 from oasis_modules import poisson as poisson_module
 from oasis_modules._multigrid import MultigridHierarchy
 from oasis_modules.poisson import DEFAULT_SYNC_FREE_ITER
-from oasis_modules.reference import laplacian_system, poisson_prior_scipy
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
@@ -488,9 +488,8 @@ def test_huge_guides_solve_at_unit_scale(sync_free):
 
 def test_info_never_converged_on_nan(monkeypatch):
     # where no host check may run (a compiled or captured region) a NaN guide propagates: never "converged"
-    import oasis_modules.poisson as poisson
 
-    monkeypatch.setattr(poisson, "_host_reads_allowed", lambda device: False)
+    monkeypatch.setattr(_policy, "host_reads_allowed", lambda device: False)
     guide, sparse = _batch_of_patterns(24, 30, no_anchor=False)
     guide[1, 0, 5, 5] = float("nan")
     _, info = poisson_prior(guide, sparse, return_info=True, sync_free=True)
@@ -514,7 +513,7 @@ def test_sync_free_keeps_the_error_contract():
 def test_sync_free_without_host_checks_reports_bad_input(monkeypatch):
     # while torch.compile traces or a CUDA graph is captured the value checks cannot run: bad input is reported
     # through the info instead, per sample
-    monkeypatch.setattr(poisson_module, "_host_reads_allowed", lambda device: False)
+    monkeypatch.setattr(_policy, "host_reads_allowed", lambda device: False)
     guide, sparse = _batch_of_patterns(24, 30, no_anchor=False)
     guide[1, 0, 10, 10] = float("nan")
     out, info = poisson_prior(guide, sparse, sync_free=True, return_info=True)
@@ -560,7 +559,7 @@ def test_sync_free_forward_and_backward_read_nothing_on_the_host(monkeypatch, h,
     guide.requires_grad_()
     sparse.requires_grad_()
     rec = _OpRecorder()
-    real_checks = poisson_module._host_checks
+    real_checks = poisson_module.host_checks
 
     def tagged_checks(*args):
         rec.in_check = True
@@ -569,7 +568,7 @@ def test_sync_free_forward_and_backward_read_nothing_on_the_host(monkeypatch, h,
         finally:
             rec.in_check = False
 
-    monkeypatch.setattr(poisson_module, "_host_checks", tagged_checks)
+    monkeypatch.setattr(poisson_module, "host_checks", tagged_checks)
     with rec:
         out = poisson_prior(guide, sparse, sync_free=True)
     assert not FORBIDDEN & set(rec.ops), rec.ops
@@ -581,7 +580,7 @@ def test_sync_free_forward_and_backward_read_nothing_on_the_host(monkeypatch, h,
     assert not FORBIDDEN & set(rec.ops), rec.ops
     assert rec.ops["cholesky_solve"] > 0  # the adjoint solve ran under the recorder
     # as while tracing or capturing: no host read at all
-    monkeypatch.setattr(poisson_module, "_host_reads_allowed", lambda device: False)
+    monkeypatch.setattr(_policy, "host_reads_allowed", lambda device: False)
     with (rec := _OpRecorder()):
         out = poisson_prior(guide, sparse, sync_free=True)
         (out * weight).sum().backward()

@@ -12,7 +12,8 @@ import torch
 from kornia.core.exceptions import ShapeError
 from torch.utils.data import Dataset
 
-from oasis_modules.data.crop import CROP_MODES, _check_size, crop_intrinsics, crop_window, resize_intrinsics
+from oasis_modules import _checks as chk
+from oasis_modules.data.crop import CROP_MODES, crop_intrinsics, crop_window, resize_intrinsics
 from oasis_modules.mde.sources import PrecomputedSource, RelativeDepthSource, as_relative_source
 
 
@@ -102,7 +103,7 @@ class DepthCompletionDataset(Dataset):
     ) -> None:
         super().__init__()
         self.anchor_filter = _as_anchor_filter(anchor_filter)
-        self.crop_size = None if crop_size is None else _check_size(crop_size)
+        self.crop_size = None if crop_size is None else chk.size_pair(crop_size, "crop_size")
         if crop_mode not in CROP_MODES:
             raise ValueError(f"crop_mode must be one of {CROP_MODES}, got {crop_mode!r}.")
         self.crop_mode = crop_mode

@@ -18,6 +18,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from oasis_modules._files import file_error as file_error
+from oasis_modules._files import load_npy
+
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".bmp", ".tif", ".tiff")
 """The file types an RGB image may have."""
 
@@ -42,37 +45,21 @@ def check_root(root: str | os.PathLike, name: str = "root") -> Path:
 _RGB_ACCEPTED = "8-bit (uint8) or 16-bit (uint16) images with 1, 3 or 4 channels"
 
 
-def _file_error(path: Path, what: str, err: BaseException) -> Exception:
-    """The error to raise for ``err``, raised by a library while reading ``path`` as ``what``: one naming the file.
-
-    A system ``OSError`` that names the file (a permission error) keeps its type; anything else (numpy's
-    ``EOFError`` for an empty ``.npy``, ``zipfile.BadZipFile``, h5py's ``OSError`` without a file name, scipy's
-    ``MatReadError``, ``cv2.error``, ``UnicodeDecodeError``) becomes a ``ValueError`` with the file, what it should be,
-    and the original error; raise it ``from err``.
-    """
-    if isinstance(err, OSError) and err.errno is not None and err.filename is not None:
-        return OSError(err.errno, err.strerror, err.filename)  # the subclass (PermissionError, ...) follows errno
-    detail = " ".join(str(err).split()) or "no details"
-    return ValueError(
-        f"{str(path)!r} could not be read as {what}; it may be truncated or corrupt ({type(err).__name__}: {detail})."
-    )
-
-
-def _check_not_empty(path: Path, what: str) -> None:
+def check_not_empty(path: Path, what: str) -> None:
     """``ValueError`` naming ``path`` if the file holds 0 bytes (a crashed copy or download)."""
     if path.stat().st_size == 0:
         raise ValueError(f"{str(path)!r} is empty (0 bytes); expected {what}.")
 
 
-def _read_text(path: Path, what: str) -> str:
+def read_text(path: Path, what: str) -> str:
     """The text of ``path``; a ``ValueError`` naming it if it is not text (a binary or corrupt file)."""
     try:
         return path.read_text()
     except UnicodeDecodeError as err:
-        raise _file_error(path, f"text ({what})", err) from err
+        raise file_error(path, f"text ({what})", err) from err
 
 
-def _imread(path: Path) -> np.ndarray:
+def imread(path: Path) -> np.ndarray:
     if not path.is_file():
         raise FileNotFoundError(f"file {str(path)!r} does not exist.")
     # imdecode rather than imread: it handles non-ASCII paths and never prints warnings instead of failing.
@@ -82,7 +69,7 @@ def _imread(path: Path) -> np.ndarray:
     try:
         array = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
     except cv2.error as err:
-        raise _file_error(path, "an image", err) from err
+        raise file_error(path, "an image", err) from err
     if array is None:
         raise ValueError(f"{str(path)!r} could not be decoded as an image (truncated, corrupt or not an image file).")
     return array
@@ -90,7 +77,7 @@ def _imread(path: Path) -> np.ndarray:
 
 def _read_rgb_array(path: Path) -> np.ndarray:
     """An image file as ``(H, W, 3)`` RGB of its own depth, ``uint8`` or ``uint16``; any other dtype is refused."""
-    a = _imread(path)
+    a = imread(path)
     if a.dtype not in (np.uint8, np.uint16):
         raise ValueError(
             f"image {str(path)!r} has dtype {a.dtype}; accepted: {_RGB_ACCEPTED}. A float or signed image (a float "
@@ -140,7 +127,7 @@ def read_rgb_float(path: Path) -> np.ndarray:
 
 def read_depth_png(path: Path, scale: float) -> np.ndarray:
     """Read a 16-bit single-channel depth PNG as float32 metres: ``value / scale``, 0 = missing."""
-    a = _imread(path)
+    a = imread(path)
     if a.dtype != np.uint16 or a.ndim != 2:
         channels = 1 if a.ndim == 2 else a.shape[2]
         raise ValueError(
@@ -154,20 +141,13 @@ def read_depth_npy(path: Path) -> np.ndarray:
     """Read a ``(H, W)`` float ``.npy`` depth map in metres; non-finite and non-positive values become 0 (missing)."""
     if not path.is_file():
         raise FileNotFoundError(f"file {str(path)!r} does not exist.")
-    a = _load_npy(path)
+    a = load_npy(path)
     while a.ndim > 2 and a.shape[0] == 1:
         a = a[0]
     if a.ndim != 2 or not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
         raise ValueError(f"depth map {str(path)!r} must be one numeric (H, W) array, got {a.dtype} {a.shape}.")
     a = a.astype(np.float32)
     return np.where(np.isfinite(a) & (a > 0), a, np.float32(0.0))
-
-
-def _load_npy(path: Path) -> np.ndarray:
-    """``np.load`` without pickle support; an empty, truncated or corrupt file is a ``ValueError`` naming it."""
-    from oasis_modules.mde.maps_io import _load_npy as load  # the one .npy reader of the package
-
-    return np.asarray(load(path))
 
 
 def read_depth(path: Path, scale: float) -> np.ndarray:
@@ -181,7 +161,7 @@ def read_numbers(path: Path) -> np.ndarray:
     """All the numbers of a whitespace- or comma-separated text file, as float64."""
     if not path.is_file():
         raise FileNotFoundError(f"file {str(path)!r} does not exist.")
-    text = _read_text(path, "numbers")
+    text = read_text(path, "numbers")
     try:
         return np.array([float(t) for t in text.replace(",", " ").split()], dtype=np.float64)
     except ValueError as err:
@@ -210,7 +190,7 @@ def read_calib(path: Path) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise FileNotFoundError(f"calibration file {str(path)!r} does not exist.")
     out: dict[str, np.ndarray] = {}
-    for line in _read_text(path, "a KITTI calibration file").splitlines():
+    for line in read_text(path, "a KITTI calibration file").splitlines():
         key, sep, value = line.partition(":")
         if not sep:
             continue

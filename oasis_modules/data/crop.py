@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from oasis_modules import _checks as chk
+
 __all__ = ["CROP_MODES", "KITTI_CROP", "NYU_CROP", "NYU_SIZE", "crop_intrinsics", "crop_window", "resize_intrinsics"]
 
 KITTI_CROP = (352, 1216)
@@ -16,14 +18,6 @@ NYU_CROP = (228, 304)
 """``(height, width)`` of the NYUv2 centre crop of the resized frames."""
 
 CROP_MODES = ("bottom", "center")
-
-
-def _check_size(size: object, name: str = "crop_size") -> tuple[int, int]:
-    ok = isinstance(size, (tuple, list)) and len(size) == 2
-    ok = ok and all(isinstance(s, (int, np.integer)) and not isinstance(s, bool) and s > 0 for s in size)
-    if not ok:
-        raise ValueError(f"{name} must be a pair of positive integers (height, width), got {size!r}.")
-    return int(size[0]), int(size[1])
 
 
 def crop_window(height: int, width: int, size: tuple[int, int], mode: str = "bottom") -> tuple[int, int]:
@@ -52,7 +46,7 @@ def crop_window(height: int, width: int, size: tuple[int, int], mode: str = "bot
         (6, 8)
 
     """
-    h, w = _check_size(size)
+    h, w = chk.size_pair(size, "crop_size")
     if mode not in CROP_MODES:
         raise ValueError(f"crop mode must be one of {CROP_MODES}, got {mode!r}.")
     if h > height or w > width:

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from oasis_modules.data._io import _check_not_empty, _file_error, _imread, _read_text, read_depth_png
+from oasis_modules.data._io import check_not_empty, file_error, imread, read_depth_png, read_text
 
 __all__ = [
     "kitti_object_velo_to_camera",
@@ -69,7 +69,7 @@ def read_kitti_object_calib(path: str | os.PathLike) -> dict[str, np.ndarray]:
     shapes = {"P2": (3, 4), "R0_rect": (3, 3), "Tr_velo_to_cam": (3, 4)}
     out: dict[str, np.ndarray] = {}
     text: dict[str, str] = {}
-    for line in _read_text(p, "a KITTI object calibration file").splitlines():
+    for line in read_text(p, "a KITTI object calibration file").splitlines():
         if ":" not in line:
             continue
         key, values = line.split(":", 1)
@@ -191,7 +191,7 @@ def read_tum_depth(path: str | os.PathLike) -> np.ndarray:
 def read_sun_depth(path: str | os.PathLike) -> np.ndarray:
     """A SUN RGB-D / SUN3D depth PNG: the uint16 bits rotated right by 3 (``(v >> 3) | (v << 13)``), then mm."""
     p = _existing(path)
-    raw = _imread(p)  # names the file if it is empty or undecodable
+    raw = imread(p)  # names the file if it is empty or undecodable
     if raw.dtype != np.uint16 or raw.ndim != 2:
         raise ValueError(
             f"{str(p)!r} must be a 16-bit single-channel PNG (SUN RGB-D depth), got {raw.dtype} of shape {raw.shape}."
@@ -245,7 +245,7 @@ def read_nyu_raw_depth(path: str | os.PathLike) -> np.ndarray:
 
     """
     p = _existing(path)
-    _check_not_empty(p, "a 16-bit binary PGM (NYUv2 raw depth)")
+    check_not_empty(p, "a 16-bit binary PGM (NYUv2 raw depth)")
     data = p.read_bytes()
     fields, pos = _pnm_header(data, repr(str(p)))
     try:
@@ -279,14 +279,14 @@ def read_diode_depth(path: str | os.PathLike) -> np.ndarray:
     The mask must always be applied: DIODE stores values (up to hundreds of metres) where the scanner saw nothing.
     """
     p = _existing(path)
-    _check_not_empty(p, "a DIODE .npz with 'depth' and 'mask'")
+    check_not_empty(p, "a DIODE .npz with 'depth' and 'mask'")
     try:
         with np.load(p, allow_pickle=False) as f:
             keys = sorted(f.keys())
             if "depth" in keys and "mask" in keys:
                 depth, mask = np.squeeze(f["depth"]).astype(np.float32), np.squeeze(f["mask"]).astype(bool)
     except Exception as err:  # noqa: BLE001 - zipfile, zlib, numpy and OS errors, re-raised naming the file
-        raise _file_error(p, "a DIODE .npz archive", err) from err
+        raise file_error(p, "a DIODE .npz archive", err) from err
     if "depth" not in keys or "mask" not in keys:
         raise ValueError(f"{str(p)!r} must hold 'depth' and 'mask' arrays, got {keys}.")
     if depth.shape != mask.shape:

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from oasis_modules.data._base import DepthCompletionDataset, Frame
-from oasis_modules.data._io import _check_not_empty, _file_error, check_dir, check_root
+from oasis_modules.data._io import check_dir, check_not_empty, check_root, file_error
 from oasis_modules.data.crop import NYU_CROP, NYU_SIZE
 from oasis_modules.mde.errors import MissingDependencyError
 
@@ -47,11 +47,11 @@ def _h5py():
 def _open_h5(path: Path, what: str):
     """``h5py.File(path, "r")``; an empty, truncated or corrupt file is a ``ValueError`` naming the file."""
     h5py = _h5py()
-    _check_not_empty(path, what)
+    check_not_empty(path, what)
     try:
         return h5py.File(path, "r")
     except Exception as err:  # noqa: BLE001 - h5py's OSError carries no file name: re-raised naming it
-        raise _file_error(path, what, err) from err
+        raise file_error(path, what, err) from err
 
 
 def _read_h5_frame(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -63,7 +63,7 @@ def _read_h5_frame(path: Path) -> tuple[np.ndarray, np.ndarray]:
         try:
             return np.asarray(f["rgb"]), np.asarray(f["depth"])
         except Exception as err:  # noqa: BLE001 - a corrupt dataset: re-raised naming the file
-            raise _file_error(path, what, err) from err
+            raise file_error(path, what, err) from err
 
 
 def _split_indices(value: object, name: str, p: Path, count: int) -> np.ndarray:
@@ -131,14 +131,14 @@ def read_nyu_splits(path: str | os.PathLike, count: int = 1449) -> dict[str, np.
     if not p.is_file():
         raise FileNotFoundError(f"split_file {str(p)!r} does not exist.")
     h5py = _h5py()
-    _check_not_empty(p, "the NYU toolbox's splits.mat (a MATLAB file)")
+    check_not_empty(p, "the NYU toolbox's splits.mat (a MATLAB file)")
     if h5py.is_hdf5(p):
         what = "the NYU toolbox's splits.mat (a MATLAB v7.3 / HDF5 file)"
         with _open_h5(p, what) as f:
             try:
                 raw = {k: np.asarray(f[k]) for k in ("trainNdxs", "testNdxs") if k in f}
             except Exception as err:  # noqa: BLE001 - a corrupt dataset: re-raised naming the file
-                raise _file_error(p, what, err) from err
+                raise file_error(p, what, err) from err
     else:
         try:
             from scipy.io import loadmat
@@ -149,7 +149,7 @@ def read_nyu_splits(path: str | os.PathLike, count: int = 1449) -> dict[str, np.
         try:
             mat = loadmat(p)
         except Exception as err:  # noqa: BLE001 - scipy raises ValueError, OSError, MatReadError...: name the file
-            raise _file_error(p, "the NYU toolbox's splits.mat (a MATLAB v5 file)", err) from err
+            raise file_error(p, "the NYU toolbox's splits.mat (a MATLAB v5 file)", err) from err
         raw = {k: mat[k] for k in ("trainNdxs", "testNdxs") if k in mat}
     out = {}
     for split, name in (("train", "trainNdxs"), ("test", "testNdxs")):
@@ -345,7 +345,7 @@ class NYUv2DepthCompletion(DepthCompletionDataset):
                 rgb = np.asarray(f["images"][i]).transpose(2, 1, 0)  # (3, W, H) -> (H, W, 3)
                 depth = np.asarray(f["depths"][i]).T
             except Exception as err:  # noqa: BLE001 - a corrupt dataset: re-raised naming the file
-                raise _file_error(path, f"frame {i + 1} of {_MAT_NAME}", err) from err
+                raise file_error(path, f"frame {i + 1} of {_MAT_NAME}", err) from err
         else:
             path = self._paths[index]
             rgb, depth = _read_h5_frame(path)

@@ -10,10 +10,11 @@ from kornia.core.exceptions import DeviceError, ShapeError, TypeCheckError
 from kornia.geometry.transform import resize
 from torch import nn
 
+from oasis_modules import _checks as chk
 from oasis_modules._checks import check_positive
 from oasis_modules.mde.dpt_head import DPTHead
 from oasis_modules.mde.errors import MissingDependencyError
-from oasis_modules.mde.preprocess import PATCH_SIZE, _check_images, _check_input_size, depth_anything_preprocess
+from oasis_modules.mde.preprocess import PATCH_SIZE, depth_anything_preprocess
 
 __all__ = ["DEPTH_ANYTHING_V2_CONFIGS", "KINDS", "DepthAnythingV2", "EncoderConfig", "MonocularPrediction"]
 
@@ -199,7 +200,7 @@ class DepthAnythingV2(nn.Module):
         self.encoder = _check_encoder(encoder)
         self.max_depth = _check_kind(kind, max_depth)
         self.kind = kind
-        self.input_size = _check_input_size(input_size)
+        self.input_size = chk.int_at_least(input_size, "input_size", PATCH_SIZE)
         cfg = DEPTH_ANYTHING_V2_CONFIGS[self.encoder]
         self.config = cfg
         # drop_path_uniform only avoids a tensor .item() (the rate is 0), so that the model can be built on "meta".
@@ -276,8 +277,8 @@ class DepthAnythingV2(nn.Module):
             ValueError: on a batch that is not ``(B, 3, H, W)`` RGB in ``[0, 1]``, or on another device.
 
         """
-        x = _check_images(images)
-        n = self.input_size if input_size is None else _check_input_size(input_size)
+        x = chk.rgb_images(images)
+        n = self.input_size if input_size is None else chk.int_at_least(input_size, "input_size", PATCH_SIZE)
         out_dtype = x.dtype
         h, w = int(x.shape[-2]), int(x.shape[-1])
         raw = self.forward(depth_anything_preprocess(x, n))

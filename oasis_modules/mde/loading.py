@@ -19,7 +19,14 @@ from safetensors.torch import save_file
 
 from oasis_modules.mde.depth_anything import DEPTH_ANYTHING_V2_CONFIGS, KINDS, DepthAnythingV2
 from oasis_modules.mde.maps_io import atomic_path
-from oasis_modules.mde.reading import _SAFETENSORS, _WIDTH_KEYS, CheckpointError, _Hints, _read, file_sha256
+from oasis_modules.mde.reading import (
+    SAFETENSORS_SUFFIX,
+    WIDTH_KEYS,
+    CheckpointError,
+    Hints,
+    file_sha256,
+    read_with_hints,
+)
 
 __all__ = ["convert_checkpoint", "detect_encoder", "load_depth_anything_v2"]
 
@@ -45,11 +52,11 @@ def detect_encoder(state_dict: dict[str, torch.Tensor]) -> str:
         'vits'
 
     """
-    key = next((k for k in _WIDTH_KEYS if k in state_dict), None)
+    key = next((k for k in WIDTH_KEYS if k in state_dict), None)
     if key is None:
         some = sorted(state_dict)[:6]
         raise CheckpointError(
-            f"the checkpoint does not look like Depth Anything V2: it has no {' or '.join(map(repr, _WIDTH_KEYS))} "
+            f"the checkpoint does not look like Depth Anything V2: it has no {' or '.join(map(repr, WIDTH_KEYS))} "
             f"(its first keys: {some})."
         )
     width = int(state_dict[key].shape[-1])
@@ -100,7 +107,7 @@ def _mismatch_report(model: torch.nn.Module, sd: dict[str, torch.Tensor], source
     return "\n".join(lines)
 
 
-def _resolve_kind(path: Path, hints: _Hints, kind: str, max_depth: float | None) -> tuple[str, float | None]:
+def _resolve_kind(path: Path, hints: Hints, kind: str, max_depth: float | None) -> tuple[str, float | None]:
     """Check the asked kind against what the file says; fill in a metric model's range from it."""
     if hints.kind is not None and hints.kind != kind:
         message = f"{str(path)!r} holds a {hints.kind} model (so says {hints.source}), but kind={kind!r} was asked"
@@ -212,7 +219,7 @@ def load_depth_anything_v2(
         raise ValueError(f"kind must be one of {KINDS}, got {kind!r}.")
     dev = _check_device_dtype(device, dtype)
     p = Path(path)
-    sd, hints = _read(p, sha256)
+    sd, hints = read_with_hints(p, sha256)
     kind, max_depth = _resolve_kind(p, hints, kind, max_depth)
     model = _build_checked(p, sd, encoder, kind, max_depth)
     model.load_state_dict(sd, strict=True, assign=True)
@@ -260,8 +267,8 @@ def convert_checkpoint(
 
     """
     src_p, dst_p = Path(src), Path(dst)
-    if dst_p.suffix.lower() != _SAFETENSORS:
-        raise ValueError(f"the destination must end in {_SAFETENSORS}, got {str(dst_p)!r}.")
+    if dst_p.suffix.lower() != SAFETENSORS_SUFFIX:
+        raise ValueError(f"the destination must end in {SAFETENSORS_SUFFIX}, got {str(dst_p)!r}.")
     if dst_p.exists() and src_p.exists() and dst_p.resolve() == src_p.resolve():
         raise ValueError(f"the destination {str(dst_p)!r} is the source itself.")
     if dst_p.exists() and not overwrite:
@@ -270,7 +277,7 @@ def convert_checkpoint(
         raise FileNotFoundError(f"the destination folder {str(dst_p.parent)!r} does not exist.")
     if kind is not None and kind not in KINDS:
         raise ValueError(f"kind must be one of {KINDS} or None, got {kind!r}.")
-    sd, hints = _read(src_p, sha256)
+    sd, hints = read_with_hints(src_p, sha256)
     if kind is None and hints.kind is not None and not hints.strong:
         # a guess from the file name is not a fact about the weights: say it, do not record it
         warnings.warn(

@@ -1,14 +1,8 @@
 """Reading and writing single-channel float maps (``.npy``, 16-bit ``.png`` with a scale, ``.pfm``), atomically.
 
-Every writer goes through :func:`atomic_write`: the bytes go to a hidden temporary file in the destination folder,
-are flushed to disk, and replace the destination in one ``os.replace``; a reader never sees half a file, and an
-interrupted run leaves the old file (or none) in place.
-
-A run killed outright (``kill -9``, a power cut) cannot remove its temporary file. So the first atomic write to a
-folder (again every :data:`STALE_TEMP_AGE_S` seconds in a long run) removes the stale temporary files of that folder:
-regular files named exactly as :func:`atomic_path` names them (``.<name>.<8 characters of [a-z0-9_]>.tmp``) and last
-modified more than :data:`STALE_TEMP_AGE_S` seconds (1 hour) ago. A younger one may belong to a writer still at work
-and is kept; no other file (another name, a folder, a link) is ever touched.
+Every writer goes through :func:`atomic_write` (:mod:`oasis_modules._files`, re-exported here with
+:func:`atomic_path`, :data:`FILE_MODE` and :data:`STALE_TEMP_AGE_S`): a reader never sees half a file, an
+interrupted run leaves the old file (or none) in place, and the temporary files of a killed run are swept.
 
 Every reader names the file in its errors: a missing, empty, truncated or corrupt file, a PFM header that is cut or
 holds a zero or non-finite scale.
@@ -16,127 +10,27 @@ holds a zero or non-finite scale.
 
 from __future__ import annotations
 
-import contextlib
 import io
 import math
 import os
 import re
-import stat
-import tempfile
-import threading
-import time
-from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import BinaryIO
 
 import cv2
 import numpy as np
+
+from oasis_modules._files import FILE_MODE as FILE_MODE
+from oasis_modules._files import STALE_TEMP_AGE_S as STALE_TEMP_AGE_S
+from oasis_modules._files import atomic_path as atomic_path
+from oasis_modules._files import atomic_write, file_error, load_npy
 
 __all__ = ["MAP_SUFFIXES", "atomic_write", "read_map", "write_map"]
 
 MAP_SUFFIXES = (".npy", ".png", ".pfm")
 """The file formats of precomputed maps."""
 
-STALE_TEMP_AGE_S = 3600.0
-"""Seconds after which a temporary file of :func:`atomic_path` that was never renamed counts as left by a dead run."""
-
 _PNG_MAX = 65535
 _PFM_HEADER = re.compile(rb"^(P[Ff])\s+(\d+)\s+(\d+)\s+(\S+)\s")
-_TEMP_NAME = re.compile(r"^\..+\.[a-z0-9_]{8}\.tmp$")  # tempfile.mkstemp(prefix=".<name>.", suffix=".tmp")
-_swept: dict[str, float] = {}  # folder -> time.monotonic() of its last sweep, in this process
-_swept_lock = threading.Lock()
-
-
-def _read_umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-FILE_MODE = 0o666 & ~_read_umask()  # read once, at import: changing the umask later is not thread-safe
-
-
-def _remove_stale_temporaries(folder: Path, max_age_s: float = STALE_TEMP_AGE_S) -> list[Path]:
-    """Remove the temporary files of :func:`atomic_path` in ``folder`` older than ``max_age_s``; never raises.
-
-    Only regular files (not links, not folders) whose name matches ``.<name>.<8 of [a-z0-9_]>.tmp`` and whose last
-    modification is more than ``max_age_s`` seconds old are removed. A folder is swept at most once every
-    :data:`STALE_TEMP_AGE_S` seconds per process, so a run writing thousands of maps scans it once.
-
-    Returns:
-        The files removed.
-
-    """
-    key = os.path.abspath(folder)
-    now = time.monotonic()
-    with _swept_lock:
-        last = _swept.get(key)
-        if last is not None and now - last < STALE_TEMP_AGE_S:
-            return []
-        _swept[key] = now
-    removed: list[Path] = []
-    cutoff = time.time() - max_age_s
-    try:
-        entries = list(os.scandir(folder))
-    except OSError:
-        return removed
-    for entry in entries:
-        if not _TEMP_NAME.match(entry.name):
-            continue
-        try:
-            st = entry.stat(follow_symlinks=False)
-            if stat.S_ISREG(st.st_mode) and st.st_mtime < cutoff:
-                os.unlink(entry.path)
-                removed.append(Path(entry.path))
-        except OSError:  # gone meanwhile (another run swept it), or not ours to remove
-            continue
-    return removed
-
-
-@contextlib.contextmanager
-def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    r"""A temporary path beside ``path`` to write to; on a clean exit it is synced and ``os.replace``\ d into place.
-
-    For writers that want a file name rather than a file object (``safetensors.torch.save_file``). On an error the
-    temporary file is removed and ``path`` is left as it was. The temporary file is ``.<name>.<8 random>.tmp`` in
-    ``path``'s folder; such files left by a killed run are removed once they are :data:`STALE_TEMP_AGE_S` old (see
-    the module's documentation).
-    """
-    dest = Path(path)
-    _remove_stale_temporaries(dest.parent)
-    fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
-    os.close(fd)
-    try:
-        yield Path(tmp)
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.chmod(tmp, FILE_MODE)  # mkstemp makes 0600 files: give the result the usual permissions
-        os.replace(tmp, dest)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], None]) -> Path:
-    """Write a file through ``write(f)`` on a temporary file in the same folder, then ``os.replace`` it into place.
-
-    Args:
-        path: destination; its folder must exist.
-        write: called with the open binary temporary file.
-
-    Returns:
-        The destination path.
-
-    Examples:
-        >>> import tempfile, pathlib
-        >>> dest = pathlib.Path(tempfile.mkdtemp()) / "x.bin"
-        >>> atomic_write(dest, lambda f: f.write(b"abc")).read_bytes()
-        b'abc'
-
-    """
-    with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        write(f)
-    return Path(path)
 
 
 def _suffix(path: Path) -> str:
@@ -189,30 +83,6 @@ def _read_pfm(data: bytes, source: str) -> np.ndarray:
     return rows[::-1].astype(np.float32)  # PFM stores the bottom row first
 
 
-def _load_npy(path: Path) -> np.ndarray:
-    """``np.load`` without pickle support; an empty, truncated or corrupt file is a ``ValueError`` naming it."""
-    if path.stat().st_size == 0:
-        raise ValueError(f"map file {str(path)!r} is empty (0 bytes); expected a .npy array.")
-    try:
-        return np.load(path, allow_pickle=False)
-    except ValueError as err:
-        if "allow_pickle" in str(err):
-            raise ValueError(f"{str(path)!r} is not a plain numeric .npy array: {err}") from None
-        raise _named(path, "a .npy array", err) from err
-    except (EOFError, OSError) as err:
-        raise _named(path, "a .npy array", err) from err
-
-
-def _named(path: Path, what: str, err: BaseException) -> Exception:  # as data._io._file_error (no import: a cycle)
-    """A ``ValueError`` naming ``path`` for a library error ``err`` (a system ``OSError`` naming it keeps its type)."""
-    if isinstance(err, OSError) and err.errno is not None and err.filename is not None:
-        return OSError(err.errno, err.strerror, err.filename)
-    detail = " ".join(str(err).split()) or "no details"
-    return ValueError(
-        f"{str(path)!r} could not be read as {what}; it may be truncated or corrupt ({type(err).__name__}: {detail})."
-    )
-
-
 def read_map(path: str | os.PathLike, *, png_scale: float | None = None) -> np.ndarray:
     """Read a single-channel map as a float32 ``(H, W)`` array.
 
@@ -244,7 +114,7 @@ def read_map(path: str | os.PathLike, *, png_scale: float | None = None) -> np.n
     if not p.is_file():
         raise FileNotFoundError(f"map file {str(p)!r} does not exist.")
     if suffix == ".npy":
-        return _as_map(_load_npy(p), repr(str(p)))
+        return _as_map(load_npy(p), repr(str(p)))
     if suffix == ".pfm":
         return _read_pfm(p.read_bytes(), repr(str(p)))
     if png_scale is None:
@@ -256,7 +126,7 @@ def read_map(path: str | os.PathLike, *, png_scale: float | None = None) -> np.n
     try:
         raw = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
     except cv2.error as err:
-        raise _named(p, "a 16-bit single-channel PNG", err) from err
+        raise file_error(p, "a 16-bit single-channel PNG", err) from err
     if raw is None or raw.dtype != np.uint16 or raw.ndim != 2:
         got = "undecodable" if raw is None else f"dtype {raw.dtype}, shape {raw.shape}"
         raise ValueError(f"{str(p)!r} must be a 16-bit single-channel PNG, got {got}.")

@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 
 import torch
-from kornia.core.exceptions import ShapeError, TypeCheckError
 from kornia.enhance import normalize
 from kornia.geometry.transform import resize
 
@@ -18,13 +17,6 @@ PATCH_SIZE = 14
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-_RANGE_SLACK = 1e-3  # images may overshoot [0, 1] by this much (rounding of an earlier resize)
-
-
-def _check_input_size(input_size: object) -> int:
-    if isinstance(input_size, bool) or not isinstance(input_size, int) or input_size < PATCH_SIZE:
-        raise ValueError(f"input_size must be an integer >= {PATCH_SIZE}, got {input_size!r}.")
-    return input_size
 
 
 def _to_multiple(x: float, min_val: int) -> int:
@@ -63,32 +55,9 @@ def depth_anything_input_size(height: int, width: int, input_size: int = 518) ->
     for name, value in (("height", height), ("width", width)):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be a positive integer, got {value!r}.")
-    n = _check_input_size(input_size)
+    n = chk.int_at_least(input_size, "input_size", PATCH_SIZE)
     scale = max(n / height, n / width)
     return _to_multiple(scale * height, n), _to_multiple(scale * width, n)
-
-
-def _check_images(images: object, name: str = "images") -> torch.Tensor:
-    """Check a ``(B, 3, H, W)`` RGB batch: uint8, or floating in ``[0, 1]``; return it as a floating tensor."""
-    chk.tensor_4d(images, name, 3, " (RGB)", floating=False)
-    if images.shape[0] == 0 or images.shape[-1] == 0 or images.shape[-2] == 0:
-        raise ShapeError(
-            f"{name} must not be empty, got shape {tuple(images.shape)}.",
-            actual_shape=list(images.shape),
-            expected_shape=["B>=1", "3", "H>=1", "W>=1"],
-        )
-    if images.dtype == torch.uint8:
-        return images.float() / 255.0
-    if not images.is_floating_point():
-        raise TypeCheckError(f"{name} must be uint8 or a floating tensor in [0, 1], got dtype {images.dtype}.")
-    lo, hi = torch.aminmax(images.detach().float())
-    lo, hi = float(lo), float(hi)
-    if not (math.isfinite(lo) and math.isfinite(hi)):
-        raise ValueError(f"{name} must be finite everywhere, but it holds NaN or infinite values.")
-    if lo < -_RANGE_SLACK or hi > 1.0 + _RANGE_SLACK:
-        hint = " (it looks like 8-bit values: divide by 255, or pass the uint8 tensor)" if hi > 1.5 else ""
-        raise ValueError(f"{name} must be RGB in [0, 1], got values in [{lo:.4g}, {hi:.4g}]{hint}.")
-    return images
 
 
 def depth_anything_preprocess(images: torch.Tensor, input_size: int = 518) -> torch.Tensor:
@@ -122,8 +91,8 @@ def depth_anything_preprocess(images: torch.Tensor, input_size: int = 518) -> to
         torch.Size([2, 3, 56, 70])
 
     """
-    x = _check_images(images)
-    n = _check_input_size(input_size)
+    x = chk.rgb_images(images)
+    n = chk.int_at_least(input_size, "input_size", PATCH_SIZE)
     if x.dtype != torch.float64:
         x = x.float()
     h, w = depth_anything_input_size(int(x.shape[-2]), int(x.shape[-1]), n)

@@ -57,10 +57,10 @@ MAX_ABS_WEIGHT = 1e10
 exponent bit multiplies a float32 below 2 by 2**128 (and makes one between 1 and 2 inf or NaN)."""
 
 _TORCH_SUFFIXES = (".pth", ".pt", ".bin", ".ckpt")
-_SAFETENSORS = ".safetensors"
+SAFETENSORS_SUFFIX = ".safetensors"
 _WRAPPERS = ("model", "state_dict", "model_state_dict", "module")
 _PREFIXES = ("module.", "model.")  # DDP and Lightning-style wrappers, stripped when every key has one
-_WIDTH_KEYS = ("pretrained.cls_token", "backbone.embeddings.cls_token")
+WIDTH_KEYS = ("pretrained.cls_token", "backbone.embeddings.cls_token")
 _NAME_MAX_DEPTH = {"hypersim": 20.0, "vkitti": 80.0}  # the official metric file names carry their dataset
 _V1_NAME = re.compile(r"depth_anything_vit[slbg]14")
 _SHOWN = 3  # bad tensors named in an error
@@ -85,7 +85,7 @@ class CheckpointError(ValueError):
 
 
 @dataclass
-class _Hints:
+class Hints:
     """What a file says about itself beyond its tensors: kind and range, and how sure that is."""
 
     kind: str | None = None
@@ -235,7 +235,10 @@ def _torch_detail(text: str) -> str:
     return " ".join(kept) or "no reason given"
 
 
-def _load_torch(path: Path) -> Any:
+def safe_torch_load(path: Path) -> Any:
+    """``torch.load(path, weights_only=True)`` on the CPU; a refused global or an unreadable file is a
+    :class:`CheckpointError` naming the file (and the global).
+    """  # noqa: D205
     try:
         with warnings.catch_warnings():  # a pickle of a newer protocol than torch.save's: explained by the error
             warnings.filterwarnings("ignore", message="Detected pickle protocol", category=UserWarning)
@@ -336,10 +339,10 @@ def _safetensors_data_size(path: Path, on_disk: int) -> int:
     return end
 
 
-def _check_declared_size(path: Path) -> None:
+def check_declared_size(path: Path) -> None:
     """Refuse a file that declares far more data than any Depth Anything V2 checkpoint, before it is parsed."""
     on_disk = path.stat().st_size
-    if path.suffix.lower() == _SAFETENSORS:
+    if path.suffix.lower() == SAFETENSORS_SUFFIX:
         declared, verb = _safetensors_data_size(path, on_disk), "declares"
     else:
         with open(path, "rb") as f:
@@ -362,7 +365,7 @@ def _bad_values(t: torch.Tensor) -> str:
     return f"{t.numel()} values: {', '.join(counts)}"
 
 
-def _check_finite(sd: dict[str, torch.Tensor], source: str) -> None:
+def check_finite_weights(sd: dict[str, torch.Tensor], source: str) -> None:
     """Refuse a state dict with a NaN, an inf or a value beyond :data:`MAX_ABS_WEIGHT` (one pass, no copy)."""
     bad = []
     for k, t in sd.items():
@@ -384,11 +387,11 @@ def _check_finite(sd: dict[str, torch.Tensor], source: str) -> None:
         )
 
 
-def _hf_config_hints(path: Path, sd: dict[str, torch.Tensor]) -> _Hints:
+def _hf_config_hints(path: Path, sd: dict[str, torch.Tensor]) -> Hints:
     """Read the ``config.json`` that sits beside a transformers-layout file, if there is one."""
     config_path = path.parent / "config.json"
     if not config_path.is_file():
-        return _Hints()
+        return Hints()
     try:
         config = json.loads(config_path.read_text())
     except (OSError, ValueError) as err:
@@ -396,7 +399,7 @@ def _hf_config_hints(path: Path, sd: dict[str, torch.Tensor]) -> _Hints:
     if config.get("model_type", "depth_anything") != "depth_anything":
         model_type = config.get("model_type")
         raise CheckpointError(f"{str(config_path)!r} describes a {model_type!r} model, not Depth Anything.")
-    width = next((sd[k].shape[-1] for k in _WIDTH_KEYS if k in sd), None)
+    width = next((sd[k].shape[-1] for k in WIDTH_KEYS if k in sd), None)
     cfg = next((c for c in DEPTH_ANYTHING_V2_CONFIGS.values() if c.embed_dim == width), None)
     out_indices = (config.get("backbone_config") or {}).get("out_indices")
     if cfg is not None and out_indices is not None and list(out_indices) != [i + 1 for i in cfg.layers]:
@@ -406,20 +409,20 @@ def _hf_config_hints(path: Path, sd: dict[str, torch.Tensor]) -> _Hints:
         )
     kind = {"relative": "relative", "metric": "metric"}.get(config.get("depth_estimation_type", "relative"))
     max_depth = config.get("max_depth") if kind == "metric" else None
-    return _Hints(kind, None if max_depth is None else float(max_depth), "its config.json", strong=True)
+    return Hints(kind, None if max_depth is None else float(max_depth), "its config.json", strong=True)
 
 
-def _metadata_hints(metadata: dict[str, str]) -> _Hints:
+def _metadata_hints(metadata: dict[str, str]) -> Hints:
     kind = metadata.get("kind")
     if kind is None:
-        return _Hints()
+        return Hints()
     if kind not in KINDS:
         raise CheckpointError(f"the file's metadata records an unknown kind {kind!r}.")
     max_depth = metadata.get("max_depth")
-    return _Hints(kind, float(max_depth) if max_depth else None, "its safetensors metadata", strong=True)
+    return Hints(kind, float(max_depth) if max_depth else None, "its safetensors metadata", strong=True)
 
 
-def _name_hints(path: Path) -> _Hints:
+def _name_hints(path: Path) -> Hints:
     name = path.name.lower()
     if _V1_NAME.search(name):
         warnings.warn(
@@ -430,20 +433,21 @@ def _name_hints(path: Path) -> _Hints:
         )
     for token, depth in _NAME_MAX_DEPTH.items():
         if token in name:
-            return _Hints("metric", depth, f"its name ({token!r} models use max_depth={depth:g})")
+            return Hints("metric", depth, f"its name ({token!r} models use max_depth={depth:g})")
     if "metric" in name:
-        return _Hints("metric", None, "its name")
-    return _Hints()
+        return Hints("metric", None, "its name")
+    return Hints()
 
 
-def _read(path: str | os.PathLike, sha256: str | None) -> tuple[dict[str, torch.Tensor], _Hints]:
+def read_with_hints(path: str | os.PathLike, sha256: str | None) -> tuple[dict[str, torch.Tensor], Hints]:
+    """:func:`read_state_dict`, and the :class:`Hints` the file gives about itself (kind, range)."""
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"checkpoint {str(p)!r} does not exist (weights are only read from local files).")
     suffix = p.suffix.lower()
-    if suffix not in (*_TORCH_SUFFIXES, _SAFETENSORS):
-        raise CheckpointError(f"checkpoint {str(p)!r} must end in one of {(*_TORCH_SUFFIXES, _SAFETENSORS)}.")
-    _check_declared_size(p)
+    if suffix not in (*_TORCH_SUFFIXES, SAFETENSORS_SUFFIX):
+        raise CheckpointError(f"checkpoint {str(p)!r} must end in one of {(*_TORCH_SUFFIXES, SAFETENSORS_SUFFIX)}.")
+    check_declared_size(p)
     if sha256 is not None:
         expected = str(sha256).strip().lower()
         if not re.fullmatch(r"[0-9a-f]{64}", expected):
@@ -451,12 +455,12 @@ def _read(path: str | os.PathLike, sha256: str | None) -> tuple[dict[str, torch.
         found = file_sha256(p)
         if found != expected:
             raise CheckpointError(f"{str(p)!r} has sha256 {found}, expected {expected}: the file differs.")
-    if suffix == _SAFETENSORS:
+    if suffix == SAFETENSORS_SUFFIX:
         tensors, metadata = _load_safetensors(p)
         sd, hints = _unwrap(tensors, repr(str(p))), _metadata_hints(metadata)
     else:
-        sd, hints = _unwrap(_load_torch(p), repr(str(p))), _Hints()
-    _check_finite(sd, repr(str(p)))
+        sd, hints = _unwrap(safe_torch_load(p), repr(str(p))), Hints()
+    check_finite_weights(sd, repr(str(p)))
     if is_transformers_layout(sd):
         hints = _hf_config_hints(p, sd) if not hints.strong else hints
         sd = from_transformers_layout(sd)
@@ -490,4 +494,4 @@ def read_state_dict(path: str | os.PathLike, *, sha256: str | None = None) -> di
             with a NaN, an inf or a value beyond :data:`MAX_ABS_WEIGHT` (the error names the first few).
 
     """
-    return _read(path, sha256)[0]
+    return read_with_hints(path, sha256)[0]

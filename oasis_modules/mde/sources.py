@@ -17,10 +17,9 @@ from typing import Protocol, runtime_checkable
 import torch
 from kornia.core.exceptions import ShapeError, TypeCheckError
 
-from oasis_modules.alignment import _SPACES
+from oasis_modules import _checks as chk
 from oasis_modules.mde.depth_anything import DepthAnythingV2, MonocularPrediction
 from oasis_modules.mde.maps_io import MAP_SUFFIXES, read_map
-from oasis_modules.mde.preprocess import _check_images
 
 __all__ = [
     "MANIFEST_NAME",
@@ -47,12 +46,6 @@ class RelativeDepthSource(Protocol):
     space: str
 
     def __call__(self, images: torch.Tensor, names: Sequence[str] | None = None) -> MonocularPrediction: ...
-
-
-def _check_space(space: object) -> str:
-    if space not in _SPACES:
-        raise ValueError(f"space must be one of {_SPACES}, got {space!r}.")
-    return str(space)
 
 
 def map_key(name: str | os.PathLike) -> str:
@@ -117,10 +110,10 @@ class CallableSource:
         if not callable(fn):
             raise TypeCheckError(f"fn must be callable, got {type(fn).__name__}.")
         self.fn = fn
-        self.space = _check_space(space)
+        self.space = chk.check_space(space)
 
     def __call__(self, images: torch.Tensor, names: Sequence[str] | None = None) -> MonocularPrediction:
-        x = _check_images(images)
+        x = chk.rgb_images(images)
         out = self.fn(images)
         b, _, h, w = x.shape
         if not isinstance(out, torch.Tensor) or not out.is_floating_point():
@@ -182,7 +175,7 @@ class PrecomputedSource:
         if not self.folder.is_dir():
             raise FileNotFoundError(f"map folder {str(self.folder)!r} does not exist.")
         manifest = self._manifest()
-        self.space = _check_space(space if space is not None else manifest.get("space", "disparity"))
+        self.space = chk.check_space(space if space is not None else manifest.get("space", "disparity"))
         self.suffix = suffix if suffix is not None else manifest.get("suffix", ".npy")
         if self.suffix not in MAP_SUFFIXES:
             raise ValueError(f"suffix must be one of {MAP_SUFFIXES}, got {self.suffix!r}.")
@@ -226,7 +219,7 @@ class PrecomputedSource:
         return value
 
     def __call__(self, images: torch.Tensor, names: Sequence[str] | None = None) -> MonocularPrediction:
-        x = _check_images(images)
+        x = chk.rgb_images(images)
         if names is None or isinstance(names, str) or len(names) != x.shape[0]:
             got = "None" if names is None else repr(names) if isinstance(names, str) else f"{len(names)} names"
             raise ValueError(f"a PrecomputedSource needs one name per image ({x.shape[0]}), got {got}.")
@@ -283,6 +276,6 @@ def as_relative_source(obj: object, space: str | None = None) -> RelativeDepthSo
             f"a relative-depth source must be a DepthAnythingV2, a folder of maps, a RelativeDepthSource or a "
             f"callable, got {type(obj).__name__}."
         )
-    if space is not None and _check_space(space) != source.space:
+    if space is not None and chk.check_space(space) != source.space:
         raise ValueError(f"space={space!r} contradicts the source, whose output is {source.space!r}.")
     return source

@@ -22,6 +22,8 @@ import kornia
 import torch
 
 from oasis_modules import _checks as chk
+from oasis_modules._anchor_rule import check_d_max
+from oasis_modules.alignment import align_scale_shift
 
 __all__ = ["SURROGATE_ABSREL", "fitted_absrel", "simulate_relative_depth"]
 
@@ -105,10 +107,7 @@ def fitted_absrel(relative: torch.Tensor, depth: torch.Tensor, d_max: float | No
     Valid pixels are ``0 < depth <= d_max``. This is the zero-shot relative-depth protocol the surrogate is
     calibrated with. ``d_max``: ``None`` or a finite number above :data:`~oasis_modules.MIN_DEPTH`.
     """
-    from oasis_modules.alignment import align_scale_shift
-    from oasis_modules.poisson import _check_d_max
-
-    d_max = _check_d_max(d_max)
+    d_max = check_d_max(d_max)
     valid = (depth > 0) & torch.isfinite(depth)
     if d_max is not None:
         valid &= depth <= d_max

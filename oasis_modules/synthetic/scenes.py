@@ -6,7 +6,6 @@ completion (planes, occluding boxes, thin structures, sky or far walls) but are 
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
@@ -198,7 +197,3 @@ def indoor_scene(seed: int = 0, height: int = 240, width: int = 320) -> Syntheti
     k = _intrinsics(_NYU_K, height, width)
     light = (rnd(-0.5, 0.5), 1.0, rnd(0.2, 0.8))
     return _render(prims, k, height, width, light=light, sky=(0.0, 0.0, 0.0), seed=seed, kind="indoor")
-
-
-def _check_scene_angles() -> float:  # pragma: no cover - a helper for docs: horizontal field of view of the KITTI crop
-    return 2 * math.degrees(math.atan(_KITTI_K[4] / 2 / _KITTI_K[0]))

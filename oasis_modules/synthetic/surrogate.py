@@ -21,8 +21,8 @@ from __future__ import annotations
 import torch
 
 from oasis_modules import _checks as chk
-from oasis_modules.baselines import _samples_with_anchors, laplace_fill
-from oasis_modules.poisson import anchor_mask
+from oasis_modules._anchor_rule import anchor_mask, check_samples_have_anchors
+from oasis_modules.baselines import laplace_fill
 from oasis_modules.synthetic.mde import simulate_relative_depth
 
 __all__ = ["SURROGATE_SOURCES", "surrogate_relative_map"]
@@ -99,7 +99,7 @@ def surrogate_relative_map(
                 "gt is only read with source='gt' (the oracle); the leak-free surrogate (source='sparse') is made "
                 "from the sparse input alone: pass gt=None."
             )
-        _samples_with_anchors(anchor_mask(sparse), "sparse")
+        check_samples_have_anchors(anchor_mask(sparse), "sparse")
         dense_from = sparse
     else:
         if gt is None:
@@ -108,6 +108,6 @@ def surrogate_relative_map(
         chk.check_same_shape_device(sparse, gt, "sparse", "gt")
         known = anchor_mask(gt)
         dense_from = torch.where(known, gt.to(sparse.dtype), torch.where(anchor_mask(sparse), sparse, 0.0))
-        _samples_with_anchors(anchor_mask(dense_from), "gt (with sparse)")
+        check_samples_have_anchors(anchor_mask(dense_from), "gt (with sparse)")
     with torch.no_grad():
         return simulate_relative_depth(laplace_fill(dense_from.detach().float()), strength, seed=seed)

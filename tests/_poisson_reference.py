@@ -1,4 +1,4 @@
-"""Independent reference solutions with SciPy, for tests, benchmarks and users who want to check a result.
+"""Independent reference solutions with SciPy: the test oracle of the Poisson solver (also read by the benchmarks).
 
 These assemble the sparse matrix of the Poisson system explicitly and solve it with a direct sparse solver, sample by
 sample, in float64 on the host. They share no code with the matrix-free solver. SciPy is imported lazily: it is a
