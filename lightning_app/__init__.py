@@ -1,1 +1,1 @@
-"""The oasis-dc application layer: command-line entry points (and, later, the Lightning modules and configs)."""
+"""The oasis-dc Lightning core: training, data, checkpoints, evaluation; :mod:`lightning_app.commands`: the CLI."""

@@ -7,6 +7,8 @@ from collections.abc import Sequence
 
 from lightning.pytorch.callbacks import ModelCheckpoint, TQDMProgressBar
 
+from lightning_app.checkpoint_io import read_checkpoint
+
 __all__ = ["MetricsProgressBar", "checkpoint_summary"]
 
 
@@ -67,10 +69,8 @@ def _saved_best_score(callback: ModelCheckpoint) -> float | None:
     not its score (Lightning's "The dirpath has changed" case): the checkpoint callback state saved in that file,
     when it was the best one, holds the score.
     """
-    from lightning_app.module import _read_checkpoint
-
     try:  # the reader of load_checkpoint and --ckpt_path: sizes first, weights only
-        ckpt, _ = _read_checkpoint(callback.best_model_path)
+        ckpt = read_checkpoint(callback.best_model_path)
     except (OSError, ValueError, RuntimeError):
         return None
     states = ckpt.get("callbacks", {}) if isinstance(ckpt, dict) else {}

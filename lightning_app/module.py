@@ -5,18 +5,19 @@ from __future__ import annotations
 import math
 import warnings
 from collections import OrderedDict
-from typing import Any, Literal
+from typing import Literal
 
 import lightning.pytorch as pl
 import torch
 from torch import nn
 
+from lightning_app.spec import build_model, model_spec_of
 from oasis_modules.alignment import MIN_DEPTH
 from oasis_modules.losses import DepthCompletionLoss
 from oasis_modules.metrics import KITTIMetrics, PooledMAE, PooledRMSE
 from oasis_modules.oasisdc import OASISDC, OASISDCOutput
 
-__all__ = ["OASISLitModule", "build_model", "check_checkpoint", "load_checkpoint", "model_spec_of"]
+__all__ = ["MAX_SKIPPED_IN_A_ROW", "OASISLitModule"]
 
 _SCHEDULES = ("onecycle", "cosine", "constant")
 _BAD_FRAMES = ("skip", "stop")
@@ -26,7 +27,7 @@ settings are broken, not one frame."""
 
 
 def _relative(batch: dict) -> torch.Tensor:
-    """The batch's relative maps; ``ValueError`` naming the frames when the dataset gave none (a KeyError before)."""
+    """The batch's relative maps; ``ValueError`` naming the frames when the dataset gave none."""
     if batch.get("relative") is None:
         raise ValueError(
             f"frame(s) {_frame_names(batch)} have no relative map: OASIS-DC reads one per frame, and the dataset was "
@@ -39,92 +40,6 @@ def _frame_names(batch: dict) -> list:
     """The keys of a batch's frames (their file stems), or their indices when the batch has none."""
     keys = batch.get("key")
     return list(keys) if isinstance(keys, (list, tuple)) else list(range(int(batch["image"].shape[0])))
-
-
-MODEL_SPEC_VERSION = 3
-"""Architecture version saved with checkpoints; 2: E at the encoder input, group normalisation, bounded residual;
-3: the head's ``guidance`` (the refiner's features ``F``) saved, default the encoder's (a version-2 checkpoint was
-trained with the decoder's, and is built so: the weights are the same)."""
-
-
-def model_spec_of(model: OASISDC) -> dict:
-    """The architecture of ``model`` as plain data (initial values of learned quantities are not needed)."""
-    head, refiner, prior = model.head, model.refiner, model.prior
-    return {
-        "version": MODEL_SPEC_VERSION,
-        "d_max": model.d_max,
-        "use_residual": model.use_residual,
-        "use_scale": model.use_scale,
-        "prior": {"space": prior.space, "robust": prior.robust, "tol": prior.tol, "max_iter": prior.max_iter},
-        "head": {
-            "in_image_channels": head.in_image_channels,
-            "features": list(head.features),
-            "residual_gain": head.residual_gain,
-            "guidance": head.guidance,
-        },
-        "refiner": {
-            "kernel_sizes": list(refiner.kernel_sizes),
-            "iterations": refiner.iterations,
-            "embed_dim": refiner.embed_dim,
-        },
-        "anchor_filter": _filter_spec(model.anchor_filter),
-    }
-
-
-def _filter_spec(f) -> dict | None:
-    if f is None:
-        return None
-    offset = None if f.lidar_offset is None else list(f.lidar_offset)
-    k = None if f.intrinsics is None else f.intrinsics.tolist()
-    return {"window": list(f.window), "min_parallax": f.min_parallax, "min_votes": f.min_votes, "lidar_offset": offset,
-            "intrinsics": k, "use_image": f.use_image}  # fmt: skip
-
-
-def build_model(spec: dict) -> OASISDC:
-    """An :class:`OASISDC` of the architecture ``spec`` (see :func:`model_spec_of`).
-
-    A version-2 spec (saved before the head's ``guidance`` was saved) builds the head it was trained with,
-    ``guidance="decoder"``: the weights are the same, only the refiner's features differ.
-
-    Raises:
-        ValueError: for a spec of an older, incompatible architecture (a checkpoint saved before the monocular map
-            entered the head's encoder and the residual was bounded, issue 10).
-
-    """
-    from oasis_modules import HyperbolicAffinityRefiner, PoissonPrior, ResidualHead
-
-    version = spec.get("version", 1)
-    if version == 2:  # the same weights; the refiner read the decoder's features then
-        spec = {**spec, "version": MODEL_SPEC_VERSION, "head": {**spec["head"], "guidance": "decoder"}}
-        version = MODEL_SPEC_VERSION
-    if version != MODEL_SPEC_VERSION:
-        raise ValueError(
-            f"this checkpoint holds an OASIS-DC of architecture version {version}, but this oasis-dc builds version "
-            f"{MODEL_SPEC_VERSION} (since issue 10 the head's encoder also reads the monocular map, its convolutions "
-            "are group-normalised and its residual is tanh-bounded): its weights do not fit; fine-tune again with "
-            "this version."
-        )
-
-    d_max = float(spec["d_max"])
-    head = ResidualHead(d_max=d_max, **{**spec["head"], "features": tuple(spec["head"]["features"])})
-    refiner = HyperbolicAffinityRefiner(
-        head.out_channels, d_max=d_max, **{**spec["refiner"], "kernel_sizes": tuple(spec["refiner"]["kernel_sizes"])}
-    )
-    prior = PoissonPrior(d_max=d_max, **spec["prior"])
-    filt = spec.get("anchor_filter")  # absent in checkpoints saved before issue 12: no filter
-    if filt is not None:
-        from oasis_modules import TrustedAnchors
-
-        k = filt.get("intrinsics")
-        filt = TrustedAnchors(
-            filt["window"],  # an int (older specs) or a [rows, columns] list
-            filt["min_parallax"],
-            filt["lidar_offset"],
-            None if k is None else torch.tensor(k),
-            min_votes=filt.get("min_votes", 1),  # checkpoints saved before min_votes existed ran the one-vote rule
-            use_image=filt.get("use_image", False),  # and those saved before the image cue, the sparse map alone
-        )
-    return OASISDC(prior, head, refiner, spec["use_residual"], spec["use_scale"], d_max=d_max, anchor_filter=filt)
 
 
 def _warmup_cosine(step: int, warmup: int, total: int) -> float:
@@ -171,15 +86,15 @@ class OASISLitModule(pl.LightningModule):
 
     * the objective, by default: masked L1 + L2 plus the variance-form scale-invariant log loss, both on depths
       divided by ``d_max``, summed 1:1 (:class:`~oasis_modules.DepthCompletionLoss` with ``d_max``; the knobs
-      ``w_l1l2``, ``w_silog``, ``loss_normalised``, ``silog_variance_focus`` and ``silog_sqrt`` reach the metre /
-      square-root form this package used before, a deviation);
+      ``w_l1l2``, ``w_silog``, ``loss_normalised``, ``silog_variance_focus`` and ``silog_sqrt`` reach a metre /
+      square-root form, a deviation);
     * training only on the few-shot subset, with a step budget that grows with the subset size (the paper: "from
       ~100 iterations for 1-shot up to 3,000 for 100-shot"; the configs set ``max_steps``);
     * the frozen prior: it has no parameters and no gradient reaches it during training.
 
     Our choices, where the paper gives nothing: AdamW with weight decay, the warm-up + cosine schedule, the learning
     rate, the batch size (in the configs), random crops (``train_crop``) and horizontal flips (``hflip``). They are
-    measured in ``docs/results.md`` (the ablation and the shot sweep of ``benchmarks/bench_ablation.py``).
+    measured in ``docs/results/index.md`` (the ablation and the shot sweep of ``benchmarks/bench_ablation.py``).
 
     The Poisson prior is training-free: during training it is computed once per frame (and per horizontal flip) and
     cached, so that the steps only run the residual head and the refiner.
@@ -192,8 +107,7 @@ class OASISLitModule(pl.LightningModule):
         w_l1l2: weight of the L1 + L2 loss (the paper: 1).
         w_silog: weight of the scale-invariant log loss (the paper: 1).
         loss_normalised: compute the losses on depths divided by the model's ``d_max`` (the paper; the SI-log
-            ``eps`` is then 1e-4 of ``d_max``); ``False`` computes them in metres (a deviation; ``eps`` 1e-3 m, the
-            former default).
+            ``eps`` is then 1e-4 of ``d_max``); ``False`` computes them in metres (a deviation; ``eps`` 1e-3 m).
         silog_variance_focus: lambda of the SI-log loss (the paper: 1, fully scale-invariant).
         silog_sqrt: take the square root of the SI-log variance (a deviation; the paper has none).
         schedule: ``"onecycle"`` (warm-up then cosine decay), ``"cosine"`` or ``"constant"``.
@@ -204,7 +118,8 @@ class OASISLitModule(pl.LightningModule):
             computed (so the crop sees the same prior as inference does); ``None`` trains on whole frames.
         train_residual: train the head's residual layer; ``False`` keeps it at its zero initialisation, so that
             ``D0 = P`` and only the features that guide the refiner are learned (what the recipe does with one
-            labelled frame, where the residual overfits it: ``docs/results.md``). Our choice; the paper trains both.
+            labelled frame, where the residual overfits it: ``docs/results/index.md``). Our choice; the paper trains
+            both.
         anchor_filter: give the model a :class:`~oasis_modules.TrustedAnchors` (KITTI's LiDAR geometry, the image cue on
             for a 1- or 3-channel image) if it has none, so that training, evaluation, prediction and the saved
             checkpoint drop the LiDAR points seen through foreground edges (``docs/anchors.md``; our addition, off by
@@ -219,8 +134,9 @@ class OASISLitModule(pl.LightningModule):
         cuda_graph: on a GPU, predict through :class:`~oasis_modules.runner.FrameRunner` (the sync-free forward
             replayed as one CUDA graph per batch shape); ``False``: the eager forward. Training and validation are
             never captured.
-        model_spec: the architecture as a dict (what :func:`model_spec` returns); it is saved with the
-            hyper-parameters, so that ``load_from_checkpoint`` rebuilds a custom ``model`` without being given it.
+        model_spec: the architecture as a dict (what :func:`~lightning_app.spec.model_spec_of` returns); it is saved
+            with the hyper-parameters, so that ``load_from_checkpoint`` rebuilds a custom ``model`` without being given
+            it.
 
     """
 
@@ -471,219 +387,3 @@ class OASISLitModule(pl.LightningModule):
         warmup = int(round(self.hparams.warmup_fraction * total)) if self.hparams.schedule == "onecycle" else 0
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: _warmup_cosine(step, warmup, total))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
-
-
-_SHOWN_KEYS = 5  # keys named in a "does not fit" message
-
-
-def _keys(keys: list[str], quote: bool = True) -> str:
-    shown = ", ".join(map(repr, keys[:_SHOWN_KEYS]) if quote else keys[:_SHOWN_KEYS])
-    return shown + (f" and {len(keys) - _SHOWN_KEYS} more" if len(keys) > _SHOWN_KEYS else "")
-
-
-def _check_fit(module: nn.Module, state_dict: dict, source: str) -> None:
-    """Refuse a state dict whose keys or shapes are not those of ``module``, naming the keys (nothing is loaded)."""
-    expected = module.state_dict()
-    missing = [k for k in expected if k not in state_dict]
-    unexpected = [k for k in state_dict if k not in expected]
-    shapes = [
-        f"{k!r} (the checkpoint's {tuple(state_dict[k].shape)}, this model's {tuple(v.shape)})"
-        for k, v in expected.items()
-        if k in state_dict and tuple(state_dict[k].shape) != tuple(v.shape)
-    ]
-    problems = []
-    if missing:
-        problems.append(f"{len(missing)} missing key(s): {_keys(missing)}")
-    if unexpected:
-        problems.append(f"{len(unexpected)} unexpected key(s): {_keys(unexpected)}")
-    if shapes:
-        problems.append(f"{len(shapes)} tensor(s) of another shape: {_keys(shapes, quote=False)}")
-    if problems:
-        raise ValueError(f"{source} does not fit this oasis-dc: {'; '.join(problems)}.")
-
-
-def _tensor_bad(t: torch.Tensor) -> str | None:
-    """A short description of the non-finite values of a floating tensor, or None when all are finite."""
-    if not t.is_floating_point() or t.numel() == 0:
-        return None
-    wide = t if t.element_size() > 1 else t.float()  # float8 lacks some kernels
-    if bool(torch.isfinite(wide).all()):
-        return None
-    nan, inf = int(torch.isnan(wide).sum()), int(torch.isinf(wide).sum())
-    return f"{t.numel()} values: " + ", ".join([f"{nan} NaN"] * bool(nan) + [f"{inf} inf"] * bool(inf))
-
-
-def _float_bad(v: float) -> str | None:
-    return None if math.isfinite(v) else f"the value {v!r}"
-
-
-def _walk_bad(obj, where: str, bad: list[str], floats: bool) -> None:
-    """Collect ``where`` names of non-finite tensors (and Python floats when ``floats``) inside ``obj``."""
-    if isinstance(obj, torch.Tensor):
-        why = _tensor_bad(obj)
-    elif floats and isinstance(obj, float):
-        why = _float_bad(obj)
-    elif isinstance(obj, dict):
-        for k, v in obj.items():
-            _walk_bad(v, f"{where}, {k}" if where else str(k), bad, floats)
-        return
-    elif isinstance(obj, (list, tuple)):
-        for i, v in enumerate(obj):
-            _walk_bad(v, f"{where}[{i}]", bad, floats)
-        return
-    else:
-        return
-    if why is not None:
-        bad.append(f"{where} ({why})")
-
-
-def _check_training_state(ckpt: dict, source: str) -> None:
-    """Refuse optimiser or scheduler states with a NaN or an inf, which a resumed step would write into the weights.
-
-    Every floating tensor of ``optimizer_states`` (Adam's ``exp_avg``, ``exp_avg_sq``, ``step``, ...) and of
-    ``lr_schedulers`` must be finite, and so must the numbers of the optimiser's ``param_groups`` (``lr``, ``betas``,
-    ``eps``, ``weight_decay``). A scheduler's Python floats are not checked: ``ReduceLROnPlateau`` starts from
-    ``best=inf``.
-    """
-    bad: list[str] = []
-    optimizers = ckpt.get("optimizer_states")
-    if isinstance(optimizers, (list, tuple)):
-        for i, opt in enumerate(optimizers):
-            if not isinstance(opt, dict):
-                continue
-            state = opt.get("state")
-            if isinstance(state, dict):
-                for param, entries in state.items():
-                    _walk_bad(entries, f"optimizer_states[{i}] state of parameter {param}", bad, floats=False)
-            groups = opt.get("param_groups")
-            if isinstance(groups, (list, tuple)):
-                for j, group in enumerate(groups):
-                    if isinstance(group, dict):
-                        group = {k: v for k, v in group.items() if k != "params"}
-                    _walk_bad(group, f"optimizer_states[{i}] param_groups[{j}]", bad, floats=True)
-    schedulers = ckpt.get("lr_schedulers")
-    if isinstance(schedulers, (list, tuple)):
-        for i, sched in enumerate(schedulers):
-            _walk_bad(sched, f"lr_schedulers[{i}]", bad, floats=False)
-    if bad:
-        from oasis_modules.mde import CheckpointError
-
-        more = f"; and {len(bad) - _SHOWN_KEYS} more" if len(bad) > _SHOWN_KEYS else ""
-        shown = "; ".join(bad[:_SHOWN_KEYS]) + more
-        raise CheckpointError(
-            f"{source} is corrupt: its training state holds values that are not finite (expected finite optimiser "
-            f"and scheduler state; a resumed step would write NaN into the weights): {shown}. The file is damaged or "
-            "its run diverged; resume from an earlier checkpoint."
-        )
-
-
-def _read_checkpoint(path) -> tuple[Any, str]:
-    """Read ``path`` as :func:`check_checkpoint` does (size first, weights only); the object and its ``source``."""
-    from pathlib import Path
-
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist or is not a file.")
-    from oasis_modules.mde.reading import _check_declared_size, _load_torch
-
-    _check_declared_size(path)  # refuse an archive that would inflate to gigabytes, before reading it
-    # weights_only: a pickle that wants code is refused, naming what it asked for
-    return _load_torch(path), f"checkpoint {str(path)!r}"
-
-
-def _check_read(ckpt: Any, source: str) -> OASISLitModule:
-    """The checks of :func:`check_checkpoint` on a checkpoint already read; the module its weights were loaded into."""
-    from oasis_modules.mde.reading import _check_finite
-
-    hparams = ckpt.get("hyper_parameters") if isinstance(ckpt, dict) else None
-    spec = hparams.get("model_spec") if isinstance(hparams, dict) else None
-    if not isinstance(ckpt, dict) or "state_dict" not in ckpt or not isinstance(spec, dict):
-        found = sorted(ckpt)[:6] if isinstance(ckpt, dict) else type(ckpt).__name__
-        raise ValueError(
-            f"{source} is not an OASIS-DC checkpoint from `oasis-dc fit` (expected 'state_dict' and "
-            f"'hyper_parameters' with a 'model_spec'; found {found}). Depth Anything V2 weights are the monocular "
-            "model: `oasis-dc complete --weights`, `oasis-dc precompute-mde --weights`."
-        )
-    state_dict = ckpt["state_dict"]
-    if not isinstance(state_dict, dict):
-        raise ValueError(f"{source}: its 'state_dict' must be a dict of tensors, got {type(state_dict).__name__}.")
-    not_tensors = [str(k) for k, v in state_dict.items() if not isinstance(v, torch.Tensor)]
-    if not_tensors:
-        raise ValueError(f"{source}: its 'state_dict' holds {len(not_tensors)} entries that are not tensors: "
-                         f"{_keys(not_tensors)}.")  # fmt: skip
-    _check_finite(state_dict, source)  # NaN, inf or bit-flipped (beyond 1e10) weights, naming the keys
-    _check_training_state(ckpt, source)  # NaN or inf in Adam's moments: a resumed step would poison the weights
-    hparams = dict(hparams)
-    try:
-        import inspect
-
-        known = set(inspect.signature(OASISLitModule.__init__).parameters) - {"self", "model", "model_spec"}
-        # the CLI saves its own bookkeeping (``_instantiator``, ...) beside the module's arguments
-        module = OASISLitModule(**{k: v for k, v in hparams.items() if k in known}, model_spec=spec)
-    except (TypeError, ValueError, RuntimeError, KeyError) as err:
-        first = str(err).strip().splitlines()[0]
-        raise ValueError(f"{source} does not fit this oasis-dc: {first}") from None
-    _check_fit(module, state_dict, source)
-    try:
-        module.load_state_dict(state_dict)
-    except (TypeError, ValueError, RuntimeError, KeyError) as err:
-        lines = [line.strip() for line in str(err).strip().splitlines() if line.strip()]
-        detail = "; ".join(lines[1:4] if len(lines) > 1 else lines)  # past torch's "Error(s) in loading ..." line
-        raise ValueError(f"{source} does not fit this oasis-dc: {detail}") from None
-    return module
-
-
-def _read_checked(path) -> tuple[dict, OASISLitModule]:
-    """The checks of :func:`check_checkpoint`; returns the checkpoint and the module its weights were loaded into."""
-    ckpt, source = _read_checkpoint(path)
-    return ckpt, _check_read(ckpt, source)
-
-
-def check_checkpoint(path) -> dict:
-    """Check a checkpoint of ``oasis-dc fit`` as :func:`load_checkpoint` does; return it as read.
-
-    For callers that hand the file to Lightning afterwards (``--ckpt_path``): every check of
-    :func:`load_checkpoint` runs, in one read of the file, before anything else happens.
-
-    * the file exists; its archive does not declare gigabytes (refused before it is inflated);
-    * it is read with ``torch.load(weights_only=True)``: a pickle that asks for code is refused and nothing runs;
-    * it is an OASIS-DC checkpoint (``state_dict``, ``hyper_parameters`` with a ``model_spec``), not a Depth
-      Anything V2 state dict;
-    * every weight is finite and within ±1e10 (a NaN, an inf, a bit flip in an exponent), naming the bad keys;
-    * every floating tensor of the optimiser and scheduler states (Adam's ``exp_avg``, ...) and every number of the
-      optimiser's ``param_groups`` is finite, naming the state key (a resumed step would write NaN into the weights);
-    * the weights fit the architecture the checkpoint records: the missing, unexpected and reshaped keys are named.
-
-    Args:
-        path: the checkpoint file.
-
-    Returns:
-        The checkpoint dict (``state_dict``, ``hyper_parameters``, and Lightning's entries when it has them), its
-        tensors on the CPU.
-
-    Raises:
-        FileNotFoundError: if ``path`` is not a file.
-        ValueError: if any check fails (:class:`~oasis_modules.mde.CheckpointError`, a ``ValueError``, for an
-            unreadable, unsafe, oversized or corrupt file); the message names the file.
-
-    """
-    return _read_checked(path)[0]
-
-
-def load_checkpoint(path) -> OASISLitModule:
-    """An :class:`OASISLitModule` from a checkpoint of ``oasis-dc fit``, in eval mode on the CPU.
-
-    The file is read as the monocular weights are (:func:`~oasis_modules.mde.read_state_dict`'s reader):
-    ``torch.load(weights_only=True)``, tensors and plain containers only, so a pickle that asks for anything else is
-    refused and nothing in it runs; an archive that declares gigabytes is refused before it is inflated. The checks
-    are those of :func:`check_checkpoint`: non-finite or bit-flipped weights, and a NaN or an inf in the optimiser
-    or scheduler state (a damaged file, or a diverged run), are refused naming the keys, and weights that do not fit
-    name the missing, unexpected or reshaped keys.
-
-    Raises:
-        FileNotFoundError: if ``path`` is not a file.
-        ValueError: if it is not a readable torch file, or not an OASIS-DC checkpoint (a Depth Anything V2 checkpoint,
-            say), or its weights are not finite or do not fit its architecture; the message names the file.
-
-    """
-    return _read_checked(path)[1].eval()

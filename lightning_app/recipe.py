@@ -8,7 +8,7 @@ those frames is kept (the paper's protocol: model selection on held-out subset f
 split); a 1-shot run keeps its last step.
 
 What the recipe fixes and why (our choices: the paper gives no optimiser, schedule, crop or batch) is in
-``docs/training.md``; the measured effect of each choice is in ``docs/results.md``.
+``docs/training.md``; the measured effect of each choice is in ``docs/results/index.md``.
 """
 
 from __future__ import annotations
@@ -20,11 +20,11 @@ __all__ = ["RECIPE_STEPS", "RECIPE_TRAIN_RESIDUAL", "finetune", "recipe_steps", 
 
 RECIPE_STEPS = {1: 300, 10: 600, 100: 1500}
 """Training steps per subset size (the paper: "from ~100 iterations for 1-shot up to 3,000" for 100-shot; ours are
-set by measurement on the CPU budget, ``docs/training.md``)."""
+set by measurement on the CPU budget, ``docs/results/index.md``)."""
 
 RECIPE_TRAIN_RESIDUAL = {1: False, 10: True, 100: True}
 """Whether the head's residual layer is trained (``OASISLitModule(train_residual=...)``): with one labelled frame it
-overfits that frame (``docs/results.md``), so a 1-shot run learns only the features that guide the refiner."""
+overfits that frame (``docs/results/index.md``), so a 1-shot run learns only the features that guide the refiner."""
 
 
 def _regime(table: dict, shots: int):
@@ -81,9 +81,8 @@ def finetune(
 
     """
     import lightning.pytorch as pl
-    import torch
 
-    from lightning_app.checkpoint_io import AtomicCheckpointIO
+    from lightning_app.checkpoint_io import AtomicCheckpointIO, read_checkpoint
     from lightning_app.datamodule import DepthCompletionDataModule
     from lightning_app.module import OASISLitModule
     from oasis_modules import OASISDC
@@ -132,7 +131,6 @@ def finetune(
     t0 = time.perf_counter()
     trainer.fit(module, data)
     seconds = time.perf_counter() - t0
-    if select and callbacks[0].best_model_path:
-        state = torch.load(callbacks[0].best_model_path, map_location="cpu", weights_only=False)["state_dict"]
-        module.load_state_dict(state)
+    if select and callbacks[0].best_model_path:  # read as every checkpoint is: sizes first, weights only
+        module.load_state_dict(read_checkpoint(callbacks[0].best_model_path)["state_dict"])
     return module.model.eval(), seconds

@@ -416,7 +416,7 @@ def oasis_ckpt(tmp_path):
 
 @pytest.mark.parametrize("value", [float("nan"), float("inf"), 1e36])
 def test_an_oasis_checkpoint_with_a_bad_weight_is_refused_naming_the_file_and_the_key(oasis_ckpt, value):
-    from lightning_app.module import check_checkpoint, load_checkpoint
+    from lightning_app.checkpoint_io import check_checkpoint, load_checkpoint
 
     key = "model.head.encoder.0.0.weight"
     path = oasis_ckpt("bad.ckpt", lambda sd: sd[key].view(-1).__setitem__(3, value))
@@ -427,7 +427,7 @@ def test_an_oasis_checkpoint_with_a_bad_weight_is_refused_naming_the_file_and_th
 
 
 def test_an_oasis_checkpoint_that_does_not_fit_names_the_keys(oasis_ckpt):
-    from lightning_app.module import check_checkpoint, load_checkpoint
+    from lightning_app.checkpoint_io import check_checkpoint, load_checkpoint
 
     missing = oasis_ckpt("missing.ckpt", lambda sd: sd.pop("model.head.residual.weight"))
     with pytest.raises(ValueError, match=r"does not fit this oasis-dc: 1 missing key\(s\): 'model\.head\.residual\."
@@ -450,7 +450,7 @@ def test_an_oasis_checkpoint_that_does_not_fit_names_the_keys(oasis_ckpt):
 
 
 def test_check_checkpoint_returns_the_checkpoint_it_checked(oasis_ckpt):
-    from lightning_app.module import check_checkpoint, load_checkpoint
+    from lightning_app.checkpoint_io import check_checkpoint, load_checkpoint
 
     path = oasis_ckpt("good.ckpt")
     ckpt = check_checkpoint(path)
@@ -530,7 +530,8 @@ def _with_adam_state(module):
 
 @pytest.mark.parametrize("value", [float("nan"), float("inf")])
 def test_an_oasis_checkpoint_with_a_bad_optimizer_state_is_refused_naming_the_file_and_the_state_key(tmp_path, value):
-    from lightning_app.module import OASISLitModule, check_checkpoint, load_checkpoint
+    from lightning_app.checkpoint_io import check_checkpoint, load_checkpoint
+    from lightning_app.module import OASISLitModule
 
     module = OASISLitModule(d_max=20.0)
     ckpt = {"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams),
