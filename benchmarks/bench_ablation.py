@@ -21,7 +21,7 @@ the surrogate of :mod:`oasis_modules.synthetic`.
 
 Run: ``python benchmarks/bench_ablation.py --kind street`` (3 seeds, every variant and shot), ``--kind indoor``;
 ``--variants full --shots 1 10`` for a part; ``--quick`` for a smoke run on tiny scenes. The recipe experiments of
-``docs/training.md`` override it: ``--steps``, ``--residual-gain``, ``--train-residual yes|no``, ``--guidance
+``docs/results/index.md`` override it: ``--steps``, ``--residual-gain``, ``--train-residual yes|no``, ``--guidance
 encoder|decoder`` (the refiner's features, ``docs/model.md``; write those runs to
 their own ``--results`` file: the store is keyed by kind, seed, variant and shots only; each run records its steps,
 residual gain, pool size and whether the residual was trained).

@@ -1,7 +1,8 @@
 """Occlusion-aware anchors on the real samples: what dropping the see-through LiDAR points changes, and what it costs.
 
 :func:`oasis_modules.anchors.trusted_anchors` drops the points a LiDAR behind the camera sees past a foreground
-edge (``docs/anchors.md``). Filtering here means setting the dropped points of ``sparse`` to 0 before a method runs.
+edge (``docs/anchors.md``; the measurements: ``docs/results/anchors.md``). Filtering here means setting the dropped
+points of ``sparse`` to 0 before a method runs.
 On the real samples of ``../shared/data`` only (``benchmarks/real_samples.py``):
 
 * **KITTI-DC** frames 5 and 82, in the 1216x352 bottom crop and the full 1242x375 frame (real LiDAR, real semi-dense

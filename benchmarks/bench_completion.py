@@ -8,7 +8,7 @@ and the median time per frame. The real samples have their own script, ``benchma
 ablation and the 100-shot regime ``benchmarks/bench_ablation.py``.
 
 Run: ``python benchmarks/bench_completion.py`` (about 15 minutes on a quiet 2-core CPU); ``--quick`` for one seed
-and tiny scenes. It prints a Markdown table (paste it into docs/results.md).
+and tiny scenes. It prints a Markdown table (paste it into docs/results/index.md).
 """
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ prior (all from :func:`lightning_app.evaluation.method_table`, scored by
 No training: the learned rows are not here.
 
 Run: ``OMP_NUM_THREADS=1 python benchmarks/bench_real_samples.py`` (about a minute on one core); it prints a Markdown
-table for docs/results.md, or a note when ``../shared/data`` is absent.
+table for docs/results/index.md, or a note when ``../shared/data`` is absent.
 """
 
 from __future__ import annotations

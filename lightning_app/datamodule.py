@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any, Literal, TypedDict, Union
 
 import lightning.pytorch as pl
+from jsonargparse.typing import NonNegativeInt, PositiveInt
 from torch.utils.data import DataLoader, Dataset, RandomSampler, Subset
 
 from lightning_app.data_paths import DEFAULT_SPLITS, check_data_paths
@@ -19,7 +20,7 @@ from oasis_modules.data import (
 )
 from oasis_modules.synthetic import SyntheticDepthCompletion
 
-__all__ = ["DATASETS", "DepthCompletionDataModule", "check_data_paths"]
+__all__ = ["DATASETS", "DATASET_ARGS", "DepthCompletionDataModule", "check_data_paths", "check_dataset_args"]
 
 DATASETS = {
     "kitti": KITTIDepthCompletion,
@@ -83,7 +84,8 @@ class FolderArgs(TypedDict, total=False):
     gt_glob: str | None
 
 
-_ARGS_OF = {"synthetic": SyntheticArgs, "kitti": KITTIArgs, "nyu": NYUArgs, "folder": FolderArgs}
+DATASET_ARGS = {"synthetic": SyntheticArgs, "kitti": KITTIArgs, "nyu": NYUArgs, "folder": FolderArgs}
+"""The typed dict of each dataset's ``dataset_args`` (what ``--data.dataset_args.help KITTIArgs`` lists)."""
 _DEFAULT_NOTES = {("synthetic", "size"): "20 for training, 5 for validation, test and predict"}
 """Defaults that the DataModule sets itself instead of the dataset's signature."""
 
@@ -123,7 +125,7 @@ def _document_keys(name: str) -> None:
     """
     import inspect
 
-    typed_dict, cls = _ARGS_OF[name], DATASETS[name]
+    typed_dict, cls = DATASET_ARGS[name], DATASETS[name]
     docs = _key_docs(cls)
     params = inspect.signature(cls.__init__).parameters
     lines = []
@@ -139,7 +141,7 @@ def _document_keys(name: str) -> None:
     typed_dict.__doc__ = f"{summary}\n\nAttributes:\n" + "\n".join(lines) + "\n"
 
 
-for _name in _ARGS_OF:
+for _name in DATASET_ARGS:
     _document_keys(_name)
 
 
@@ -148,8 +150,17 @@ DatasetArgs = Union[SyntheticArgs, KITTIArgs, NYUArgs, FolderArgs]  # noqa: UP00
 before anything is built; the DataModule then checks the keys against the chosen dataset."""
 
 
-def _check_dataset_args(cls: type, args: dict[str, Any]) -> None:
-    """Refuse keys that ``cls`` does not take, naming the closest one (``hieght``: did you mean ``height``?)."""
+def check_dataset_args(cls: type, args: dict[str, Any]) -> None:
+    """Refuse keys that ``cls`` does not take, naming the closest one (``hieght``: did you mean ``height``?).
+
+    Args:
+        cls: the dataset class (a value of :data:`DATASETS`).
+        args: the ``dataset_args`` given for it.
+
+    Raises:
+        ValueError: for the first key ``cls`` does not take, with the closest known key and the known keys.
+
+    """
     import difflib
     import inspect
 
@@ -205,16 +216,16 @@ class DepthCompletionDataModule(pl.LightningDataModule):
         dataset_args: DatasetArgs | None = None,
         relative: str | None = None,
         relative_space: str | None = None,
-        shots: int | None = None,
+        shots: PositiveInt | None = None,
         one_sequence: bool = False,
         sequence: str | None = None,
         subset_seed: int = 0,
         subset_dir: str | None = None,
         splits: dict[str, str] | None = None,
         val_limit: int | None = None,
-        batch_size: int = 1,
-        steps_per_epoch: int | None = None,
-        num_workers: int = 0,
+        batch_size: PositiveInt = 1,
+        steps_per_epoch: PositiveInt | None = None,
+        num_workers: NonNegativeInt = 0,
     ) -> None:
         super().__init__()
         if dataset not in DATASETS:
@@ -229,7 +240,7 @@ class DepthCompletionDataModule(pl.LightningDataModule):
         self.dataset_name = dataset
         self.root = root
         self.dataset_args = dict(dataset_args or {})
-        _check_dataset_args(DATASETS[dataset], self.dataset_args)  # a typo fails here, before any Trainer starts
+        check_dataset_args(DATASETS[dataset], self.dataset_args)  # a typo fails here, before any Trainer starts
         self.relative = relative
         self.relative_space = relative_space
         self.shots, self.one_sequence, self.sequence = shots, one_sequence, sequence

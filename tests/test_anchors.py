@@ -360,7 +360,7 @@ def test_prior_alignment_and_model_options():
 
 
 def test_checkpoint_spec_round_trip():
-    from lightning_app.module import build_model, model_spec_of
+    from lightning_app.spec import build_model, model_spec_of
 
     model = OASISDC(d_max=80.0, anchor_filter=TrustedAnchors(window=3, min_parallax=2.0, lidar_offset=(0, -0.1, 0)))
     spec = model_spec_of(model)
@@ -511,16 +511,14 @@ def test_kitti_dataset_uses_each_drive_lidar_offset(tmp_path):
 
 
 def test_model_with_the_filter_stays_sync_free(monkeypatch):
-    import oasis_modules.alignment as alignment
-    import oasis_modules.poisson as poisson
+    from oasis_modules import _policy
 
     depth, sparse = _scene()
     model = OASISDC(d_max=80.0, sync_free=True, anchor_filter=TrustedAnchors(intrinsics=K_SCENE)).eval()
     image = torch.rand(1, 3, *depth.shape[-2:])
     with torch.no_grad():
         ref = model(image, sparse, 1 / depth).depth
-    monkeypatch.setattr(poisson, "_host_reads_allowed", lambda device: False)  # as inside a captured region
-    monkeypatch.setattr(alignment, "_host_reads_allowed", lambda device: False)
+    monkeypatch.setattr(_policy, "host_reads_allowed", lambda device: False)  # as inside a captured region
     with OpNames() as names, torch.no_grad():
         out = model(image, sparse, 1 / depth).depth
     assert not names.ops & HOST_READS

@@ -10,7 +10,7 @@ from lightning_app.commands.cli import main
 def test_demo_fast_runs_end_to_end(capsys, tmp_path):
     assert main(["demo", "--fast", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    assert "fast solver vs exact SciPy solve" in out
+    assert "solver's own report: relative residual" in out
     for method in ("nearest-neighbour fill", "Laplace interpolation", "morphological fill", "aligned monocular map",
                    "Poisson prior (training-free)", "OASIS-DC 1-shot", "OASIS-DC 10-shot"):  # fmt: skip
         assert method in out and method in (tmp_path / "table.md").read_text()

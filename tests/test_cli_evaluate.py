@@ -1,7 +1,8 @@
 """``oasis-dc complete`` and ``evaluate`` without monocular weights, and ``evaluate`` on any folder layout.
 
-Issue 14, items 5 and 6: ``complete --method laplace|nearest|morphological``, ``evaluate`` with no relative map,
-``--rgb-dir`` / ``--sparse-dir`` / ``--gt-dir``, ``--kitti-crop``, ``--frames N`` and ``--sample-points N --seed S``.
+``complete --method laplace|nearest|morphological``, ``evaluate`` with no relative map, ``--rgb-dir`` /
+``--sparse-dir`` / ``--gt-dir``, ``--kitti-crop``, ``--frames N`` and ``--sample-points N --seed S``; the options'
+checks, the messages that suggest an option, and the preview beside ``complete``'s output.
 """
 
 import json
@@ -218,7 +219,7 @@ def test_evaluate_on_the_shared_kitti_layout(tmp_path):
     assert all(row["points"] > 1000 for row in per_frame)
 
 
-# ---------------------------------------------------------------- issue 13: bad maps, bad counts, bad options
+# ---------------------------------------------------------------- bad maps, bad counts, bad options
 
 
 def _with_maps(root: Path, frames: int = 3) -> Path:
@@ -296,7 +297,7 @@ def test_evaluate_out_must_be_a_folder_it_can_write(tmp_path, capsys):
     assert "--out: cannot write" in err and "is a file, not a folder" in err
 
 
-# ---------------------------------------------------------------- issue 14: files paired by a name pattern
+# ---------------------------------------------------------------- files paired by a name pattern
 
 
 def _nyu_layout(root: Path, frames=("00000", "00050")) -> Path:
@@ -390,7 +391,7 @@ def test_complete_refuses_a_non_finite_result_and_writes_nothing(tmp_path, capsy
     assert not out.exists() and not out.with_name("o_preview.png").exists()
 
 
-# ---------------------------------------------------------------- second audit: the options a message suggests
+# ---------------------------------------------------------------- the options a message suggests
 
 
 def test_evaluate_on_a_folder_without_sparse_suggests_sparse_dir_or_sample_points(tmp_path, capsys):
@@ -425,7 +426,7 @@ def test_a_constant_relative_map_suggests_the_commands_own_option(tmp_path, caps
     assert "relative is constant" in line and "--on-error skip" in line and "oasis_modules" not in line
 
 
-# ---------------------------------------------------------------- third audit: the preview file, tiny frames
+# ---------------------------------------------------------------- the preview file, tiny frames, empty ground truth
 
 
 def test_complete_refuses_to_overwrite_an_existing_preview_without_overwrite(tmp_path, capsys, monkeypatch):

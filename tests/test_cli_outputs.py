@@ -1,4 +1,4 @@
-"""What ``oasis-dc fit / validate / test / predict`` leave behind and print (issue 14, items 7 and 8)."""
+"""What ``oasis-dc fit / validate / test / predict`` leave behind and print: checkpoints, logs, progress, maps."""
 
 import contextlib
 import csv
@@ -145,7 +145,7 @@ def test_predict_help_lists_the_writer_options(capsys):
     assert "--writer.output_dir" in out and "--writer.overwrite" in out
 
 
-# ---------------------------------------------------------------- issue 13: never a silent all-zero map
+# ---------------------------------------------------------------- never a silent all-zero map
 
 
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])

@@ -82,8 +82,8 @@ def test_demo_prints_numbered_phase_lines_and_flushes_them(fast_run):
     assert len(phases) == 5 and phases[-1] == ("5", "5")
     assert "fine-tuning OASIS-DC on 1 frame(s)" in text and "scoring 7 methods" in text
     assert flushes and all(flushes)
-    diff = re.search(r"fast solver vs exact SciPy solve: max \|diff\| = ([\d.]+) mm", text)  # the same system
-    assert diff and float(diff.group(1)) < 1.0
+    report = re.search(r"solver's own report: relative residual (\S+) \(tolerance (\S+)\), converged$", text, re.M)
+    assert report and float(report.group(1)) <= float(report.group(2)) == 1e-6
 
 
 def test_demo_table_says_why_one_shot_can_trail_the_prior(fast_run):

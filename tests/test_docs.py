@@ -78,3 +78,25 @@ def test_every_relative_link_resolves(page):
         elif fragment and file.suffix == ".md" and fragment not in anchors(file):
             broken.append(f"{target}: no heading with the anchor #{fragment} in {file.relative_to(ROOT)}")
     assert not broken, f"{page.relative_to(ROOT)}: " + "; ".join(broken)
+
+
+DOC_REFERENCE = re.compile(r"\bdocs/((?:[\w-]+/)*[\w-]+\.md)(?:#([\w-]+))?")
+SOURCES = [
+    path
+    for pattern in ("oasis_modules/**/*.py", "lightning_app/**/*.py", "lightning_app/configs/*.yaml", "benchmarks/*")
+    for path in sorted(ROOT.glob(pattern))
+    if path.is_file()
+] + [ROOT / "README.md", ROOT / "Makefile"]
+
+
+def test_the_code_names_only_pages_and_sections_that_exist():
+    broken = []
+    for source in SOURCES:
+        for number, line in enumerate(source.read_text().splitlines(), 1):
+            for page, fragment in DOC_REFERENCE.findall(line):
+                file = DOCS / page
+                if not file.exists():
+                    broken.append(f"{source.relative_to(ROOT)}:{number}: docs/{page} does not exist")
+                elif fragment and fragment not in anchors(file):
+                    broken.append(f"{source.relative_to(ROOT)}:{number}: no #{fragment} in docs/{page}")
+    assert not broken, "\n".join(broken)

@@ -276,7 +276,7 @@ def test_a_checkpoint_of_the_older_architecture_is_refused_by_name(tmp_path):
     import lightning.pytorch as pl
 
     lit = OASISLitModule(d_max=80.0)
-    lit.hparams["model_spec"] = {**lit.hparams["model_spec"], "version": 1}  # as saved before issue 10
+    lit.hparams["model_spec"] = {**lit.hparams["model_spec"], "version": 1}  # a version-1 spec: no "version" key
     del lit.hparams["model_spec"]["version"]
     trainer = pl.Trainer(max_steps=0, logger=False, enable_progress_bar=False, enable_model_summary=False)
     trainer.strategy.connect(lit)
@@ -424,7 +424,7 @@ def test_the_help_of_the_lightning_commands_has_no_rest_markup(capsys, command):
 
 
 def test_plain_text_of_rest_markup():
-    from lightning_app.commands.train import plain_text
+    from lightning_app.commands._help import plain_text
 
     assert (
         plain_text(":class:`~oasis_modules.TrustedAnchors` and :func:`model_spec`") == "TrustedAnchors and model_spec"
@@ -508,7 +508,7 @@ def test_a_dataset_args_typo_in_a_yaml_config_names_the_dataset(tmp_path, capsys
     assert len(err) == 1 and "dataset 'nyu'" in err[0] and "did you mean 'num_samples'?" in err[0], err
 
 
-# --------------------------------------------------------------------------------------- issue 14, second audit
+# --------------------------------------------------------------------------------------- the help screens
 def _class_help(capsys, option: str, name: str) -> str:
     with pytest.raises(SystemExit) as exit_info:
         main(["fit", option, name])
@@ -669,7 +669,7 @@ def test_validate_and_test_print_their_metrics_rounded(fitted, tmp_path, capsys)
     assert "DataLoader 0" in capsys.readouterr().out  # Lightning's own table when asked for
 
 
-# --------------------------------------------------------------------------------------- third audit
+# --------------------------------------------------------------------------------------- refused before any Trainer
 
 
 def test_an_empty_ckpt_path_says_it_is_an_empty_file(tmp_path, capsys):
@@ -687,9 +687,60 @@ def test_an_empty_ckpt_path_says_it_is_an_empty_file(tmp_path, capsys):
 def test_data_shots_under_one_is_refused_before_any_trainer(tmp_path, capsys, monkeypatch, shots):
     monkeypatch.chdir(tmp_path)
     runs = tmp_path / "runs"
-    code = main(["fit", "--config", "synthetic_street_1shot", TINY, f"--data.shots={shots}",
-                 f"--trainer.default_root_dir={runs}"])  # fmt: skip
+    with pytest.raises(SystemExit) as exit_info:  # refused by its type (PositiveInt) while the options are parsed
+        main(["fit", "--config", "synthetic_street_1shot", TINY, f"--data.shots={shots}",
+              f"--trainer.default_root_dir={runs}"])  # fmt: skip
     err = capsys.readouterr().err.strip().splitlines()
-    assert code == 2 and len(err) == 1, err
-    assert err[0].startswith("oasis-dc fit: error: --data.shots must be a positive number") and shots in err[0], err
+    assert exit_info.value.code == 2 and len(err) == 1, err
+    assert err[0].startswith(f"oasis-dc fit: error: --data.shots: expected PositiveInt or null, got {shots} "), err
+    assert err[0].endswith("(oasis-dc fit --help lists the options)") and "Subtypes" not in err[0], err
     assert not runs.exists() and not (tmp_path / "lightning_logs").exists()  # no version_N: before the Trainer
+
+
+@pytest.mark.parametrize("command", ["fit", "validate", "test", "predict"])
+def test_every_lightning_command_reports_a_bad_option_in_one_line(tmp_path, capsys, command):
+    import jsonargparse
+
+    error = jsonargparse.ArgumentParser.error
+    for option, named in (("--data.batch_size=0", "--data.batch_size: Not of type PositiveInt"),
+                          ("--trainer.max_stepz=2", "(did you mean --trainer.max_steps?)")):  # fmt: skip
+        with pytest.raises(SystemExit) as exit_info:
+            main([command, "--config", "synthetic_street_1shot", option, f"--trainer.default_root_dir={tmp_path}"])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert exit_info.value.code == 2 and len(err) == 1 and named in err[0], err
+        assert err[0].startswith(f"oasis-dc {command}: error: ")
+        assert err[0].endswith(f"(oasis-dc {command} --help lists the options)"), err
+    assert jsonargparse.ArgumentParser.error is error  # the commands' own parser class: no library method replaced
+    plain = jsonargparse.ArgumentParser(exit_on_error=False)
+    with pytest.raises(jsonargparse.ArgumentError, match="unrecognized arguments"):
+        plain.parse_args(["--nothing=1"])
+
+
+def test_one_line_parse_errors_of_jsonargparse_messages():
+    from lightning_app.commands._parse_errors import one_line_parse_error
+
+    union = ('Parser key "data.shots":\n  Does not validate against any of the Union subtypes\n  Subtypes: [<class '
+             "'jsonargparse.typing.PositiveInt'>, <class 'NoneType'>]\n  Errors:\n    - Not of type PositiveInt: does "
+             "not conform to restriction v>0\n    - Expected a <class 'NoneType'>\n  Given value type: <class 'str'>\n"
+             "  Given value: 0")  # fmt: skip
+    assert one_line_parse_error(union, []) == (
+        "--data.shots: expected PositiveInt or null, got 0 "
+        "(Not of type PositiveInt: does not conform to restriction v>0)"
+    )
+    literal = "Parser key \"model.schedule\":\n  Expected a typing.Literal['onecycle', 'cosine']. Got value: linear"
+    assert one_line_parse_error(literal, []) == (
+        "--model.schedule: Expected a typing.Literal['onecycle', 'cosine']. Got value: linear"
+    )
+
+
+def test_the_options_check_of_fewshot_builds_and_seeds_nothing(tmp_path):
+    from lightning_app.commands.train import fit_options_error
+
+    base = ["--config", str(ROOT / "lightning_app/configs/synthetic_street_1shot.yaml"), TINY]
+    state = torch.random.get_rng_state()
+    assert fit_options_error([*base, f"--trainer.default_root_dir={tmp_path / 'runs'}"]) is None
+    assert torch.equal(torch.random.get_rng_state(), state) and not (tmp_path / "runs").exists()
+    assert fit_options_error([*base, "--data.shots=0"]).startswith("--data.shots: expected PositiveInt or null, got 0")
+    assert fit_options_error([*base, "--trainer.max_stepz=2"]) == (
+        "unrecognized arguments: --trainer.max_stepz=2 (did you mean --trainer.max_steps?)"
+    )

@@ -150,7 +150,7 @@ def test_precompute_on_real_kitti_frames(weights, tmp_path):
         assert m.shape == (375, 1242) and np.isfinite(m).all() and m.min() >= 0
 
 
-# ---------------------------------------------------------------- issues 13 and 14: convert-weights, --out
+# ---------------------------------------------------------------- convert-weights, --out
 
 
 @pytest.fixture(scope="module")
@@ -222,7 +222,7 @@ def test_precompute_names_out_when_it_cannot_be_created(weights, images, capsys)
     assert "--out: cannot write the maps in '/proc/oasis_dc_maps'" in err and ".tmp" not in err
 
 
-# ---------------------------------------------------------------- second audit: guesses, option names, set-up errors
+# ---------------------------------------------------------------- guesses, option names, set-up errors
 
 
 def test_convert_weights_warns_that_a_range_from_the_name_is_a_guess(metric_named, tmp_path, capsys):
@@ -301,7 +301,7 @@ def test_help_shows_every_default_once(capsys):
             assert "default" in block, (command, block)
 
 
-# ---------------------------------------------------------------- third audit: an empty --images folder
+# ---------------------------------------------------------------- an empty --images folder
 
 
 def test_precompute_refuses_an_images_folder_without_images(weights, tmp_path, capsys):

@@ -75,7 +75,7 @@ def test_the_refiner_alone_refuses_non_finite_features():
 
 
 def test_an_image_outside_0_1_is_refused(monkeypatch):
-    from oasis_modules import alignment, poisson
+    from oasis_modules import _policy
 
     depth, sparse = _scene()
     image = torch.rand(1, 3, 16, 20)
@@ -93,8 +93,7 @@ def test_an_image_outside_0_1_is_refused(monkeypatch):
             run(torch.where(torch.arange(320).view(1, 1, 16, 20) == 7, -0.5, image))  # one pixel, 3 channels
         run(image.clamp(0, 1) * 1.0005)  # the rounding of a resize: within the slack
     # while compiling or capturing (sync_free), no host read runs: the check is skipped, not a graph break
-    monkeypatch.setattr(poisson, "_host_reads_allowed", lambda device: False)
-    monkeypatch.setattr(alignment, "_host_reads_allowed", lambda device: False)
+    monkeypatch.setattr(_policy, "host_reads_allowed", lambda device: False)
     OASISDC(d_max=20.0, sync_free=True)(image * 255, sparse, 1 / depth)
 
 

@@ -1,4 +1,4 @@
-"""Bad files for the readers and writers (issue 13): a named error within a second, never a hang or a wrong answer.
+"""Bad files for the readers and writers: a named error within a second, never a hang or a wrong answer.
 
 Every reader that parses a header runs under :func:`_raises_within`, so a regression to an unbounded loop fails the
 test instead of hanging the suite.
@@ -58,7 +58,7 @@ def _assert_named_error(err: BaseException, kind: type, path: Path, *patterns: s
         assert re.search(pattern, message), f"{pattern!r} not in {message!r}"
 
 
-# --- (6) one image reader: 8- and 16-bit accepted, float and other depths refused --------------------------------
+# --- one image reader: 8- and 16-bit accepted, float and other depths refused ------------------------------------
 
 
 def test_a_float32_tiff_is_refused_by_the_one_image_reader(tmp_path):
@@ -99,7 +99,7 @@ def test_precompute_mde_refuses_a_float_tiff_and_writes_the_rest(weights, images
     assert sorted(p.name for p in out.glob("*.npy")) == ["a.npy", "b.npy", "c.npy"]  # no f.npy of garbage
 
 
-# --- (14) one bad image does not stop precompute-mde ----------------------------------------------------------------
+# --- one bad image does not stop precompute-mde ---------------------------------------------------------------------
 
 
 def test_precompute_mde_reports_an_empty_image_and_writes_the_rest(weights, images, tmp_path, capsys):  # noqa: F811
@@ -126,7 +126,7 @@ def test_an_empty_image_is_a_named_error(tmp_path):
         _assert_named_error(_raises_within(reader, tmp_path / "e.png"), ValueError, tmp_path / "e.png", "empty")
 
 
-# --- (7) PFM scale and KITTI calibrations ----------------------------------------------------------------------------
+# --- PFM scale and KITTI calibrations --------------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize("scale", [b"0", b"-0.0", b"nan", b"inf", b"-inf", b"abc"])
@@ -174,7 +174,7 @@ def test_a_non_finite_kitti_object_calibration_is_refused(tmp_path, value):
     _assert_named_error(_raises_within(read_kitti_object_calib, path), ValueError, path, "'Tr_velo_to_cam'", "zero")
 
 
-# --- (8) bounded header parsers: empty, header cut, payload short ---------------------------------------------------
+# --- bounded header parsers: empty, header cut, payload short -------------------------------------------------------
 
 
 def _pgm(w: int = 4, h: int = 3) -> bytes:
@@ -236,7 +236,7 @@ def test_whole_files_still_read(tmp_path):
     assert read_map(tmp_path / "m.npy").shape == (5, 6) and read_depth_npy(tmp_path / "m.npy").shape == (5, 6)
 
 
-# --- (10) stale temporaries of our own are cleaned ------------------------------------------------------------------
+# --- stale temporaries of our own are cleaned -----------------------------------------------------------------------
 
 
 def _age(path: Path, seconds: float) -> Path:
@@ -270,7 +270,7 @@ def test_stale_temporaries_of_our_own_are_removed_when_a_write_starts(tmp_path, 
     assert (tmp_path / ".d.npy.abcd1234.tmp").is_dir()
 
 
-# --- (16) library errors name the file -------------------------------------------------------------------------------
+# --- library errors name the file ------------------------------------------------------------------------------------
 
 
 def test_an_empty_or_corrupt_npz_names_the_file(tmp_path):
@@ -395,3 +395,17 @@ def test_a_calibration_file_with_a_duplicate_key_is_refused_naming_the_file_and_
     with pytest.raises(ValueError, match=rf"calibration file {re.escape(repr(str(path)))} holds the entry 'P2' more "
                        "than once"):  # fmt: skip
         read_calib(path)
+
+
+def test_kitti_velodyne_scan_and_object_calibration(tmp_path):
+    from oasis_modules.data.formats import kitti_object_velo_to_camera, read_kitti_velodyne
+
+    scan = np.arange(8, dtype=np.float32).reshape(2, 4)
+    scan.tofile(tmp_path / "000000.bin")
+    assert np.array_equal(read_kitti_velodyne(tmp_path / "000000.bin"), scan)
+    scan[0, :3].tofile(tmp_path / "cut.bin")
+    _assert_named_error(_raises_within(read_kitti_velodyne, tmp_path / "cut.bin"), ValueError, tmp_path / "cut.bin")
+    r0 = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    tr = np.hstack([np.eye(3), [[1.0], [2.0], [3.0]]])
+    to_cam = kitti_object_velo_to_camera({"R0_rect": r0, "Tr_velo_to_cam": tr})
+    assert np.allclose(to_cam @ [0.0, 0, 0, 1], [-2.0, 1, 3, 1])  # the LiDAR origin, rotated by R0_rect

@@ -2,70 +2,56 @@
 
 from __future__ import annotations
 
+import importlib
 import sys
 import warnings
+from collections.abc import Callable
 
 from lightning_app.commands._args import one_line
 from lightning_app.commands._process import prepare_process, warn_in_one_line
 
 
-def _demo(argv: list[str]) -> int:
-    from lightning_app.commands.demo import main as demo_main
+def _command(module: str, function: str, *prefix: str) -> Callable[[list[str]], int]:
+    """The entry of a command: ``lightning_app.commands.<module>.<function>``, imported only when the command runs.
 
-    return demo_main(argv)
+    So that ``oasis-dc <command> --help`` imports that command alone, and none of them imports torch before it must.
+    """
 
-
-def _convert_weights(argv: list[str]) -> int:
-    from lightning_app.commands.convert_weights import convert_weights_main
-
-    return convert_weights_main(argv)
-
-
-def _precompute_mde(argv: list[str]) -> int:
-    from lightning_app.commands.precompute_mde import precompute_mde_main
-
-    return precompute_mde_main(argv)
-
-
-def _lightning(command: str):
     def run(argv: list[str]) -> int:
-        from lightning_app.commands.train import lightning_main
-
-        return lightning_main([command, *argv])
+        entry = getattr(importlib.import_module(f"lightning_app.commands.{module}"), function)
+        return entry([*prefix, *argv])
 
     return run
 
 
-def _fewshot(argv: list[str]) -> int:
-    from lightning_app.commands.fewshot import fewshot_main
-
-    return fewshot_main(argv)
-
-
-def _complete(argv: list[str]) -> int:
-    from lightning_app.commands.complete import complete_main
-
-    return complete_main(argv)
-
-
-def _evaluate(argv: list[str]) -> int:
-    from lightning_app.commands.evaluate import evaluate_main
-
-    return evaluate_main(argv)
-
-
-_COMMANDS = {
-    "evaluate": (_evaluate, "score every method (baselines, prior, checkpoints) on a DepthFolder"),
-    "complete": (_complete, "complete one frame (training-free, or with --checkpoint); writes a 16-bit PNG"),
-    "fewshot": (_fewshot, "run the few-shot protocol over regimes and seeds; writes results.csv and results.md"),
-    "fit": (_lightning("fit"), "train on a dataset or a few-shot subset (LightningCLI; --config NAME|FILE)"),
-    "validate": (_lightning("validate"), "score a model on the validation split (LightningCLI)"),
-    "test": (_lightning("test"), "score a model on the test split (LightningCLI)"),
-    "predict": (_lightning("predict"), "write depth maps for the predict split (LightningCLI)"),
-    "demo": (_demo, "the whole method on generated scenes: prior, few-shot fine-tuning, table and figure"),
-    "convert-weights": (_convert_weights, "check a Depth Anything V2 checkpoint and rewrite it as .safetensors"),
-    "precompute-mde": (_precompute_mde, "write the Depth Anything V2 maps of a folder of images (resumable)"),
+_ENTRIES = {
+    "evaluate": ("evaluate", "evaluate_main"),
+    "complete": ("complete", "complete_main"),
+    "fewshot": ("fewshot", "fewshot_main"),
+    "fit": ("train", "lightning_main", "fit"),
+    "validate": ("train", "lightning_main", "validate"),
+    "test": ("train", "lightning_main", "test"),
+    "predict": ("train", "lightning_main", "predict"),
+    "demo": ("demo", "main"),
+    "convert-weights": ("convert_weights", "convert_weights_main"),
+    "precompute-mde": ("precompute_mde", "precompute_mde_main"),
 }
+"""Each command's module in :mod:`lightning_app.commands`, its entry function, and the arguments put before argv."""
+
+_HELP = {
+    "evaluate": "score every method (baselines, prior, checkpoints) on a DepthFolder",
+    "complete": "complete one frame (training-free, or with --checkpoint); writes a 16-bit PNG",
+    "fewshot": "run the few-shot protocol over regimes and seeds; writes results.csv and results.md",
+    "fit": "train on a dataset or a few-shot subset (LightningCLI; --config NAME|FILE)",
+    "validate": "score a model on the validation split (LightningCLI)",
+    "test": "score a model on the test split (LightningCLI)",
+    "predict": "write depth maps for the predict split (LightningCLI)",
+    "demo": "the whole method on generated scenes: prior, few-shot fine-tuning, table and figure",
+    "convert-weights": "check a Depth Anything V2 checkpoint and rewrite it as .safetensors",
+    "precompute-mde": "write the Depth Anything V2 maps of a folder of images (resumable)",
+}
+
+_COMMANDS = {name: (_command(*_ENTRIES[name]), text) for name, text in _HELP.items()}
 
 
 _USER_ERRORS = (ValueError, TypeError, FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError,

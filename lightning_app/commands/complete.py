@@ -12,11 +12,19 @@ import math
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from lightning_app.commands._args import MDE_KINDS as KINDS
 from lightning_app.commands._args import CommandParser, DefaultsHelpFormatter, check_input_file, check_output_path
+from lightning_app.commands._model_options import (
+    add_anchor_options,
+    add_weights_options,
+    build_anchor_filter,
+    check_weights_options,
+    load_weights,
+)
 
 if TYPE_CHECKING:  # torch is imported where it is used: ``oasis-dc complete --help`` does not wait for it
     import torch
+
+    from oasis_modules import TrustedAnchors
 
 __all__ = ["METHODS", "complete_frame", "complete_main"]
 
@@ -46,83 +54,6 @@ def _read_sparse(path: Path, scale: float) -> torch.Tensor:
 
     depth = np.ascontiguousarray(read_depth(path, scale), dtype=np.float32)
     return torch.from_numpy(depth)[None, None]
-
-
-def _anchor_options(p: argparse.ArgumentParser) -> None:
-    """``--anchor-filter`` and ``--lidar-offset``, shared by ``complete`` and ``evaluate``."""
-    p.add_argument(
-        "--anchor-filter",
-        choices=("on", "geometry", "off"),
-        default=None,
-        help="drop sparse points seen through foreground edges (oasis_modules.trusted_anchors; docs/anchors.md): "
-        "on: the sparse map, the LiDAR geometry and the image cue; geometry: without the image; "
-        "default: a checkpoint's own setting, off for the training-free methods",
-    )
-    p.add_argument(
-        "--lidar-offset",
-        type=float,
-        nargs=3,
-        metavar=("X", "Y", "Z"),
-        default=None,
-        help="the LiDAR centre in the camera frame, metres (x right, y down, z forward); default KITTI's "
-        "0.06 -0.08 -0.27",
-    )
-
-
-def _weights_options(p: argparse.ArgumentParser) -> None:
-    """``--kind`` and ``--max-depth`` of the ``--weights`` model, shared by ``complete`` and ``evaluate``."""
-    p.add_argument(
-        "--kind",
-        choices=KINDS,
-        default="relative",
-        help="with --weights: what the model predicts, relative (disparity up to scale and shift, the official "
-        "depth_anything_v2_vit*.pth) or metric (metres, the ..._metric_hypersim_/_metric_vkitti_ files)",
-    )
-    p.add_argument(
-        "--max-depth",
-        type=float,
-        default=None,
-        help="with --weights and --kind metric: the model's range in metres, 20 indoor, 80 outdoor (default: the "
-        "file's metadata or config; an official file name's range is used with a warning that it is a guess)",
-    )
-
-
-def _check_weights_options(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
-    """Refuse ``--kind metric`` or ``--max-depth`` without ``--weights``, and a range for a relative model."""
-    if args.weights is None and (args.kind != "relative" or args.max_depth is not None):
-        given = "--max-depth" if args.max_depth is not None else f"--kind {args.kind}"
-        p.error(f"{given} describes the --weights model; pass --weights FILE (or drop {given})")
-    if args.max_depth is not None:
-        if args.kind != "metric":
-            p.error(f"--max-depth applies to --kind metric only, got --kind {args.kind}")
-        if not (math.isfinite(args.max_depth) and args.max_depth > 0):
-            p.error(f"--max-depth must be a positive number (metres), got {args.max_depth}")
-
-
-def _load_weights(args: argparse.Namespace):
-    """The frozen Depth Anything V2 model of ``--weights``, of ``--kind`` with ``--max-depth``."""
-    from oasis_modules.mde import load_depth_anything_v2
-
-    return load_depth_anything_v2(args.weights, kind=args.kind, max_depth=args.max_depth)
-
-
-def _anchor_filter(p: argparse.ArgumentParser, args: argparse.Namespace):
-    """The :class:`~oasis_modules.TrustedAnchors` the options ask for: ``None`` (unset), ``False`` (off) or one."""
-    import math
-
-    from oasis_modules.anchors import KITTI_LIDAR_OFFSET, TrustedAnchors
-
-    if args.lidar_offset is not None:
-        if args.anchor_filter not in ("on", "geometry"):
-            p.error("--lidar-offset needs --anchor-filter on (or geometry)")
-        if not all(math.isfinite(v) for v in args.lidar_offset):
-            p.error(f"--lidar-offset must be 3 finite numbers (metres), got {args.lidar_offset}")
-    if args.anchor_filter is None:
-        return None
-    if args.anchor_filter == "off":
-        return False
-    offset = tuple(args.lidar_offset or KITTI_LIDAR_OFFSET)
-    return TrustedAnchors(lidar_offset=offset, use_image=args.anchor_filter == "on")
 
 
 def complete_frame(
@@ -197,7 +128,7 @@ def complete_frame(
         with torch.no_grad():
             prior = PoissonPrior(space=space, d_max=d_max, anchor_filter=anchor_filter or None)
             return prior(relative, sparse, image=image).clamp(0, d_max).cpu()
-    from lightning_app.module import load_checkpoint
+    from lightning_app.checkpoint_io import load_checkpoint
 
     model = load_checkpoint(checkpoint).model
     if model.prior.space != space:
@@ -215,8 +146,8 @@ def complete_frame(
         return model(image, sparse, relative).depth.cpu()
 
 
-def complete_main(argv: list[str]) -> int:
-    """Parse the options of ``oasis-dc complete`` and write the completed depth map."""
+def _parser() -> CommandParser:
+    """The parser of ``oasis-dc complete``, with every option and its help."""
     p = CommandParser(
         prog="oasis-dc complete",
         description=__doc__.splitlines()[0].replace("``", ""),
@@ -256,10 +187,13 @@ def complete_main(argv: list[str]) -> int:
         default=True,
         help="on a GPU, run the checkpoint's model as one CUDA-graph replay (sync-free path); --no-cuda-graph: eager",
     )
-    _weights_options(p)
-    _anchor_options(p)
-    args = p.parse_args(argv)
-    _check_weights_options(p, args)
+    add_weights_options(p)
+    add_anchor_options(p)
+    return p
+
+
+def _check_method(p: CommandParser, args: argparse.Namespace) -> None:
+    """Refuse a method without the map it reads (the prior, a checkpoint), or a classical fill with one."""
     has_map = args.relative is not None or args.weights is not None
     if args.method == "prior" and not has_map:
         what = "OASIS-DC (--checkpoint)" if args.checkpoint else "--method prior (the default)"
@@ -273,10 +207,23 @@ def complete_main(argv: list[str]) -> int:
         if has_map:
             given = "--relative" if args.relative is not None else "--weights"
             p.error(f"--method {args.method} reads no monocular map: drop {given} (or use --method prior)")
+
+
+def _check_scales(p: CommandParser, args: argparse.Namespace) -> None:
+    """Refuse a scale or a range that is not a positive number."""
     scales = (("--depth-scale", args.depth_scale), ("--d-max", args.d_max), ("--png-scale", args.png_scale))
     for option, value in scales:
         if value is not None and not (math.isfinite(value) and value > 0):
             p.error(f"{option} must be a positive number, got {value}")
+
+
+def _check_paths(p: CommandParser, args: argparse.Namespace) -> Path:
+    """Check the input files and the outputs before anything is read; return the preview's path.
+
+    A missing input, or an input or output that is a folder, raises the error of :func:`check_input_file` or
+    :func:`check_output_path`, which ``oasis-dc`` prints in one line; an output that exists without ``--overwrite``
+    is a usage error.
+    """
     check_input_file("--image", args.image, "an RGB image file")
     check_input_file("--sparse", args.sparse, "a sparse-depth file (16-bit PNG or .npy)")
     check_input_file("--relative", args.relative, "a monocular map file (.npy, .pfm, 16-bit .png)")
@@ -292,12 +239,12 @@ def complete_main(argv: list[str]) -> int:
         p.error(f"--out: its preview {str(preview)!r} is a folder; choose another --out")
     if preview.exists() and not args.overwrite:
         p.error(f"--out: its preview {preview} exists; pass --overwrite to replace it")
-    anchor_filter = _anchor_filter(p, args)
-    import numpy as np
-    import torch
+    return preview
 
-    from lightning_app.figures import colorize_depth
-    from lightning_app.writer import write_depth_png, write_png_atomic
+
+def _device(p: CommandParser, args: argparse.Namespace) -> torch.device:
+    """The torch device of ``--device`` (default: CUDA when this torch sees a GPU, else the CPU)."""
+    import torch
 
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     try:
@@ -306,6 +253,11 @@ def complete_main(argv: list[str]) -> int:
         p.error(f"--device {args.device!r} is not a torch device (cpu, cuda, cuda:1, ...)")
     if device.type == "cuda" and not torch.cuda.is_available():
         p.error(f"--device {args.device} asks for CUDA, but this torch sees no GPU")
+    return device
+
+
+def _read_frame(p: CommandParser, args: argparse.Namespace) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``(1, 3, H, W)`` image and the ``(1, 1, H, W)`` sparse map, refused if too small or of other sizes."""
     image = _read_image(args.image)
     sparse = _read_sparse(args.sparse, args.depth_scale)
     for option, frame in (("--image", image), ("--sparse", sparse)):
@@ -314,15 +266,25 @@ def complete_main(argv: list[str]) -> int:
             p.error(f"{option}: the frame is {height}x{width} (H x W); at least {MIN_FRAME}x{MIN_FRAME} is needed")
     if image.shape[-2:] != sparse.shape[-2:]:
         p.error(f"the image is {tuple(image.shape[-2:])} but the sparse map is {tuple(sparse.shape[-2:])} (H, W)")
+    return image, sparse
+
+
+def _monocular_map(p: CommandParser, args: argparse.Namespace, image: torch.Tensor) -> tuple[torch.Tensor | None, str]:
+    """The ``(1, 1, H, W)`` monocular map of ``--relative`` or of the ``--weights`` model, and its space.
+
+    ``None`` for a classical fill, which reads none; the space is then ``--space`` (default disparity), unused.
+    """
+    import numpy as np
+    import torch
+
     relative, space = None, args.space or "disparity"
     if args.relative is not None:
         from oasis_modules.mde import read_map
 
         relative = read_map(args.relative, png_scale=args.png_scale)
         relative = torch.from_numpy(np.ascontiguousarray(relative)).float()[None, None]
-        space = args.space or "disparity"
     elif args.weights is not None:
-        model = _load_weights(args)
+        model = load_weights(args)
         with torch.no_grad():
             pred = model.infer(image)
         relative, space = pred.value, pred.space
@@ -330,11 +292,68 @@ def complete_main(argv: list[str]) -> int:
             p.error(f"--space {args.space} contradicts the model's output, which is {space}")
     if relative is not None and relative.shape[-2:] != image.shape[-2:]:
         p.error(f"the relative map is {tuple(relative.shape[-2:])} but the image is {tuple(image.shape[-2:])} (H, W)")
+    return relative, space
+
+
+def _filter_once(
+    sparse: torch.Tensor, image: torch.Tensor, anchor_filter: TrustedAnchors | bool | None
+) -> tuple[torch.Tensor, TrustedAnchors | bool | None, str]:
+    """``sparse`` with the filter's drops removed, the filter the method then runs with, and the points' count.
+
+    The filter runs here, once, so that the count can name what it drops; the method then runs on the filtered map
+    with its own filter off (``False``). Without a filter (``None`` or ``False``) everything passes unchanged.
+    """
+    import torch
+
     points = f"{int((sparse > 0).sum())} sparse points"
-    if anchor_filter:  # filter once, here, to count what it drops: the method then runs on the filtered map
+    if anchor_filter:
         keep = anchor_filter(sparse, image=image)
         points += f", {int(((sparse > 0) & ~keep).sum())} dropped as seen through foreground edges"
         sparse, anchor_filter = torch.where(keep, sparse, torch.zeros_like(sparse)), False
+    return sparse, anchor_filter, points
+
+
+def _write_outputs(p: CommandParser, args: argparse.Namespace, preview: Path, depth: torch.Tensor) -> None:
+    """Write the 16-bit depth PNG of ``--out`` and its colour preview; a failed write names ``--out``."""
+    from lightning_app.figures import colorize_depth
+    from lightning_app.writer import write_depth_png, write_png_atomic
+
+    try:
+        write_depth_png(args.out, depth[0, 0])
+        write_png_atomic(preview, colorize_depth(depth[0, 0], args.d_max))
+    except OSError as err:  # the system names the hidden temporary file: name the option and the target instead
+        p.error(f"--out: cannot write {str(args.out)!r} or its preview ({err.strerror or err})")
+
+
+def _mode(args: argparse.Namespace) -> str:
+    """How the frame was completed, for the closing line."""
+    fills = {"laplace": "Laplace", "nearest": "nearest-neighbour", "morphological": "morphological"}
+    if args.method != "prior":
+        return f"training-free {fills[args.method]} fill, no monocular map"
+    return "OASIS-DC checkpoint" if args.checkpoint else "training-free Poisson prior"
+
+
+def complete_main(argv: list[str]) -> int:
+    """``oasis-dc complete``: complete one frame and write its depth map and a preview.
+
+    Args:
+        argv: the command's arguments, after ``complete``.
+
+    Returns:
+        0 once both files are written; a user error exits with status 2 (:class:`CommandParser`).
+
+    """
+    p = _parser()
+    args = p.parse_args(argv)
+    check_weights_options(p, args)
+    _check_method(p, args)
+    _check_scales(p, args)
+    preview = _check_paths(p, args)
+    anchor_filter = build_anchor_filter(p, args)
+    device = _device(p, args)
+    image, sparse = _read_frame(p, args)
+    relative, space = _monocular_map(p, args, image)
+    sparse, anchor_filter, points = _filter_once(sparse, image, anchor_filter)
     depth = complete_frame(
         image,
         sparse,
@@ -347,14 +366,6 @@ def complete_main(argv: list[str]) -> int:
         anchor_filter=anchor_filter,
         method=args.method,
     )
-    try:
-        write_depth_png(args.out, depth[0, 0])
-        write_png_atomic(preview, colorize_depth(depth[0, 0], args.d_max))
-    except OSError as err:  # the system names the hidden temporary file: name the option and the target instead
-        p.error(f"--out: cannot write {str(args.out)!r} or its preview ({err.strerror or err})")
-    fills = {"laplace": "Laplace", "nearest": "nearest-neighbour", "morphological": "morphological"}
-    mode = "OASIS-DC checkpoint" if args.checkpoint else "training-free Poisson prior"
-    if args.method != "prior":
-        mode = f"training-free {fills[args.method]} fill, no monocular map"
-    print(f"wrote {args.out} and {preview} ({mode}, {points})")
+    _write_outputs(p, args, preview, depth)
+    print(f"wrote {args.out} and {preview} ({_mode(args)}, {points})")
     return 0

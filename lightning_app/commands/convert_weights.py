@@ -9,16 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from lightning_app.commands._args import (
-    MDE_ENCODERS,
-    MDE_KINDS,
-    CommandParser,
-    DefaultsHelpFormatter,
-    check_input_file,
-    check_output_path,
-    fail,
-    mde_input_errors,
-)
+from lightning_app.commands import _args
 
 __all__ = ["convert_weights_main"]
 
@@ -30,18 +21,19 @@ def convert_weights_main(argv: list[str]) -> int:
     nothing in the file says so, so none is recorded: ``--kind`` states it) prints, under ``oasis-dc``
     (:func:`lightning_app.commands.cli.main`), as one ``warning: ...`` line on stderr, as every command's warnings do.
     """
-    parser = CommandParser(
+    parser = _args.CommandParser(
         prog="oasis-dc convert-weights",
         description="Check a Depth Anything V2 checkpoint (.pth/.pt/.safetensors, official or transformers layout) "
         "against the model and rewrite it as .safetensors, with its encoder, kind and source SHA-256 as metadata.",
-        formatter_class=DefaultsHelpFormatter,
+        formatter_class=_args.DefaultsHelpFormatter,
     )
     parser.add_argument("src", type=Path, help="the checkpoint to convert")
     parser.add_argument("dst", type=Path, help="the .safetensors file to write")
-    parser.add_argument("--encoder", choices=MDE_ENCODERS, help="expected encoder (default: detected from the shapes)")
+    encoders = _args.MDE_ENCODERS
+    parser.add_argument("--encoder", choices=encoders, help="expected encoder (default: detected from the shapes)")
     parser.add_argument(
         "--kind",
-        choices=MDE_KINDS,
+        choices=_args.MDE_KINDS,
         help="record the kind (default: what the file's metadata or config says, if anything; a guess from the "
         "file name alone is only a warning)",
     )
@@ -57,8 +49,8 @@ def convert_weights_main(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     error: BaseException | str | None = None
     try:
-        check_input_file("src", args.src, "a checkpoint file (.pth/.pt/.safetensors)")
-        check_output_path("dst", args.dst, "the .safetensors file to write")
+        _args.check_input_file("src", args.src, "a checkpoint file (.pth/.pt/.safetensors)")
+        _args.check_output_path("dst", args.dst, "the .safetensors file to write")
         from oasis_modules.mde import convert_checkpoint
 
         # its warnings (a kind guessed from the name) print as `oasis-dc`'s one warning line (cli.main)
@@ -76,10 +68,10 @@ def convert_weights_main(argv: list[str]) -> int:
         if err.errno is not None and err.filename is not None and Path(err.filename) != args.src:
             # the system names the hidden temporary file beside the destination: name the destination instead
             error = f"dst: cannot write {str(args.dst)!r} ({err.strerror or err})"
-    except mde_input_errors() as err:
+    except _args.mde_input_errors() as err:
         error = err
     if error is not None:
-        return fail(parser.prog, error)
+        return _args.fail(parser.prog, error)
     kind = meta.get("kind", "unrecorded")
     print(f"wrote {args.dst} (encoder {meta['encoder']}, kind {kind}, from {meta['source']} {meta['source_sha256']})")
     return 0

@@ -4,7 +4,8 @@ It generates training and held-out KITTI-like street scenes (ray-cast geometry, 
 parallax and noise, and a *simulated* monocular map calibrated to a zero-shot AbsRel of 0.08: no network weights are
 used), then
 
-1. checks the fast Poisson solver against an exact SciPy sparse solve on a held-out frame,
+1. solves the Poisson prior on a held-out frame and prints the solver's own convergence report (its iterations and
+   the relative residual of the solution it returns),
 2. fine-tunes OASIS-DC on 1 and on 10 training frames,
 3. scores every method on the held-out frames (nearest-neighbour, Laplace, morphological fill, the aligned monocular
    map, the training-free Poisson prior, OASIS-DC 1-shot and 10-shot),
@@ -22,6 +23,7 @@ Everything here is a simulation: the numbers show that the machinery works, not 
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import json
 import statistics
@@ -279,8 +281,8 @@ def _finetune_and_score(seed: int, args, settings: dict, progress: _Progress) ->
     return results, methods, per_frame
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Run the demo; returns the process exit code."""
+def _parser() -> CommandParser:
+    """The parser of ``oasis-dc demo``, with every option and its help."""
     parser = CommandParser(
         prog="oasis-dc demo",
         description=__doc__.splitlines()[0].replace("``", ""),
@@ -304,60 +306,83 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help=f"small scenes and short training, for CI: {_FAST_TIME}; the full demo takes minutes (README)",
     )
-    args = parser.parse_args(argv)
+    return parser
+
+
+def _make_out(parser: CommandParser, args: argparse.Namespace) -> None:
+    """Create ``--out`` now, not after minutes of training; a folder that cannot be made is a usage error."""
     check_output_path("--out", args.out, "a folder for the table and the figure (created)", folder=True)
-    try:  # now, not after minutes of training
+    try:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         parser.error(f"--out: cannot create the folder {str(args.out)!r} ({err.strerror or err})")
-    import torch
 
+
+def _settings(args: argparse.Namespace) -> dict:
+    """The run's seeds, scene size, training steps and crop, and frame counts: ``--fast``'s, or the full demo's."""
     from lightning_app.recipe import recipe_steps
-    from lightning_app.writer import atomic_write, write_png_atomic
-    from oasis_modules import PoissonPrior, poisson_prior
-    from oasis_modules.synthetic import SyntheticDepthCompletion
 
     seeds = list(dict.fromkeys(args.seeds)) if args.seeds else [0 if args.seed is None else args.seed]
     if args.fast:
         size, steps, crop, n_train, n_test = (48, 160), {1: 10, 10: 20}, (32, 64), 12, 2
     else:
         size, steps, crop, n_train, n_test = (176, 608), {1: recipe_steps(1), 10: recipe_steps(10)}, (96, 192), 20, 6
-    settings = {"size": size, "steps": steps, "crop": crop, "n_train": n_train, "n_test": n_test, "d_max": 80.0}
-    settings["seeds"] = seeds
-    h, w = size
-    d_max = settings["d_max"]
-    progress = _Progress(1 + 3 * len(seeds) + 1)
+    return {
+        "size": size,
+        "steps": steps,
+        "crop": crop,
+        "n_train": n_train,
+        "n_test": n_test,
+        "d_max": 80.0,
+        "seeds": seeds,
+    }
+
+
+def _announce(progress: _Progress, settings: dict) -> None:
+    """The first line: the scenes, the seeds and the number of phases."""
+    (h, w), seeds = settings["size"], settings["seeds"]
     which = f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {', '.join(map(str, seeds))}"
     progress.line(
-        f"oasis-dc demo: generated street scenes {h}x{w}: {n_train} training, {n_test} held-out frames (simulated), "
-        f"{which}; {progress.phases} phases"
+        f"oasis-dc demo: generated street scenes {h}x{w}: {settings['n_train']} training, {settings['n_test']} "
+        f"held-out frames (simulated), {which}; {progress.phases} phases"
     )
 
-    test_set = SyntheticDepthCompletion("street", "test", n_test, height=h, width=w, seed=seeds[0])
+
+def _solve_one_frame(settings: dict, progress: _Progress) -> tuple[dict, dict]:
+    """Phase 1: the Poisson prior on the first held-out frame, its time and the solver's own convergence report.
+
+    The solver states its convergence itself (:class:`~oasis_modules.PoissonInfo`): the iterations it took and the
+    relative residual of the solution it returns, recomputed after the iterations. Returns the frame and its batch
+    of one, which the figure shows.
+    """
+    import torch
+
+    from oasis_modules import PoissonPrior, poisson_prior
+    from oasis_modules.synthetic import SyntheticDepthCompletion
+
+    h, w = settings["size"]
+    test_set = SyntheticDepthCompletion(
+        "street", "test", settings["n_test"], height=h, width=w, seed=settings["seeds"][0]
+    )
     item = test_set[0]
     batch = {k: v.unsqueeze(0) for k, v in item.items() if isinstance(v, torch.Tensor)}
-    prior_module = PoissonPrior(space="disparity", d_max=d_max)
+    prior_module = PoissonPrior(space="disparity", d_max=settings["d_max"])
     t0 = time.perf_counter()
     _, aligned = prior_module(batch["relative"], batch["sparse"], return_aligned=True)
     t_prior = time.perf_counter() - t0
-    fast, info = poisson_prior(aligned, batch["sparse"], return_info=True)  # the same solve, before the d_max clamp
+    tol = prior_module.tol
+    _, info = poisson_prior(aligned, batch["sparse"], tol=tol, return_info=True)  # the same solve, before the clamp
     progress.phase(f"Poisson prior on a {h}x{w} frame: {1e3 * t_prior:.0f} ms, {int(info.iterations[0])} CG iterations")
-    try:
-        from oasis_modules.reference import poisson_prior_scipy
+    state = "converged" if bool(info.converged[0]) else "NOT converged"
+    residual = float(info.residual[0])
+    progress.line(f"    solver's own report: relative residual {residual:.1e} (tolerance {tol:g}), {state}")
+    return item, batch
 
-        exact = torch.from_numpy(poisson_prior_scipy(aligned, batch["sparse"])).float()
-        diff = 1e3 * (fast - exact).abs().max().item()
-        progress.line(f"    fast solver vs exact SciPy solve: max |diff| = {diff:.3f} mm")
-    except ImportError:  # scipy is a dev extra
-        progress.line("    (SciPy not installed: exact-solve check skipped)")
 
-    runs, first = [], None
-    for seed in seeds:
-        results, methods, per_frame = _finetune_and_score(seed, args, settings, progress)
-        runs.append(results)
-        first = first or (methods, per_frame)
-    note = one_shot_note()
-    frames = f"{n_test} held-out generated street frames ({h}x{w})"
+def _tables(runs: list[dict], settings: dict) -> tuple[str, dict, str, str]:
+    """The held-out table, the summary for results.json, how the seeds spread, and the text of ``table.md``."""
+    (h, w), seeds = settings["size"], settings["seeds"]
+    frames = f"{settings['n_test']} held-out generated street frames ({h}x{w})"
     if len(seeds) == 1:
         from lightning_app.evaluation import format_table
 
@@ -369,22 +394,65 @@ def main(argv: list[str] | None = None) -> int:
         spread = f"mean ± sample std over seeds {', '.join(map(str, seeds))}, each with its own scenes"
     text = (
         f"oasis-dc demo: {frames}, simulated LiDAR and monocular map; errors per image over valid ground truth, "
-        f"averaged; {spread}. A simulation, not a benchmark on real data.\n\n{table}\n{note}\n"
+        f"averaged; {spread}. A simulation, not a benchmark on real data.\n\n{table}\n{one_shot_note()}\n"
     )
+    return table, summary, spread, text
 
-    progress.phase("writing the table and the figure ...")
-    md = atomic_write(args.out / "table.md", lambda f: f.write(text.encode()))
-    js = atomic_write(args.out / "results.json", lambda f: f.write(json.dumps(summary, indent=2).encode()))
-    methods, per_frame = first  # the figure shows the first seed's first held-out frame, the one of phase 1
+
+def _write_tables(out: Path, text: str, summary: dict) -> tuple[Path, Path]:
+    """Write ``table.md`` and ``results.json`` to ``out``, each atomically; return their paths."""
+    from lightning_app.writer import atomic_write
+
+    md = atomic_write(out / "table.md", lambda f: f.write(text.encode()))
+    js = atomic_write(out / "results.json", lambda f: f.write(json.dumps(summary, indent=2).encode()))
+    return md, js
+
+
+def _write_figure(out: Path, item: dict, batch: dict, first: tuple[dict, list], d_max: float) -> tuple[Path, list[str]]:
+    """The figure of the first seed's first held-out frame (the one of phase 1): its file and its panel titles."""
+    import torch
+
+    from lightning_app.writer import write_png_atomic
+
+    methods, per_frame = first
     names = (_PRIOR, "OASIS-DC 1-shot", "OASIS-DC 10-shot")
     with torch.no_grad():
         preds = {name: methods[name](batch) for name in names}
     rmse = next((row["rmse_m"] for row in per_frame if row["key"] == str(item["key"])), {})  # {}: frame not scored
     image, titles = _figure(item, preds, rmse, d_max)
-    fig = write_png_atomic(args.out / "figure.png", image)
+    return write_png_atomic(out / "figure.png", image), titles
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the demo: generate the scenes, fine-tune, score, write the table and the figure.
+
+    Args:
+        argv: the command's arguments, after ``demo``; ``None`` reads them from ``sys.argv``.
+
+    Returns:
+        0, the process exit status; a usage error exits with status 2 (:class:`CommandParser`).
+
+    """
+    parser = _parser()
+    args = parser.parse_args(argv)
+    _make_out(parser, args)
+    settings = _settings(args)
+    seeds = settings["seeds"]
+    progress = _Progress(1 + 3 * len(seeds) + 1)
+    _announce(progress, settings)
+    item, batch = _solve_one_frame(settings, progress)
+    runs, first = [], None
+    for seed in seeds:
+        results, methods, per_frame = _finetune_and_score(seed, args, settings, progress)
+        runs.append(results)
+        first = first or (methods, per_frame)
+    table, summary, spread, text = _tables(runs, settings)
+    progress.phase("writing the table and the figure ...")
+    md, js = _write_tables(args.out, text, summary)
+    fig, titles = _write_figure(args.out, item, batch, first, settings["d_max"])
     progress.line(f"\nheld-out errors, {spread}:\n")
     progress.line(table)
-    progress.line(note + "\n")
+    progress.line(one_shot_note() + "\n")
     progress.line(f"wrote {md}, {js} and {fig}")
     progress.line(f"    figure, frame {item['key']} of seed {seeds[0]}: " + " | ".join(titles))
     progress.line(f"done in {progress.elapsed():.0f} s; outputs in {args.out.resolve()}")

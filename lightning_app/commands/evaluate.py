@@ -16,12 +16,22 @@ KITTI (``--kitti-crop``); the NYUv2 protocol draws the sparse input from the gro
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
 import math
 import zlib
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from lightning_app.commands._args import CommandParser, DefaultsHelpFormatter, check_output_path
+from lightning_app.commands._model_options import (
+    add_anchor_options,
+    add_weights_options,
+    build_anchor_filter,
+    check_weights_options,
+    load_weights,
+)
 from lightning_app.evaluation import (
     CLASSICAL_METHODS,
     Method,
@@ -31,10 +41,11 @@ from lightning_app.evaluation import (
     write_results,
 )
 
-if TYPE_CHECKING:  # torch and the package are imported where they are used: ``evaluate --help`` does not wait
-    pass
-
 __all__ = ["evaluate_main"]
+
+if TYPE_CHECKING:  # torch and the rest of the package are imported where they are used: ``--help`` does not wait
+    from oasis_modules import TrustedAnchors
+    from oasis_modules.data import DepthFolder
 
 ORACLE_LABEL = "oracle structure: surrogate map made from the ground truth, an upper bound, not a result"
 """How ``--surrogate-source gt`` labels the table header and every row that uses the map."""
@@ -45,23 +56,30 @@ def _surrogate(dataset, strength: float, source: str = "sparse"):
 
     Frame ``i`` is seeded with ``i``; with ``source="sparse"`` (the default) the ground truth is not even passed on.
     """
-    import torch
-
     from oasis_modules.synthetic import surrogate_relative_map
 
-    class _WithSurrogate(torch.utils.data.Dataset):
+    def with_surrogate(item: dict, i: int) -> dict:
+        gt = item["gt"][None] if source == "gt" else None
+        item["relative"] = surrogate_relative_map(item["sparse"][None], strength, i, source=source, gt=gt)[0]
+        return item
+
+    return _mapped(dataset, with_surrogate)
+
+
+def _mapped(dataset, change: Callable[[dict, int], dict]):
+    """``dataset`` whose frame ``i`` is ``change(a copy of dataset[i], i)``, with the same ``keys`` and length."""
+    import torch
+
+    class _Mapped(torch.utils.data.Dataset):
         keys = getattr(dataset, "keys", None)
 
         def __len__(self):
             return len(dataset)
 
         def __getitem__(self, i):
-            item = dict(dataset[i])
-            gt = item["gt"][None] if source == "gt" else None
-            item["relative"] = surrogate_relative_map(item["sparse"][None], strength, i, source=source, gt=gt)[0]
-            return item
+            return change(dict(dataset[i]), i)
 
-    return _WithSurrogate()
+    return _Mapped()
 
 
 def _label_oracle(methods: dict[str, Method]) -> dict[str, Method]:
@@ -88,26 +106,19 @@ def _sampled(dataset, points: int, seed: int):
 
     from oasis_modules.synthetic import uniform_samples
 
-    class _WithSamples(torch.utils.data.Dataset):
-        keys = getattr(dataset, "keys", None)
+    def with_samples(item: dict, i: int) -> dict:
+        key = str(item.get("key", i))
+        gt = item["gt"][None]
+        valid = int(((gt > 0) & torch.isfinite(gt)).sum())
+        if points >= valid:
+            raise ValueError(
+                f"frame {key!r}: --sample-points {points} must be fewer than its {valid} valid ground-truth "
+                "pixels (after the crop): drawing them all would score the ground truth against itself."
+            )
+        item["sparse"] = uniform_samples(gt, points, _frame_seed(seed, key))[0]
+        return item
 
-        def __len__(self):
-            return len(dataset)
-
-        def __getitem__(self, i):
-            item = dict(dataset[i])
-            key = str(item.get("key", i))
-            gt = item["gt"][None]
-            valid = int(((gt > 0) & torch.isfinite(gt)).sum())
-            if points >= valid:
-                raise ValueError(
-                    f"frame {key!r}: --sample-points {points} must be fewer than its {valid} valid ground-truth "
-                    "pixels (after the crop): drawing them all would score the ground truth against itself."
-                )
-            item["sparse"] = uniform_samples(gt, points, _frame_seed(seed, key))[0]
-            return item
-
-    return _WithSamples()
+    return _mapped(dataset, with_samples)
 
 
 _GLOB_HELP = (
@@ -117,13 +128,23 @@ _GLOB_HELP = (
 )
 
 
-def evaluate_main(argv: list[str]) -> int:
-    """Parse the options of ``oasis-dc evaluate`` and print (and write) the table."""
+def _parser() -> CommandParser:
+    """The parser of ``oasis-dc evaluate``, with every option and its help (in the order ``--help`` lists them)."""
     p = CommandParser(
         prog="oasis-dc evaluate",
         description=__doc__.splitlines()[0].replace("``", ""),
         formatter_class=DefaultsHelpFormatter,
     )
+    _add_folder_options(p)
+    _add_map_options(p)
+    _add_run_options(p)
+    add_weights_options(p)
+    add_anchor_options(p)
+    return p
+
+
+def _add_folder_options(p: CommandParser) -> None:
+    """The dataset's folders, its file-name patterns, the crop, the sparse input drawn from the ground truth."""
     p.add_argument(
         "--data", required=True, type=Path, help="a DepthFolder: rgb/, sparse/, gt/, optional relative/ (see --*-dir)"
     )
@@ -165,6 +186,10 @@ def evaluate_main(argv: list[str]) -> int:
     p.add_argument(
         "--gt-depth-scale", type=float, default=None, help="the same for gt/ if it differs (default: --depth-scale)"
     )
+
+
+def _add_map_options(p: CommandParser) -> None:
+    """Where the relative maps come from (a folder, a model, a surrogate), their space, and the fitted models."""
     src = p.add_mutually_exclusive_group()
     src.add_argument(
         "--relative",
@@ -196,6 +221,10 @@ def evaluate_main(argv: list[str]) -> int:
     p.add_argument(
         "--checkpoint", action="append", default=[], help="a fitted OASIS-DC checkpoint (repeatable; needs maps)"
     )
+
+
+def _add_run_options(p: CommandParser) -> None:
+    """The depth range, how many frames, what a bad frame does, and where the tables go."""
     p.add_argument("--d-max", type=float, default=80.0, help="largest depth in metres")
     p.add_argument("--limit", type=int, default=None, metavar="N", help="at most N frames (default: all)")
     p.add_argument(
@@ -214,18 +243,13 @@ def evaluate_main(argv: list[str]) -> int:
         "stop naming it and its file (default), or skip it for every method and list it",
     )
     p.add_argument("--out", type=Path, default=Path("outputs/evaluate"), help="where table.md and results.json go")
-    from lightning_app.commands.complete import (
-        _anchor_filter,
-        _anchor_options,
-        _check_weights_options,
-        _load_weights,
-        _weights_options,
-    )
 
-    _weights_options(p)
-    _anchor_options(p)
-    args = p.parse_args(argv)
-    _check_weights_options(p, args)
+
+def _check_values(p: CommandParser, args: argparse.Namespace) -> None:
+    """Refuse counts, seeds, scales, surrogate strengths and name patterns out of range, and an unwritable ``--out``."""
+    from oasis_modules.data.folder import check_name_pattern
+
+    check_weights_options(p, args)
     for option, value in (("--frames", args.frames), ("--limit", args.limit), ("--sample-points", args.sample_points)):
         if value is not None and value < 1:
             p.error(f"{option} must be at least 1, got {value}")
@@ -237,19 +261,24 @@ def evaluate_main(argv: list[str]) -> int:
             p.error(f"{option} must be a positive number, got {value}")
     if args.surrogate is not None and not (math.isfinite(args.surrogate) and args.surrogate >= 0):
         p.error(f"--surrogate must be a number >= 0 (1.0 = AbsRel 0.08), got {args.surrogate}")
-    from oasis_modules.data.folder import check_name_pattern
-
     for option, pattern in (("--rgb-glob", args.rgb_glob), ("--sparse-glob", args.sparse_glob),
                             ("--gt-glob", args.gt_glob)):  # fmt: skip
         try:
             check_name_pattern(pattern, option)
         except ValueError as err:
             p.error(str(err))
-    frames = args.frames or 0
     check_output_path("--out", args.out, "a folder for table.md and results.json (created if missing)", folder=True)
-    anchor_filter = _anchor_filter(p, args)
-    sampling = args.sample_points is not None
-    if sampling:
+
+
+def _check_sparse_source(
+    p: CommandParser, args: argparse.Namespace, anchor_filter: TrustedAnchors | bool | None
+) -> None:
+    """Refuse a sparse input given twice (a folder and ``--sample-points``), or none at all.
+
+    ``--sample-points`` draws the sparse input from the ground truth, so it takes no sparse folder and no anchor
+    filter (it draws no LiDAR points); without it, ``--seed`` has nothing to seed and the sparse folder must exist.
+    """
+    if args.sample_points is not None:
         if args.sparse_dir is not None or args.sparse_glob is not None:
             given = "--sparse-dir" if args.sparse_dir is not None else "--sparse-glob"
             p.error(f"--sample-points draws the sparse input from the ground truth: drop {given}")
@@ -268,15 +297,26 @@ def evaluate_main(argv: list[str]) -> int:
             f"--data {args.data} has no {name}/ folder of sparse depth: name its sub-folder with --sparse-dir DIR "
             "(KITTI: velodyne_raw), or draw the sparse input from the ground truth with --sample-points N (NYUv2: 500)"
         )
+
+
+def _open_folder(
+    p: CommandParser, args: argparse.Namespace, anchor_filter: TrustedAnchors | bool | None
+) -> DepthFolder:
+    """The :class:`~oasis_modules.data.DepthFolder` of ``--data``, its maps from ``--relative`` or ``--weights``.
+
+    With ``--sample-points`` the ground-truth files are the frames (and their sparse input, replaced later).
+
+    Raises:
+        FileNotFoundError: for a frame without its RGB image or ground truth, with a hint at the name patterns.
+
+    """
     from oasis_modules.data import DepthFolder
     from oasis_modules.data.crop import KITTI_CROP
 
-    relative = args.relative
-    if args.weights is not None:
-        relative = _load_weights(args)
-    gt_scale = args.gt_depth_scale or args.depth_scale
+    sampling = args.sample_points is not None
+    relative = load_weights(args) if args.weights is not None else args.relative
     folder_args = {
-        "depth_scale": gt_scale if sampling else args.depth_scale,
+        "depth_scale": (args.gt_depth_scale or args.depth_scale) if sampling else args.depth_scale,
         "gt_depth_scale": args.gt_depth_scale,
         "rgb_dir": args.rgb_dir,
         "sparse_dir": args.gt_dir if sampling else (args.sparse_dir or "sparse"),
@@ -301,7 +341,14 @@ def evaluate_main(argv: list[str]) -> int:
         ) from err
     if not ds.has_gt:
         p.error(f"{args.data} has no {args.gt_dir}/ folder: there is nothing to score against (see --gt-dir)")
-    unmatched, sparse_dir = ([] if sampling else ds.unmatched_gt), ds.sparse_dir
+    return ds
+
+
+def _with_inputs(p: CommandParser, args: argparse.Namespace, ds: DepthFolder) -> tuple[object, str, str, bool]:
+    """``ds`` with its drawn sparse input and surrogate maps, the maps' space, their header text, and whether any.
+
+    Raises a usage error for ``--checkpoint`` without maps and ``--surrogate-source`` without ``--surrogate``.
+    """
     has_map = ds.relative_source is not None or args.surrogate is not None
     if args.checkpoint and not has_map:
         p.error(
@@ -315,9 +362,8 @@ def evaluate_main(argv: list[str]) -> int:
             "no relative maps: only the classical fills, which read none, are scored; --relative, --weights or "
             "--surrogate add the aligned map, the Poisson prior and --checkpoint models"
         )
-    if sampling:
-        seed = args.seed or 0
-        ds = _sampled(ds, args.sample_points, seed)
+    if args.sample_points is not None:
+        ds = _sampled(ds, args.sample_points, args.seed or 0)
     if args.surrogate is not None:
         ds, space = _surrogate(ds, args.surrogate, args.surrogate_source), "disparity"
         maps = f"relative maps: surrogate of strength {args.surrogate:g} made from the sparse input (leak-free)"
@@ -325,47 +371,118 @@ def evaluate_main(argv: list[str]) -> int:
             maps = f"relative maps: surrogate of strength {args.surrogate:g}, ORACLE ({ORACLE_LABEL})"
     elif args.surrogate_source != "sparse":
         p.error("--surrogate-source needs --surrogate STRENGTH")
+    return ds, space, maps, has_map
+
+
+def _methods(
+    args: argparse.Namespace, space: str, has_map: bool, anchor_filter: TrustedAnchors | bool | None
+) -> tuple[dict[str, Method], str]:
+    """The methods to score (the classical fills, the map's rows, the ``--checkpoint`` models) and the reference row.
+
+    A checkpoint's own anchor filter is turned off where ``--anchor-filter`` is given: the folder already filtered
+    the sparse input (``on``, ``geometry``), or the user turned the filter off.
+    """
     models = {}
     for ckpt in args.checkpoint:
-        from lightning_app.module import load_checkpoint
+        from lightning_app.checkpoint_io import load_checkpoint
 
         module = load_checkpoint(ckpt)
-        if anchor_filter is not None:  # the folder already filtered (on) or the user turned it off
+        if anchor_filter is not None:
             module.model.anchor_filter = None
         models[f"OASIS-DC ({Path(ckpt).name})"] = module.model
     methods = method_table(args.d_max, space, models, with_map=has_map)
     reference = "Poisson prior (training-free)"
     if args.surrogate is not None and args.surrogate_source == "gt":
         methods, reference = _label_oracle(methods), f"{reference} [oracle structure]"
-    skipped: list = []
-    no_gt: list = []
-    per_frame: list | None = [] if frames > 0 else None
-    results = evaluate_dataset(
-        ds, methods, args.limit, on_error=args.on_error, skipped=skipped, per_frame=per_frame, no_gt=no_gt
+    return methods, reference
+
+
+def _nothing_scored(data: Path, skipped: list, no_gt: list) -> ValueError:
+    """The error of a run that scored no frame, with the first skipped frame's reason and the frames without truth."""
+    why = f"; skipped: {skipped[0][0]}: {skipped[0][1]}" + (", ..." if len(skipped) > 1 else "") if skipped else ""
+    empty = f", {len(no_gt)} without a valid ground-truth pixel" if no_gt else ""
+    return ValueError(
+        f"no frame of {str(data)!r} could be scored ({len(skipped)} skipped{why}{empty}); nothing was written."
     )
-    if not results:
-        why = f"; skipped: {skipped[0][0]}: {skipped[0][1]}" + (", ..." if len(skipped) > 1 else "") if skipped else ""
-        empty = f", {len(no_gt)} without a valid ground-truth pixel" if no_gt else ""
-        raise ValueError(
-            f"no frame of {str(args.data)!r} could be scored ({len(skipped)} skipped{why}{empty}); nothing was written."
-        )
+
+
+@dataclasses.dataclass
+class _NotScored:
+    """The frames a run leaves out, each kind listed in the header above the table."""
+
+    unmatched: list[str]
+    """Ground-truth frames without a sparse map (none with ``--sample-points``, which draws the sparse input)."""
+    sparse_dir: Path
+    """Where those sparse maps were looked for."""
+    no_gt: list = dataclasses.field(default_factory=list)
+    """Frames whose ground truth has no valid pixel (filled in by ``evaluate_dataset``)."""
+    skipped: list[tuple[str, str]] = dataclasses.field(default_factory=list)
+    """``(frame, reason)`` of the frames ``--on-error skip`` left out (filled in by ``evaluate_dataset``)."""
+
+
+def _header(
+    args: argparse.Namespace, maps: str, anchor_filter: TrustedAnchors | bool | None, not_scored: _NotScored
+) -> str:
+    """The text above the table: the data and its maps, then the frames left out and why."""
+    from oasis_modules.data.crop import KITTI_CROP
+
     if anchor_filter:
         maps += f"; sparse points seen through foreground edges dropped ({anchor_filter!r})"
-    if sampling:
-        maps += f"; sparse input: {args.sample_points} points drawn from the ground truth (seed {seed})"
+    if args.sample_points is not None:
+        maps += f"; sparse input: {args.sample_points} points drawn from the ground truth (seed {args.seed or 0})"
     if args.kitti_crop:
         maps += f"; KITTI crop {KITTI_CROP[1]}x{KITTI_CROP[0]} (bottom centre)"
     header = f"Data: {args.data} ({maps})\n\n"
+    unmatched, no_gt, skipped = not_scored.unmatched, not_scored.no_gt, not_scored.skipped
     if unmatched:
         shown = ", ".join(unmatched[:10]) + (", ..." if len(unmatched) > 10 else "")
-        header += f"Not scored: {len(unmatched)} ground-truth frame(s) without a sparse map in {sparse_dir}: {shown}"
-        header += "\n\n"
+        header += f"Not scored: {len(unmatched)} ground-truth frame(s) without a sparse map in "
+        header += f"{not_scored.sparse_dir}: {shown}\n\n"
     if no_gt:
         shown = ", ".join(map(str, no_gt[:10])) + (", ..." if len(no_gt) > 10 else "")
         header += f"Not scored: {len(no_gt)} frame(s) whose ground truth has no valid pixel (all zero): {shown}\n\n"
     if skipped:
         header += f"Skipped {len(skipped)} frame(s) (--on-error skip): " + "; ".join(f"{k}: {r}" for k, r in skipped)
         header += "\n\n"
+    return header
+
+
+def evaluate_main(argv: list[str]) -> int:
+    """``oasis-dc evaluate``: score every method on a dataset; print the table and write it to ``--out``.
+
+    Args:
+        argv: the command's arguments, after ``evaluate``.
+
+    Returns:
+        0 once the tables are written; a user error exits with status 2 (:class:`CommandParser`).
+
+    Raises:
+        ValueError: if no frame could be scored (the first skipped frame's reason is named); nothing is written.
+
+    """
+    p = _parser()
+    args = p.parse_args(argv)
+    _check_values(p, args)
+    anchor_filter = build_anchor_filter(p, args)
+    _check_sparse_source(p, args, anchor_filter)
+    ds = _open_folder(p, args, anchor_filter)
+    not_scored = _NotScored([] if args.sample_points is not None else ds.unmatched_gt, ds.sparse_dir)
+    ds, space, maps, has_map = _with_inputs(p, args, ds)
+    methods, reference = _methods(args, space, has_map, anchor_filter)
+    frames = args.frames or 0
+    per_frame: list | None = [] if frames > 0 else None
+    results = evaluate_dataset(
+        ds,
+        methods,
+        args.limit,
+        on_error=args.on_error,
+        skipped=not_scored.skipped,
+        per_frame=per_frame,
+        no_gt=not_scored.no_gt,
+    )
+    if not results:
+        raise _nothing_scored(args.data, not_scored.skipped, not_scored.no_gt)
+    header = _header(args, maps, anchor_filter, not_scored)
     try:
         md, js = write_results(
             args.out, results, header=header, reference=reference, per_frame=per_frame, frames=frames

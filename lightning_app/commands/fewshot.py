@@ -207,8 +207,6 @@ def _check_overrides(configs: dict[str, Path], overrides: list[str]) -> None:
 def _run_one(config: Path, regime: str, seed: int, out: Path, overrides: list[str]) -> dict[str, str]:
     from lightning_app.commands._quiet import quiet_lightning
     from lightning_app.commands.train import OASISCLI
-    from lightning_app.datamodule import DepthCompletionDataModule
-    from lightning_app.module import OASISLitModule
 
     run_dir = out / regime / f"seed{seed}"
     args = [
@@ -221,14 +219,7 @@ def _run_one(config: Path, regime: str, seed: int, out: Path, overrides: list[st
         *overrides,
     ]
     with quiet_lightning(None):
-        cli = OASISCLI(
-            OASISLitModule,
-            DepthCompletionDataModule,
-            args=args,
-            run=False,
-            save_config_kwargs={"overwrite": True},
-            auto_configure_optimizers=False,
-        )
+        cli = OASISCLI(args=args, run=False)
         cli.trainer.fit(cli.model, cli.datamodule)
         ckpt = cli.trainer.checkpoint_callback
         chosen = (ckpt.best_model_path or ckpt.last_model_path) if ckpt is not None else ""

@@ -32,9 +32,11 @@ from lightning_app.commands._args import (
     check_output_path,
     fail,
     mde_input_errors,
+    one_line,
 )
 
 if TYPE_CHECKING:  # torch and the package are imported where they are used: ``--help`` does not wait for them
+    import numpy as np
     import torch
 
     from oasis_modules.mde import DepthAnythingV2
@@ -147,17 +149,8 @@ def _batches(items: list[tuple[Path, torch.Tensor]], size: int) -> Iterator[list
         yield run
 
 
-def _one_line(err: BaseException) -> str:
-    """An error as one line of text (a multi-line library message would break the one-line-per-file report)."""
-    return " ".join(str(err).split()) or type(err).__name__
-
-
-def precompute_mde_main(argv: list[str]) -> int:
-    """``oasis-dc precompute-mde``: write the monocular maps of a folder of images, resumably.
-
-    Returns 0 when every map is written (or was there), 1 when some images failed (each is listed; the other maps are
-    written), 2 for a user error before any map is written.
-    """
+def _parser() -> CommandParser:
+    """The parser of ``oasis-dc precompute-mde``, with every option and its help."""
     parser = CommandParser(
         prog="oasis-dc precompute-mde",
         description="Run Depth Anything V2 on every image of a folder and write one map per image "
@@ -189,7 +182,11 @@ def precompute_mde_main(argv: list[str]) -> int:
     parser.add_argument("--recursive", action="store_true", help="also images in subfolders (mirrored in --out)")
     parser.add_argument("--sha256", help="expected SHA-256 of the weights file (default: not checked)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def _check_options(parser: CommandParser, args: argparse.Namespace) -> str:
+    """Refuse a batch size or an input size out of range and a PNG map without its scale; return the maps' suffix."""
     if args.batch_size < 1:
         parser.error(f"--batch-size must be >= 1, got {args.batch_size}")
     if args.input_size < 14:
@@ -197,73 +194,164 @@ def precompute_mde_main(argv: list[str]) -> int:
     suffix = _FORMATS[args.format]
     if suffix == ".png" and (args.png_scale is None or not args.png_scale > 0):
         parser.error("--format png needs a positive --png-scale (stored uint16 = map * scale)")
+    return suffix
+
+
+def _check_paths(args: argparse.Namespace) -> None:
+    """Refuse a missing or folder ``--weights``, a file as ``--images``, and an ``--out`` that cannot be written.
+
+    Raises:
+        OSError: naming the option and the path (:func:`check_input_file`, :func:`check_output_path`).
+
+    """
+    check_input_file("--weights", args.weights, "a checkpoint file (.pth/.pt/.safetensors)")
+    if args.images.exists() and not args.images.is_dir():
+        raise NotADirectoryError(f"--images: expected a folder of images, got the file {str(args.images)!r}.")
+    check_output_path("--out", args.out, "a folder for the maps (created if missing)", folder=True)
+
+
+def _images(args: argparse.Namespace) -> list[Path]:
+    """The images of ``--images`` (:func:`list_images`); a folder without any is an error, not an empty run.
+
+    Raises:
+        FileNotFoundError: if ``--images`` is not a folder.
+        ValueError: if it holds no image, or two images would share a map.
+
+    """
+    images = list_images(args.images, args.recursive)
+    if not images:  # "0 map(s) written" with status 0 would pass for a finished run
+        deeper = "" if args.recursive else "; --recursive also reads its subfolders"
+        raise ValueError(
+            f"--images {str(args.images)!r} holds no image ({', '.join(IMAGE_SUFFIXES)}; hidden files are "
+            f"skipped){deeper}."
+        )
+    return images
+
+
+def _load_model(args: argparse.Namespace) -> DepthAnythingV2:
+    """The model of ``--weights`` with the options' encoder, kind, range, device, dtype, checksum and input size."""
+    import torch
+
+    from oasis_modules.mde import load_depth_anything_v2
+
+    model = load_depth_anything_v2(
+        args.weights,
+        encoder=args.encoder,
+        kind=args.kind,
+        max_depth=args.max_depth,
+        device=args.device,
+        dtype=getattr(torch, args.dtype),
+        sha256=args.sha256,
+    )
+    model.input_size = args.input_size
+    return model
+
+
+def _prepare_out(args: argparse.Namespace, model: DepthAnythingV2, suffix: str) -> None:
+    """Create ``--out`` and write its manifest, or check that the one there has the same settings.
+
+    Raises:
+        OSError: naming ``--out`` where the system cannot write it (it would name a folder above it or a hidden
+            temporary file).
+        ValueError: for a manifest there of other settings, or one that is not JSON.
+
+    """
     try:
-        check_input_file("--weights", args.weights, "a checkpoint file (.pth/.pt/.safetensors)")
-        if args.images.exists() and not args.images.is_dir():
-            raise NotADirectoryError(f"--images: expected a folder of images, got the file {str(args.images)!r}.")
-        check_output_path("--out", args.out, "a folder for the maps (created if missing)", folder=True)
+        args.out.mkdir(parents=True, exist_ok=True)
+        _check_or_write_manifest(args.out, _manifest(args, model, suffix))
     except OSError as err:
-        return fail(parser.prog, err)
+        if err.errno is None:
+            raise
+        raise OSError(f"--out: cannot write the maps in {str(args.out)!r} ({err.strerror or err})") from None
+
+
+def _read_images(args: argparse.Namespace, chunk: list[Path], failed: list[str]) -> list[tuple[Path, torch.Tensor]]:
+    """The images of ``chunk`` that can be read, as ``(name, image)``; each one that cannot goes to ``failed``."""
+    loaded = []
+    for rel in chunk:
+        try:
+            loaded.append((rel, read_rgb(args.images / rel)))
+        except (ValueError, OSError) as err:
+            failed.append(f"{rel}: {one_line(err)}")
+    return loaded
+
+
+def _write_maps(
+    targets: dict[Path, Path],
+    batch: list[tuple[Path, torch.Tensor]],
+    value: np.ndarray,
+    png_scale: float | None,
+    failed: list[str],
+) -> None:
+    """Write the map of every image of ``batch``; each one that cannot be written goes to ``failed``."""
+    from oasis_modules import mde
+
+    for (rel, _), m in zip(batch, value, strict=True):
+        try:
+            targets[rel].parent.mkdir(parents=True, exist_ok=True)
+            mde.write_map(targets[rel], m[0], png_scale=png_scale)
+        except (ValueError, OSError) as err:
+            failed.append(f"{rel}: {one_line(err)}")
+
+
+def _run(args: argparse.Namespace, model: DepthAnythingV2, images: list[Path], suffix: str) -> tuple[int, int, list]:
+    """Write the maps not written yet, with a progress bar; return ``(written, already there, failed lines)``."""
     import torch
     from tqdm import tqdm
 
-    from oasis_modules import mde
+    from oasis_modules.mde import map_key
 
-    try:
-        images = list_images(args.images, args.recursive)
-        if not images:  # "0 map(s) written" with status 0 would pass for a finished run
-            deeper = "" if args.recursive else "; --recursive also reads its subfolders"
-            raise ValueError(
-                f"--images {str(args.images)!r} holds no image ({', '.join(IMAGE_SUFFIXES)}; hidden files are "
-                f"skipped){deeper}."
-            )
-        model = mde.load_depth_anything_v2(
-            args.weights,
-            encoder=args.encoder,
-            kind=args.kind,
-            max_depth=args.max_depth,
-            device=args.device,
-            dtype=getattr(torch, args.dtype),
-            sha256=args.sha256,
-        )
-        model.input_size = args.input_size
-        try:
-            args.out.mkdir(parents=True, exist_ok=True)
-            _check_or_write_manifest(args.out, _manifest(args, model, suffix))
-        except OSError as err:  # the system names a folder above --out or a hidden temporary file
-            if err.errno is None:
-                raise
-            return fail(parser.prog, f"--out: cannot write the maps in {str(args.out)!r} ({err.strerror or err})")
-    except mde_input_errors() as err:
-        return fail(parser.prog, err)
-    targets = {rel: args.out / (mde.map_key(rel) + suffix) for rel in images}
+    targets = {rel: args.out / (map_key(rel) + suffix) for rel in images}
     pending = [rel for rel in images if not targets[rel].is_file()]
     done, failed = len(images) - len(pending), []
     bar = tqdm(total=len(images), initial=done, unit="image", desc="precompute-mde", disable=args.no_progress)
-    device = torch.device(args.device)
+    device, chunk = torch.device(args.device), args.batch_size * 8  # read a few batches' worth at a time
     with bar, torch.no_grad():
-        for start in range(0, len(pending), args.batch_size * 8):  # read a few batches' worth at a time
-            loaded = []
-            for rel in pending[start : start + args.batch_size * 8]:
-                try:
-                    loaded.append((rel, read_rgb(args.images / rel)))
-                except (ValueError, OSError) as err:
-                    failed.append(f"{rel}: {_one_line(err)}")
-                    bar.update(1)
+        for start in range(0, len(pending), chunk):
+            unread = len(failed)
+            loaded = _read_images(args, pending[start : start + chunk], failed)
+            bar.update(len(failed) - unread)
             for batch in _batches(loaded, args.batch_size):
                 x = torch.cat([t for _, t in batch]).to(device)
                 value = model.infer(x).value.float().cpu().numpy()
-                for (rel, _), m in zip(batch, value, strict=True):
-                    try:
-                        targets[rel].parent.mkdir(parents=True, exist_ok=True)
-                        mde.write_map(targets[rel], m[0], png_scale=args.png_scale)
-                    except (ValueError, OSError) as err:
-                        failed.append(f"{rel}: {_one_line(err)}")
+                _write_maps(targets, batch, value, args.png_scale, failed)
                 bar.update(len(batch))
-    written = len(pending) - len(failed)
-    print(f"{written} map(s) written, {done} already there, {len(failed)} failed; in {args.out}")
+    return len(pending) - len(failed), done, failed
+
+
+def _report(prog: str, out: Path, written: int, done: int, failed: list[str]) -> int:
+    """Print the counts and every failed image; return 1 if any failed, else 0."""
+    print(f"{written} map(s) written, {done} already there, {len(failed)} failed; in {out}")
     if failed:
-        print(f"{parser.prog}: {len(failed)} image(s) failed (the other maps are written):", file=sys.stderr)
+        print(f"{prog}: {len(failed)} image(s) failed (the other maps are written):", file=sys.stderr)
     for line in failed:
         print(f"  failed: {line}", file=sys.stderr)
     return 1 if failed else 0
+
+
+def precompute_mde_main(argv: list[str]) -> int:
+    """``oasis-dc precompute-mde``: write the monocular maps of a folder of images, resumably.
+
+    Args:
+        argv: the command's arguments, after ``precompute-mde``.
+
+    Returns:
+        0 when every map is written (or was there), 1 when some images failed (each is listed; the other maps are
+        written), 2 for a user error before any map is written.
+
+    """
+    parser = _parser()
+    args = parser.parse_args(argv)
+    suffix = _check_options(parser, args)
+    try:
+        _check_paths(args)
+    except OSError as err:
+        return fail(parser.prog, err)
+    try:
+        images = _images(args)
+        model = _load_model(args)
+        _prepare_out(args, model, suffix)
+    except mde_input_errors() as err:
+        return fail(parser.prog, err)
+    written, done, failed = _run(args, model, images, suffix)
+    return _report(parser.prog, args.out, written, done, failed)

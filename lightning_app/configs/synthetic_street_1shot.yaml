@@ -11,7 +11,7 @@ model:
   schedule: onecycle
   hflip: true
   train_crop: [96, 192]             # random crops, as the benchmarks train
-  train_residual: false            # one frame: the residual overfits it (docs/results.md); the refiner still learns
+  train_residual: false            # one frame: the residual overfits it (docs/results/index.md); the refiner still learns
 data:
   dataset: synthetic
   dataset_args: {kind: street, height: 176, width: 608, size: 200}
