@@ -9,7 +9,6 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
-import yaml
 from lightning.pytorch.callbacks import ModelCheckpoint
 
 from lightning_app.callbacks import MetricsProgressBar, checkpoint_summary
@@ -65,8 +64,10 @@ def test_checkpoint_summary_of_a_run_that_saved_nothing():
 
 
 def test_the_bundled_configs_declare_a_csv_logger_that_follows_the_run_folder():
+    from _configs import composed
+
     for path in sorted(CONFIG_DIR.glob("*.yaml")):
-        logger = yaml.safe_load(path.read_text())["trainer"]["logger"]
+        logger = composed(path)["trainer"]["logger"]
         assert logger["class_path"] == "lightning.pytorch.loggers.CSVLogger", path.name
         assert "save_dir" not in logger.get("init_args", {}), path.name  # linked to trainer.default_root_dir
 

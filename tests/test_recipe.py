@@ -53,15 +53,13 @@ def test_recipe_trains_the_residual_only_with_more_than_one_frame(tmp_path):
 
 
 def test_the_synthetic_configs_follow_the_recipe():
-    from pathlib import Path
+    from _configs import composed
 
-    import yaml
-
+    from lightning_app.commands._args import CONFIG_DIR
     from lightning_app.recipe import recipe_trains_residual
 
-    configs = Path(__file__).resolve().parents[1] / "lightning_app" / "configs"
     for kind in ("street", "indoor"):
         for shots in (1, 10, 100):
-            cfg = yaml.safe_load((configs / f"synthetic_{kind}_{shots}shot.yaml").read_text())
+            cfg = composed(CONFIG_DIR / f"synthetic_{kind}_{shots}shot.yaml")
             assert cfg["trainer"]["max_steps"] == recipe_steps(shots), (kind, shots)
             assert cfg["model"].get("train_residual", True) == recipe_trains_residual(shots), (kind, shots)

@@ -2,18 +2,21 @@
 
 from __future__ import annotations
 
+import os
+import re
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import yaml
 from lightning.pytorch.cli import LightningArgumentParser
 
 from lightning_app.commands._args import CONFIG_DIR
 from lightning_app.commands._help import PlainHelpFormatter
 from lightning_app.commands._parse_errors import one_line_parse_error
 
-__all__ = ["LightningCommandParser", "resolve_config", "resolve_configs"]
+__all__ = ["LightningCommandParser", "check_config_files", "extended_configs", "resolve_config", "resolve_configs"]
 
 
 class LightningCommandParser(LightningArgumentParser):
@@ -76,15 +79,115 @@ def resolve_config(value: str) -> str:
     raise FileNotFoundError(f"config {value!r} is neither a file nor a bundled config; bundled: {', '.join(names)}.")
 
 
+_EXTENDS = re.compile(r"^#\s*extends:\s*(\S+)\s*$")
+_MAX_EXTENDS = 8  # a chain of bases longer than this is a loop
+
+
+def extended_configs(path: str | os.PathLike, chain: tuple[str, ...] = ()) -> list[str]:
+    """``path`` preceded by the configs it extends: ``[base, ..., path]``.
+
+    A config extends another with a ``# extends: <file>`` line in the comments that open it (the file relative to
+    the config's folder), as the bundled regimes extend their dataset's base (``kitti_10shot.yaml``:
+    ``# extends: kitti.yaml``). LightningCLI merges the files given by repeated ``--config`` key by key, the later
+    over the earlier, so the regime's keys go over its base.
+
+    Raises:
+        FileNotFoundError: if a config extends a file that does not exist (a regime copied without its base).
+        ValueError: if the configs extend each other in a loop.
+
+    """
+    text = os.fspath(path)
+    if text in chain or len(chain) >= _MAX_EXTENDS:
+        raise ValueError(f"config {text!r} extends itself through {' -> '.join(chain)}: expected a base config.")
+    try:
+        head = []
+        with open(text, encoding="utf-8") as f:
+            for line in f:
+                if not line.startswith("#"):
+                    break
+                head.append(line)
+    except (OSError, UnicodeDecodeError):
+        return [text]  # the parser names a file it cannot read
+    bases = [m[1] for m in map(_EXTENDS.match, head) if m]
+    if not bases:
+        return [text]
+    base = Path(text).parent / bases[0]
+    if not base.is_file():
+        raise FileNotFoundError(
+            f"config {text!r} extends {bases[0]!r}, which is not in its folder ({str(base)!r}); copy the base beside "
+            "it, or give both: --config <base> --config <this file>."
+        )
+    return [*extended_configs(base, (*chain, text)), text]
+
+
 def resolve_configs(argv: Sequence[str]) -> list[str]:
-    """``argv`` with the value of every ``--config``/``-c`` resolved by :func:`resolve_config`."""
+    """``argv`` with each ``--config`` resolved (:func:`resolve_config`) and preceded by the configs it extends.
+
+    ``--config kitti_10shot`` becomes ``--config <configs>/kitti.yaml --config <configs>/kitti_10shot.yaml``
+    (:func:`extended_configs`).
+    """
     out, i = [], 0
     while i < len(argv):
         arg = argv[i]
         if arg in ("--config", "-c") and i + 1 < len(argv):
-            out += [arg, resolve_config(argv[i + 1])]
-            i += 2
+            value, i = argv[i + 1], i + 2
+        elif arg.startswith("--config="):
+            value, i = arg.split("=", 1)[1], i + 1
+        else:
+            out.append(arg)
+            i += 1
             continue
-        out.append("--config=" + resolve_config(arg.split("=", 1)[1]) if arg.startswith("--config=") else arg)
-        i += 1
+        for path in extended_configs(resolve_config(value)):
+            out += ["--config", path]
     return out
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """YAML's safe loader, refusing a mapping that holds a key twice (YAML itself takes the last one silently)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
+        seen: dict[Any, int] = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=True)
+            line = key_node.start_mark.line + 1
+            if key in seen:
+                raise ValueError(f"the key {key!r} appears twice in one mapping (lines {seen[key]} and {line})")
+            seen[key] = line
+        return super().construct_mapping(node, deep=deep)
+
+
+def _config_values(argv: Sequence[str]) -> list[str]:
+    """The values of every ``--config`` / ``-c`` / ``--config=`` in ``argv``."""
+    values = [argv[i + 1] for i, a in enumerate(argv[:-1]) if a in ("--config", "-c")]
+    return values + [a.split("=", 1)[1] for a in argv if a.startswith("--config=")]
+
+
+def check_config_files(argv: Sequence[str]) -> None:
+    """Refuse a ``--config`` file that holds a key twice in one mapping, or names another config, before it is read.
+
+    jsonargparse (as YAML) keeps the last of two equal keys without a word, so a config with ``max_steps`` twice
+    trains with whichever comes last. A ``config:`` key inside a config file is read by jsonargparse, but under a
+    LightningCLI subcommand a section of the file (``data:``) replaces the named config's whole section, so its other
+    keys fall back to their defaults (``data.dataset: synthetic``) without a word; repeated ``--config`` options
+    merge key by key, as intended. A file that is not valid YAML is left to jsonargparse's own message.
+
+    Raises:
+        ValueError: naming the file and the key (with both lines), or the config it names and the options to use.
+
+    """
+    for value in _config_values([str(a) for a in argv]):
+        path = Path(value)
+        if not path.is_file():
+            continue  # a bundled name not resolved yet, or a missing file: reported by the parser
+        try:
+            content = yaml.load(path.read_text(encoding="utf-8"), Loader=_UniqueKeyLoader)  # noqa: S506 - safe
+        except ValueError as err:
+            raise ValueError(f"config {str(path)!r}: {err}; expected each key once.") from None
+        except (yaml.YAMLError, UnicodeDecodeError, OSError):
+            continue
+        if isinstance(content, dict) and "config" in content:
+            raise ValueError(
+                f"config {str(path)!r} names another config (config: {content['config']!r}), which a subcommand "
+                "merges only in part (a section of this file replaces that config's whole section); give both "
+                f"instead: --config {content['config']} --config {value}"
+            )

@@ -13,7 +13,7 @@ from lightning.pytorch.cli import LightningCLI
 from lightning_app.callbacks import MetricsProgressBar, checkpoint_summary
 from lightning_app.checkpoint_io import check_ckpt_path
 from lightning_app.commands._parse_errors import check_sections
-from lightning_app.commands._parser import LightningCommandParser, resolve_configs
+from lightning_app.commands._parser import LightningCommandParser, check_config_files, resolve_configs
 from lightning_app.commands._quiet import EVALUATION_COMMANDS, quiet_lightning
 from lightning_app.data_paths import check_data_paths, stages_read
 from lightning_app.datamodule import DepthCompletionDataModule
@@ -123,7 +123,10 @@ class OASISCLI(LightningCLI):
         **kwargs: Any,
     ) -> None:
         given = sys.argv[1:] if args is None else args
-        self._argv = [str(a) for a in given] if isinstance(given, list | tuple) else []  # a dict of options: none
+        if isinstance(given, list | tuple):  # bundled names, and the bases the configs extend, as --config files
+            args = given = resolve_configs([str(a) for a in given])
+        self._argv = list(given) if isinstance(given, list) else []  # a dict of options: none
+        check_config_files(self._argv)  # a key given twice: refused, not the last one taken
         self.check_paths = check_paths
         own: dict[str, Any] = {"prog": "oasis-dc", "argv": self._argv}
         for name in self.subcommands():
@@ -261,5 +264,5 @@ def lightning_main(argv: list[str]) -> int:
     """Run ``LightningCLI`` on ``argv`` (a subcommand first: fit, validate, test or predict)."""
     subcommand = argv[0] if argv and argv[0] in OASISCLI.subcommands() else None
     with quiet_lightning(subcommand):
-        OASISCLI(args=resolve_configs(argv))
+        OASISCLI(args=argv)
     return 0

@@ -1,49 +1,9 @@
-# OASIS-DC few-shot fine-tuning: NYUv2 (500 random points per frame), one sequence.
-# Every regime uses the same model, loss, optimiser and batch; only the subset and the step budget change.
-seed_everything: 0
-model:
-  d_max: 10.0
-  lr: 0.002
-  weight_decay: 0.0001
-  w_l1l2: 1.0
-  w_silog: 1.0                     # the paper: L1+L2 and SI-log summed 1:1, on depths / d_max
-  schedule: onecycle
-  hflip: true
+# OASIS-DC few-shot fine-tuning: NYUv2 (500 random points per frame), one sequence. The keys below go over nyu.yaml,
+# which oasis-dc reads first (the line below: `--config NAME` becomes `--config nyu.yaml --config NAME`).
+# extends: nyu.yaml
 data:
-  dataset: nyu
-  root: data/nyu/nyu_depth_v2_labeled.mat
-  dataset_args:
-    split_file: data/nyu/splits.mat  # the toolbox's 795 / 654 split
-    num_samples: 500
-  relative: data/nyu_relative       # maps from `oasis-dc precompute-mde`
-  splits: {train: train, val: test, test: test, predict: test}
   one_sequence: true
   sequence: null                  # null: drawn with subset_seed
-  subset_seed: 0
-  subset_dir: outputs/subsets
-  batch_size: 2
-  steps_per_epoch: 50
-  val_limit: 50
 trainer:
   max_steps: 3000
-  max_epochs: -1
-  accelerator: auto
-  devices: 1
-  gradient_clip_val: 1.0            # clip the gradient norm: one bad batch cannot wreck the tiny model
-  log_every_n_steps: 10
   default_root_dir: outputs/nyu_1seq
-  # fit logs its metrics as CSV beside the checkpoints: <default_root_dir>/lightning_logs/version_N/metrics.csv (the
-  # logger's save_dir follows default_root_dir; validate/test/predict log only with --trainer.logger on their command
-  # line). TensorBoard instead (pip install 'oasis-dc[tensorboard]'): --trainer.logger=lightning.pytorch.loggers.TensorBoardLogger
-  logger:
-    class_path: lightning.pytorch.loggers.CSVLogger
-    init_args:
-      name: lightning_logs
-  check_val_every_n_epoch: 2
-  callbacks:
-    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args:
-        save_last: true
-        monitor: val/rmse_mm
-        mode: min
-        filename: best-{step}
