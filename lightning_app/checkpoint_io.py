@@ -38,7 +38,12 @@ from torch import nn
 from lightning_app.module import OASISLitModule
 from oasis_modules._files import atomic_write, remove_stale_temporaries
 from oasis_modules.mde import CheckpointError
-from oasis_modules.mde.reading import check_declared_size, check_finite_weights, safe_torch_load
+from oasis_modules.mde.reading import (
+    check_declared_size,
+    check_finite_weights,
+    check_weight_dtypes,
+    safe_torch_load,
+)
 
 __all__ = [
     "AtomicCheckpointIO",
@@ -263,6 +268,7 @@ def _check_fit(module: nn.Module, state_dict: dict, source: str) -> None:
         problems.append(f"{len(shapes)} tensor(s) of another shape: {_keys(shapes, quote=False)}")
     if problems:
         raise ValueError(f"{source} does not fit this oasis-dc: {'; '.join(problems)}.")
+    check_weight_dtypes(expected, state_dict, source)  # an int64 or bool weight would be cast silently
 
 
 def _tensor_bad(t: torch.Tensor) -> str | None:

@@ -54,6 +54,47 @@ def stages_read(command: str | None, shots: int | None = None, one_sequence: boo
     return reads.get(command, ())
 
 
+def check_held_out(
+    root: str | os.PathLike, splits: dict[str, str] | None, stages: Sequence[str], prefix: str = "--data."
+) -> None:
+    """Refuse a ``folder`` dataset whose training frames a scoring stage of the same run would read.
+
+    Without ``splits`` every stage of a ``DepthFolder`` reads ``root``: a run that trains on it and validates (a
+    fit on the whole folder) or tests (``oasis-dc fewshot``) on it would score the frames it trained on. A few-shot
+    fit alone validates on its subset's held-out frames, which never enter training, and passes.
+
+    Args:
+        root: ``data.root``.
+        splits: ``data.splits`` (the folder of each stage; a stage without one reads ``root``).
+        stages: the stages the run reads (:func:`stages_read`).
+        prefix: how the options are spelt in the message.
+
+    Raises:
+        ValueError: naming ``splits``, the stage and the folder both read.
+
+    Examples:
+        >>> check_held_out("data/mine", None, ("train",))  # a few-shot fit: its held-out frames validate
+        >>> check_held_out("data/mine", {"test": "data/mine_test"}, ("train", "test"))
+        >>> check_held_out("data/mine", None, ("train", "test"))  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: --data.splits: the test stage would read the training folder 'data/mine', so it would score ...
+
+    """
+    splits = dict(splits or {})
+    if "train" not in stages:
+        return
+    train = Path(os.fspath(splits.get("train", root))).expanduser().resolve()
+    for stage in ("val", "test"):
+        folder = splits.get(stage, root)
+        if stage in stages and Path(os.fspath(folder)).expanduser().resolve() == train:
+            raise ValueError(
+                f"{prefix}splits: the {stage} stage would read the training folder {os.fspath(folder)!r}, so it would "
+                f"score the frames this run trains on; give the {stage} frames a folder of their own "
+                f"({prefix}splits='{{{stage}: <folder>}}', or {{train: ..., {stage}: ...}})."
+            )
+
+
 def _layout(dataset: str, root: Path, stage: str, args: dict, splits: dict, prefix: str) -> list[tuple[str, Path]]:
     """The sub-folders ``stage`` reads first, each with the option that names it (for the message)."""
     from oasis_modules.data import DepthFolder, KITTIDepthCompletion
@@ -184,3 +225,5 @@ def check_data_paths(
                 f"the {stage} stage reads a relative map per frame, and none is given: pass {prefix}relative, a folder "
                 f"of maps from `oasis-dc precompute-mde`{where}."
             )
+    if dataset == "folder":  # the paths are there: does a scoring stage read the training frames?
+        check_held_out(root, splits, stages, prefix)

@@ -10,7 +10,7 @@ import lightning.pytorch as pl
 from jsonargparse.typing import NonNegativeInt, PositiveInt
 from torch.utils.data import DataLoader, Dataset, RandomSampler, Subset
 
-from lightning_app.data_paths import DEFAULT_SPLITS, check_data_paths
+from lightning_app.data_paths import DEFAULT_SPLITS, check_data_paths, check_held_out, stages_read
 from oasis_modules.data import (
     DepthFolder,
     KITTIDepthCompletion,
@@ -281,7 +281,20 @@ class DepthCompletionDataModule(pl.LightningDataModule):
         os.makedirs(self.subset_dir, exist_ok=True)
         return Path(self.subset_dir) / name
 
+    def _check_held_out(self, stage: str | None) -> None:
+        """A ``folder`` dataset: refuse to score the frames this module trains, or trained, on (see ``splits``)."""
+        if self.dataset_name != "folder":
+            return
+        if stage in (None, "fit"):
+            reads = stages_read("fit" if stage == "fit" else None, self.shots, self.one_sequence)
+        elif stage in ("validate", "test") and self.train_set is not None:
+            reads = ("train", "val" if stage == "validate" else "test")
+        else:
+            return
+        check_held_out(self.root, self.splits, reads, prefix="")
+
     def setup(self, stage: str | None = None) -> None:
+        self._check_held_out(stage)
         if stage in (None, "fit"):
             full = self.make_dataset("train")
             held_out = None

@@ -25,20 +25,23 @@ KITTI_SCALE = 256.0
 _MAX_UINT16 = 65535
 
 
-def write_png_atomic(path: str | os.PathLike, array: np.ndarray) -> Path:
+def write_png_atomic(path: str | os.PathLike, array: np.ndarray, *, overwrite: bool = True) -> Path:
     """Write ``array`` as a PNG at ``path`` atomically (a temporary file in the same folder, then ``os.replace``).
 
-    A reader never sees a half-written file, and an existing file is only replaced once the new one is complete;
-    stale temporary files of a killed run in the folder are cleaned as described in the module's documentation.
+    A reader never sees a half-written file, and an existing file is only replaced once the new one is complete
+    (never with ``overwrite=False``: a file that appeared meanwhile is a ``FileExistsError``); stale temporary files
+    of a killed run in the folder are cleaned as described in the module's documentation.
     """
     ok, buf = cv2.imencode(".png", array)
     if not ok:
         raise RuntimeError(f"could not encode a PNG for {path} (array of shape {array.shape}, dtype {array.dtype}).")
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    return atomic_write(path, lambda f: f.write(buf.tobytes()))
+    return atomic_write(path, lambda f: f.write(buf.tobytes()), overwrite=overwrite)
 
 
-def write_depth_png(path: str | os.PathLike, depth: torch.Tensor | np.ndarray, scale: float = KITTI_SCALE) -> Path:
+def write_depth_png(
+    path: str | os.PathLike, depth: torch.Tensor | np.ndarray, scale: float = KITTI_SCALE, *, overwrite: bool = True
+) -> Path:
     """Save metric depth ``(H, W)`` (or ``(1, H, W)``) as a 16-bit PNG, ``value = round(depth * scale)``, 0 = missing.
 
     The KITTI depth-completion format has ``scale = 256``: depths up to 255.99 m, a resolution of 3.9 mm. Zero and
@@ -49,6 +52,7 @@ def write_depth_png(path: str | os.PathLike, depth: torch.Tensor | np.ndarray, s
     Raises:
         ValueError: naming ``path``, if ``depth`` holds a NaN or infinite value (the count is in the message; nothing
             is written), or if a depth does not fit in 16 bits at this scale (rather than wrapping around silently).
+        FileExistsError: with ``overwrite=False``, if a file is at ``path`` when the map is complete.
 
     """
     d = depth.detach().float().cpu().numpy() if isinstance(depth, torch.Tensor) else np.asarray(depth, np.float32)
@@ -67,7 +71,7 @@ def write_depth_png(path: str | os.PathLike, depth: torch.Tensor | np.ndarray, s
             f"{str(path)!r}: depth up to {d.max():.2f} m does not fit a 16-bit PNG at scale {scale} "
             f"(max {_MAX_UINT16 / scale:.2f} m)."
         )
-    return write_png_atomic(path, np.round(d * scale).astype(np.uint16))
+    return write_png_atomic(path, np.round(d * scale).astype(np.uint16), overwrite=overwrite)
 
 
 class DepthPredictionWriter(BasePredictionWriter):
@@ -140,10 +144,10 @@ class DepthPredictionWriter(BasePredictionWriter):
                     f"{target} exists; pass overwrite=True to replace it (oasis-dc predict: --writer.overwrite=true), "
                     "or another output_dir (--writer.output_dir)."
                 )
-            self.written.append(write_depth_png(target, prediction["depth"][i]))
+            self.written.append(write_depth_png(target, prediction["depth"][i], overwrite=self.overwrite))
             self._maps_here += 1
             if self.preview:
                 png = target.with_name(target.stem + "_preview.png")
                 gt = batch.get("gt") if isinstance(batch, dict) else None
                 image = preview_with_ground_truth(prediction["depth"][i], None if gt is None else gt[i], self.d_max)
-                self.written.append(write_png_atomic(png, image))
+                self.written.append(write_png_atomic(png, image, overwrite=self.overwrite))

@@ -123,12 +123,18 @@ def raise_for_value_counts(tensors: dict[str, torch.Tensor], counts: list[int], 
         if count:
             raise not_finite_error(name, count)
     if unit_range is not None and counts[len(tensors)]:
-        lo, hi = (float(v) for v in torch.aminmax(tensors[unit_range].detach().float()))
-        hint = " (it looks like 8-bit values: divide by 255)" if hi > 1.5 else ""
-        raise ValueError(
-            f"{unit_range} must be in [0, 1], but {counts[len(tensors)]} value(s) lie outside it (values in "
-            f"[{lo:.4g}, {hi:.4g}]){hint}."
-        )
+        raise unit_range_error(unit_range, tensors[unit_range], counts[len(tensors)])
+
+
+def unit_range_error(name: str, x: torch.Tensor, count: int) -> ValueError:
+    """The error for ``x`` (an image) with ``count`` values outside ``[0, 1]``, with its range and the 8-bit hint."""
+    finite = x.detach().float()
+    finite = finite[torch.isfinite(finite)]
+    lo, hi = (float(v) for v in torch.aminmax(finite))
+    hint = " (it looks like 8-bit values: divide by 255)" if hi > 1.5 else ""
+    return ValueError(
+        f"{name} must be in [0, 1], but {count} value(s) lie outside it (values in [{lo:.4g}, {hi:.4g}]){hint}."
+    )
 
 
 def not_finite_error(name: str, count: int) -> ValueError:

@@ -15,6 +15,7 @@ is ever touched.
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import re
 import stat
@@ -82,10 +83,13 @@ def remove_stale_temporaries(folder: Path, max_age_s: float = STALE_TEMP_AGE_S) 
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+def atomic_path(path: str | os.PathLike, *, overwrite: bool = True) -> Iterator[Path]:
     r"""A temporary path beside ``path`` to write to; on a clean exit it is synced and ``os.replace``\ d into place.
 
-    The folder is synced after the rename, so that the new name survives a power cut.
+    The folder is synced after the rename, so that the new name survives a power cut. With ``overwrite=False`` the
+    last step never replaces a file: it links the temporary file to ``path`` (atomic, and refused by the system if
+    ``path`` exists), so that of two writers of one new file the second gets a ``FileExistsError`` instead of
+    replacing the first one's result, however close in time they finish.
 
     For writers that want a file name rather than a file object (``safetensors.torch.save_file``). On an error the
     temporary file is removed and ``path`` is left as it was. The temporary file is ``.<name>.<8 random>.tmp`` in
@@ -101,11 +105,34 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.chmod(tmp, FILE_MODE)  # mkstemp makes 0600 files: give the result the usual permissions
-        os.replace(tmp, dest)
+        if overwrite:
+            os.replace(tmp, dest)
+        else:
+            _publish_new(Path(tmp), dest)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
     fsync_folder(dest.parent)
+
+
+def _publish_new(tmp: Path, dest: Path) -> None:
+    """Give the complete file ``tmp`` the name ``dest``, which must not exist; ``tmp`` is gone afterwards."""
+    try:
+        os.link(tmp, dest)  # atomic; EEXIST when dest exists, whoever made it and whenever
+    except FileExistsError:
+        raise FileExistsError(
+            errno.EEXIST, f"{str(dest)!r} exists (written meanwhile by another run?); it is not replaced", str(dest)
+        ) from None
+    except OSError:  # a file system without hard links: claim the name first, then move the file onto it
+        try:
+            os.close(os.open(dest, os.O_CREAT | os.O_EXCL | os.O_WRONLY, FILE_MODE))
+        except FileExistsError:
+            raise FileExistsError(
+                errno.EEXIST, f"{str(dest)!r} exists (written meanwhile by another run?); it is not replaced", str(dest)
+            ) from None
+        os.replace(tmp, dest)
+        return
+    tmp.unlink()
 
 
 def fsync_folder(folder: Path) -> None:
@@ -122,15 +149,21 @@ def fsync_folder(folder: Path) -> None:
         os.close(fd)
 
 
-def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], None]) -> Path:
+def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], None], *, overwrite: bool = True) -> Path:
     """Write a file through ``write(f)`` on a temporary file in the same folder, then ``os.replace`` it into place.
 
     Args:
         path: destination; its folder must exist.
         write: called with the open binary temporary file.
+        overwrite: replace a file already at ``path``; ``False`` refuses to, even one that appears while ``write``
+            runs (:func:`atomic_path`).
 
     Returns:
         The destination path.
+
+    Raises:
+        FileExistsError: with ``overwrite=False``, if a file is at ``path`` when the new one is complete (nothing is
+            replaced, the temporary file is removed).
 
     Examples:
         >>> import tempfile, pathlib
@@ -139,7 +172,7 @@ def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], None]) -> 
         b'abc'
 
     """
-    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+    with atomic_path(path, overwrite=overwrite) as tmp, open(tmp, "wb") as f:
         write(f)
     return Path(path)
 

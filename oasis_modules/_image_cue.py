@@ -3,12 +3,16 @@
 Where the geometric votes of :func:`~oasis_modules.trusted_anchors` would drop a point, the image decides which
 surface the camera sees at its pixel: the colour there against the background's, read just past the see-through
 band, and against the mean colour of the nearer voters. Everything here is a tensor operation with Python constants:
-given an image on the map's device, no host read and no host-to-device copy, so it stays capturable in a CUDA graph.
+given an image on the map's device, no host read and no host-to-device copy, so it stays capturable in a CUDA graph
+(the range check of :func:`check_image` reads once, and never while compiling or capturing).
 """
 
 from __future__ import annotations
 
 import torch
+
+from oasis_modules import _checks as chk
+from oasis_modules import _policy
 
 IMAGE_CHANNELS = (1, 3)
 """The images the cue reads: grey or RGB."""
@@ -29,6 +33,10 @@ def check_image(image: object, sparse: torch.Tensor) -> torch.Tensor:
     if image.ndim != 4 or image.shape[1] not in IMAGE_CHANNELS or tuple(image.shape) != (b, image.shape[1], h, w):
         raise ValueError(f"image must have shape ({b}, 3, {h}, {w}) (or one channel) like sparse, got "
                          f"{tuple(image.shape)}; without the image cue: image=None or use_image=False.")  # fmt: skip
+    if _policy.host_reads_allowed(image.device):  # the range rule of every image the package takes (one host read)
+        outside = int(chk.value_counts({"image": image}, unit_range="image")[1])
+        if outside:
+            raise chk.unit_range_error("image", image, outside)
     return image
 
 

@@ -30,7 +30,9 @@ filter: the beam's footprint) is nearer the colour at :math:`p_q + (|p_q - r| + 
 band of its nearest voter, :math:`\hat g` the direction to :math:`r`) than its voters' mean colour.
 
 The mask is a selection (no gradient flows through it), computed from shifted copies of the map: batched, on the
-input's device, with no host synchronisation (it fits the ``sync_free`` path and CUDA graphs).
+input's device, with no host synchronisation (it fits the ``sync_free`` path and CUDA graphs). Given an image, the
+public entry checks that it lies in ``[0, 1]`` in one host read, as every image the package takes is checked, except
+while ``torch.compile`` traces or a CUDA graph is captured.
 """
 
 from __future__ import annotations

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from unittest import mock
 
 import numpy as np
 import pytest
@@ -624,7 +625,10 @@ def test_image_cue_batched_typed_and_without_host_reads():
     image = i1.clone().requires_grad_()
     with OpNames() as names:
         keep = trusted_anchors(sparse, intrinsics=Ks[0], image=image)
-    assert not names.ops & HOST_READS and not keep.requires_grad
+    assert not keep.requires_grad  # (one host read: the image's range check)
+    with mock.patch("oasis_modules._policy.host_reads_allowed", return_value=False), OpNames() as names:
+        trusted_anchors(sparse, intrinsics=Ks[0], image=image)  # as while compiling or capturing a CUDA graph
+    assert not names.ops & HOST_READS
 
 
 def test_image_cue_errors_name_the_argument():
@@ -685,3 +689,27 @@ def test_image_cue_copies_no_host_data(monkeypatch):
     assert torch.equal(trusted_anchors(sparse, image=image, intrinsics=K), want)
     batch = trusted_anchors(sparse.expand(4, 1, 9, 9), image=image.expand(4, 3, 9, 9), intrinsics=K)
     assert torch.equal(batch[:1], want)
+
+
+def test_an_image_outside_0_1_is_refused_wherever_the_filter_takes_one():
+    """One rule for every image the package takes: a 0-255 image is refused, as OASISDC refuses it."""
+    depth, sparse = _scene()
+    relative = 1.0 / depth
+    f = TrustedAnchors(intrinsics=K_SCENE)
+    image = torch.zeros(1, 3, *depth.shape[-2:])
+    image[..., 8:16, 10:20] = 255.0
+    pattern = r"image must be in \[0, 1\], but 240 value\(s\) lie outside it \(values in \[0, 255\]\) \(it looks like "
+    calls = {
+        "trusted_anchors": lambda: trusted_anchors(sparse, intrinsics=K_SCENE, image=image),
+        "TrustedAnchors": lambda: f(sparse, image=image),
+        "PoissonPrior": lambda: PoissonPrior(d_max=80.0, anchor_filter=f)(relative, sparse, image=image),
+        "OASISDC": lambda: OASISDC(d_max=80.0, anchor_filter=f)(image, sparse, relative),
+    }
+    for name, call in calls.items():
+        with pytest.raises(ValueError, match=pattern):
+            call()
+            pytest.fail(f"{name} took a 0-255 image")
+    image[..., 9, 11] = float("nan")  # a non-finite pixel leaves the votes' decision there: not a range error
+    image[..., 8:16, 10:20] = 1.0 + 1e-4  # within the slack
+    trusted_anchors(sparse, intrinsics=K_SCENE, image=image)
+    TrustedAnchors(intrinsics=K_SCENE, use_image=False)(sparse, image=image * 255)  # no image cue: not read

@@ -51,7 +51,7 @@ def test_only_the_paths_the_stages_read_are_asked_for(tmp_path):
     good = _folder(tmp_path / "good")
     missing = str(tmp_path / "nope")
     check_data_paths("folder", str(good), splits={"val": missing}, stages=stages_read("fit", shots=4))
-    check_data_paths("folder", str(good), splits={"predict": missing}, stages=stages_read("fit"))
+    check_data_paths("folder", str(good), splits={"predict": missing}, stages=stages_read("fit", shots=4))
     check_data_paths("folder", missing, splits={"val": str(good)}, stages=stages_read("validate"))  # root unread
     with pytest.raises(FileNotFoundError, match=r"--data.root '.*nope' does not exist"):
         check_data_paths("folder", missing, splits={"val": str(good)}, stages=stages_read("test"))
@@ -120,3 +120,50 @@ def test_a_batch_without_relative_maps_names_its_frames():
     for step in (lit.training_step, lit.validation_step):
         with pytest.raises(ValueError, match=r"frame\(s\) \['seq/0001'\] have no relative map: .*--data.relative"):
             step(batch, 0)
+
+
+def _frames_folder(root, frames=3):
+    import cv2
+    import numpy as np
+
+    for sub in ("rgb", "sparse", "gt", "relative"):
+        (root / sub).mkdir(parents=True)
+    for i in range(frames):
+        depth = np.full((24, 32), 3000 + 100 * i, np.uint16)
+        cv2.imwrite(str(root / "rgb" / f"{i}.png"), np.full((24, 32, 3), 90 + i, np.uint8))
+        cv2.imwrite(str(root / "gt" / f"{i}.png"), depth)
+        cv2.imwrite(str(root / "sparse" / f"{i}.png"), np.where(np.arange(32) % 3 == 0, depth, 0).astype(np.uint16))
+        np.save(root / "relative" / f"{i}.npy", np.random.default_rng(i).random((24, 32)).astype(np.float32) + 0.5)
+    return root
+
+
+def test_a_folder_without_splits_never_scores_its_training_frames(tmp_path, capsys):
+    from lightning_app.commands.train import fit_options_error
+
+    root = _frames_folder(tmp_path / "mine")
+    options = ["--data.dataset=folder", f"--data.root={root}", "--data.dataset_args.depth_scale=1000"]
+    message = fit_options_error([*options, "--data.shots=1"], paths=True)  # fewshot's check: it fits, then tests
+    assert message.startswith(f"--data.splits: the test stage would read the training folder {str(root)!r}")
+    assert main(["fit", *options]) == 2  # a fit on the whole folder validates on it
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "the val stage would read the training folder" in err
+    assert not (tmp_path / "lightning_logs").exists()
+    test_folder = _frames_folder(tmp_path / "held_out")
+    split = f"--data.splits={{test: {test_folder}}}"
+    assert fit_options_error([*options, "--data.shots=1", split], paths=True) is None
+
+
+def test_the_datamodule_refuses_to_test_on_the_frames_it_trained_on(tmp_path):
+    from lightning_app.datamodule import DepthCompletionDataModule
+
+    root = _frames_folder(tmp_path / "mine")
+    dm = DepthCompletionDataModule("folder", root=str(root), dataset_args={"depth_scale": 1000.0}, shots=1,
+                                   subset_dir=None)  # fmt: skip
+    dm.setup("fit")  # a few-shot fit validates on its held-out frames: allowed
+    with pytest.raises(ValueError, match=r"^splits: the test stage would read the training folder"):
+        dm.setup("test")
+    fresh = DepthCompletionDataModule("folder", root=str(root), dataset_args={"depth_scale": 1000.0})
+    fresh.setup("test")  # a model trained elsewhere may be tested on the whole folder
+    assert len(fresh.test_set) == 3
+    with pytest.raises(ValueError, match=r"^splits: the val stage would read the training folder"):
+        DepthCompletionDataModule("folder", root=str(root), dataset_args={"depth_scale": 1000.0}).setup("fit")

@@ -88,3 +88,31 @@ def test_atomic_writes_get_the_usual_file_permissions(tmp_path):
     dest = atomic_write(tmp_path / "x.bin", lambda f: f.write(b"1"))
     assert stat.S_IMODE(os.stat(dest).st_mode) == FILE_MODE
     assert FILE_MODE & stat.S_IRGRP or os.umask(os.umask(0)) & stat.S_IRGRP  # readable unless the umask forbids it
+
+
+_PFM_DATA = np.array([[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]], np.float32)  # as read: the top row first
+
+
+@pytest.mark.parametrize(
+    "header",
+    [b"Pf\n3 2\n-1.0\n", b"Pf\r\n3 2\r\n-1.0\r\n", b"Pf\n3 2\n-1.0 \n", b"Pf \n3  2 \n-1.0\t \r\n", b"Pf 3 2 -1.0\n"],
+    ids=["LF", "CRLF", "trailing space", "spaces and tabs", "one line"],
+)
+def test_pfm_header_line_endings_and_spaces_do_not_shift_the_data(tmp_path, header):
+    path = tmp_path / "m.pfm"
+    path.write_bytes(header + _PFM_DATA[::-1].astype("<f4").tobytes())
+    np.testing.assert_array_equal(read_map(path), _PFM_DATA)
+
+
+def test_pfm_with_more_data_than_its_header_declares_is_refused(tmp_path):
+    path = tmp_path / "rgb.pfm"
+    path.write_bytes(b"Pf\n3 2\n-1.0\n" + np.zeros((2, 3, 3), "<f4").tobytes())  # 3-channel data, a 'Pf' header
+    with pytest.raises(ValueError, match=r"rgb\.pfm' holds 72 bytes of data, but its header declares a 3 x 2 single"):
+        read_map(path)
+
+
+def test_pfm_whose_scale_line_has_no_newline_is_refused_by_name(tmp_path):
+    path = tmp_path / "cut.pfm"
+    path.write_bytes(b"Pf\n3 2\n-1.0\r" + _PFM_DATA.astype("<f4").tobytes())
+    with pytest.raises(ValueError, match=r"cut\.pfm' is not a PFM file or its header is cut"):
+        read_map(path)

@@ -572,3 +572,58 @@ def test_resuming_a_fit_from_a_checkpoint_with_a_nan_adam_moment_is_refused_befo
     assert re.search(rf"--ckpt_path: checkpoint {re.escape(repr(str(bad)))} is corrupt: .*optimizer_states\[0\] "
                      rf"state of parameter {key}, exp_avg \(\d+ values: 1 NaN\)", err), err  # fmt: skip
     assert last.read_bytes() == before  # nothing trained, nothing saved
+
+
+# weights stored as integer or bool tensors: refused by dtype, never cast ---------------------------------------------
+
+
+@pytest.mark.parametrize("dtype", [torch.int64, torch.bool], ids=["int64", "bool"])
+def test_an_oasis_checkpoint_with_an_integer_or_bool_weight_is_refused_naming_key_dtype_and_file(
+    oasis_ckpt, dtype, tmp_path, capsys
+):
+    from lightning_app.checkpoint_io import check_checkpoint, load_checkpoint
+
+    key = "model.head.encoder.0.0.weight"
+    path = oasis_ckpt("int.ckpt", lambda sd: sd.__setitem__(key, sd[key].round().to(dtype)))
+    pattern = (
+        rf"checkpoint {re.escape(repr(str(path)))} holds 1 tensor\(s\) whose dtype does not fit the model's: "
+        rf"{re.escape(key)} \({re.escape(str(dtype))} in the file, the model's torch\.float32\)"
+    )
+    for read in (load_checkpoint, check_checkpoint):
+        with pytest.raises(CheckpointError, match=pattern):
+            read(path)
+    import cv2
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    cv2.imwrite(str(tmp_path / "rgb.png"), rng.integers(0, 255, (24, 32, 3), dtype=np.uint8))
+    sparse = np.zeros((24, 32), np.uint16)
+    sparse[::3, ::2] = 256 * 10
+    cv2.imwrite(str(tmp_path / "lidar.png"), sparse)
+    np.save(tmp_path / "rel.npy", rng.random((24, 32)).astype(np.float32) + 0.5)
+    args = ["--image", str(tmp_path / "rgb.png"), "--sparse", str(tmp_path / "lidar.png"), "--relative",
+            str(tmp_path / "rel.npy"), "--checkpoint", str(path), "--out", str(tmp_path / "d.png")]  # fmt: skip
+    assert main(["complete", *args]) == 2
+    assert not (tmp_path / "d.png").exists()
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "dtype does not fit" in err
+
+
+def test_a_half_precision_oasis_checkpoint_still_loads(oasis_ckpt):
+    from lightning_app.checkpoint_io import load_checkpoint
+
+    path = oasis_ckpt("half.ckpt", lambda sd: sd.update({k: v.half() for k, v in sd.items() if v.is_floating_point()}))
+    assert load_checkpoint(path) is not None
+
+
+@pytest.mark.parametrize("suffix", [".pth", ".safetensors"])
+def test_depth_anything_weights_with_integer_tensors_are_refused_by_load_and_convert(vits_sd, tmp_path, suffix):
+    key = "depth_head.scratch.output_conv2.2.weight"
+    sd = {**vits_sd, key: vits_sd[key].round().to(torch.int32)}
+    path = _save(sd, tmp_path / f"int{suffix}")
+    pattern = rf"holds 1 tensor\(s\) whose dtype does not fit the model's: {re.escape(key)} \(torch\.int32 in the file"
+    with pytest.raises(CheckpointError, match=pattern):
+        load_depth_anything_v2(path)
+    with pytest.raises(CheckpointError, match=pattern):
+        convert_checkpoint(path, tmp_path / "out.safetensors")
+    assert not (tmp_path / "out.safetensors").exists()

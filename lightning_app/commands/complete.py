@@ -319,10 +319,18 @@ def _write_outputs(p: CommandParser, args: argparse.Namespace, preview: Path, de
     from lightning_app.writer import write_depth_png, write_png_atomic
 
     try:
-        write_depth_png(args.out, depth[0, 0])
-        write_png_atomic(preview, colorize_depth(depth[0, 0], args.d_max))
+        write_depth_png(args.out, depth[0, 0], overwrite=args.overwrite)
+    except FileExistsError:  # checked before the work: another run wrote it meanwhile
+        p.error(f"--out: {str(args.out)!r} appeared while this run worked (another run writing it?); it is not "
+                "replaced: pass --overwrite to replace it")  # fmt: skip
     except OSError as err:  # the system names the hidden temporary file: name the option and the target instead
-        p.error(f"--out: cannot write {str(args.out)!r} or its preview ({err.strerror or err})")
+        p.error(f"--out: cannot write {str(args.out)!r} ({err.strerror or err})")
+    try:
+        write_png_atomic(preview, colorize_depth(depth[0, 0], args.d_max), overwrite=args.overwrite)
+    except OSError as err:  # no map without its preview: a rerun must not find a result it would refuse to replace
+        Path(args.out).unlink(missing_ok=True)
+        reason = "it appeared while this run worked" if isinstance(err, FileExistsError) else err.strerror or err
+        p.error(f"--out: cannot write the preview {str(preview)!r} ({reason}); the depth map was removed")
 
 
 def _mode(args: argparse.Namespace) -> str:

@@ -289,7 +289,9 @@ def _write_maps(
     for (rel, _), m in zip(batch, value, strict=True):
         try:
             targets[rel].parent.mkdir(parents=True, exist_ok=True)
-            mde.write_map(targets[rel], m[0], png_scale=png_scale)
+            mde.write_map(targets[rel], m[0], png_scale=png_scale, overwrite=False)
+        except FileExistsError:  # another run wrote this map meanwhile: it stays, as a resumed run keeps it
+            continue
         except (ValueError, OSError) as err:
             failed.append(f"{rel}: {one_line(err)}")
 

@@ -24,6 +24,7 @@ from oasis_modules.mde.reading import (
     WIDTH_KEYS,
     CheckpointError,
     Hints,
+    check_weight_dtypes,
     file_sha256,
     read_with_hints,
 )
@@ -160,6 +161,7 @@ def _build_checked(
     report = _mismatch_report(model, sd, repr(str(path)))
     if report is not None:
         raise CheckpointError(report)
+    check_weight_dtypes(model.state_dict(), sd, repr(str(path)))
     return model
 
 
@@ -308,6 +310,6 @@ def convert_checkpoint(
         ptr = t.untyped_storage().data_ptr()
         tensors[k] = t.clone() if ptr in seen else t
         seen.add(ptr)
-    with atomic_path(dst_p) as tmp:
+    with atomic_path(dst_p, overwrite=overwrite) as tmp:
         save_file(tensors, str(tmp), metadata=metadata)
     return metadata

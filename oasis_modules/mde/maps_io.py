@@ -30,7 +30,7 @@ MAP_SUFFIXES = (".npy", ".png", ".pfm")
 """The file formats of precomputed maps."""
 
 _PNG_MAX = 65535
-_PFM_HEADER = re.compile(rb"^(P[Ff])\s+(\d+)\s+(\d+)\s+(\S+)\s")
+_PFM_HEADER = re.compile(rb"^(P[Ff])\s+(\d+)\s+(\d+)\s+(\S+)[ \t\r]*\n")  # the scale's line ends at its LF
 
 
 def _suffix(path: Path) -> str:
@@ -58,8 +58,8 @@ def _read_pfm(data: bytes, source: str) -> np.ndarray:
     m = _PFM_HEADER.match(data[:256])  # the header is a few dozen bytes: never scan the payload
     if m is None:
         raise ValueError(
-            f"{source} is not a PFM file or its header is cut (expected 'Pf <width> <height> <scale>' and a newline, "
-            f"got {data[:40]!r})."
+            f"{source} is not a PFM file or its header is cut (expected 'Pf <width> <height> <scale>' ending in a "
+            f"newline, got {data[:40]!r})."
         )
     kind, width, height = m.group(1), int(m.group(2)), int(m.group(3))
     if kind != b"Pf":
@@ -79,6 +79,11 @@ def _read_pfm(data: bytes, source: str) -> np.ndarray:
     payload = data[m.end() :]
     if len(payload) < 4 * width * height:
         raise ValueError(f"{source} is truncated: {len(payload)} bytes of data for a {width} x {height} map.")
+    if len(payload) > 4 * width * height:
+        raise ValueError(
+            f"{source} holds {len(payload)} bytes of data, but its header declares a {width} x {height} single-channel "
+            f"map ({4 * width * height} bytes): a 3-channel map under a 'Pf' header, or a corrupt file."
+        )
     rows = np.frombuffer(payload, dtype=dtype, count=width * height).reshape(height, width)
     return rows[::-1].astype(np.float32)  # PFM stores the bottom row first
 
@@ -164,7 +169,9 @@ def _encode(array: np.ndarray, suffix: str, png_scale: float | None, dest: str) 
     return png.tobytes()
 
 
-def write_map(path: str | os.PathLike, array: np.ndarray, *, png_scale: float | None = None) -> Path:
+def write_map(
+    path: str | os.PathLike, array: np.ndarray, *, png_scale: float | None = None, overwrite: bool = True
+) -> Path:
     """Write a single-channel map atomically, in the format its suffix names.
 
     Args:
@@ -172,6 +179,7 @@ def write_map(path: str | os.PathLike, array: np.ndarray, *, png_scale: float | 
         array: ``(H, W)`` (or ``(1, H, W)``, ``(1, 1, H, W)``) finite values; stored as float32 (``.npy``, ``.pfm``)
             or as ``round(value * png_scale)`` in uint16 (``.png``).
         png_scale: the PNG scale; required for ``.png``.
+        overwrite: replace a file at ``path``; ``False`` refuses to, even one that appears while the map is written.
 
     Returns:
         The destination path.
@@ -179,6 +187,7 @@ def write_map(path: str | os.PathLike, array: np.ndarray, *, png_scale: float | 
     Raises:
         ValueError: on an unknown suffix, non-finite values, a PNG without ``png_scale``, or values a 16-bit PNG
             cannot hold at that scale (nothing is clipped; nothing is written).
+        FileExistsError: with ``overwrite=False``, if a file is at ``path`` when the map is complete.
 
     Examples:
         >>> import tempfile, pathlib
@@ -194,4 +203,4 @@ def write_map(path: str | os.PathLike, array: np.ndarray, *, png_scale: float | 
     if not np.isfinite(a).all():
         raise ValueError(f"the map for {str(p)!r} must be finite, but it holds {int((~np.isfinite(a)).sum())} NaN/inf.")
     data = _encode(a, suffix, png_scale, str(p))
-    return atomic_write(p, lambda f: f.write(data))
+    return atomic_write(p, lambda f: f.write(data), overwrite=overwrite)

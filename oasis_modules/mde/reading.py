@@ -365,6 +365,38 @@ def _bad_values(t: torch.Tensor) -> str:
     return f"{t.numel()} values: {', '.join(counts)}"
 
 
+def _dtype_kind(t: torch.Tensor) -> str:
+    if t.is_floating_point() or t.is_complex():
+        return "floating" if t.is_floating_point() else "complex"
+    return "bool" if t.dtype == torch.bool else "integer"
+
+
+def check_weight_dtypes(expected: dict[str, torch.Tensor], sd: dict[str, torch.Tensor], source: str) -> None:
+    """Refuse the tensors of ``sd`` whose kind of dtype is not that of the model's tensor of the same key.
+
+    A floating weight stored as an integer or bool tensor would be cast silently by ``load_state_dict`` (and skipped
+    by the finite-value check); another floating type (float16 weights for a float32 model) is a lossless cast and
+    passes. Keys absent from either side are left to the key check.
+
+    Args:
+        expected: the model's ``state_dict()`` (on any device, the meta device included).
+        sd: the state dict read from the file.
+        source: how messages name the file.
+
+    Raises:
+        CheckpointError: naming the keys, their dtypes in the file and the model's, and the file.
+
+    """
+    bad = [k for k, v in expected.items() if k in sd and _dtype_kind(sd[k]) != _dtype_kind(v)]
+    if bad:
+        shown = "; ".join(f"{k} ({sd[k].dtype} in the file, the model's {expected[k].dtype})" for k in bad[:_SHOWN])
+        more = f"; and {len(bad) - _SHOWN} more" if len(bad) > _SHOWN else ""
+        raise CheckpointError(
+            f"{source} holds {len(bad)} tensor(s) whose dtype does not fit the model's: {shown}{more}. A weight "
+            "stored as an integer or bool tensor is no trained weight (a file written by another tool, or corrupt)."
+        )
+
+
 def check_finite_weights(sd: dict[str, torch.Tensor], source: str) -> None:
     """Refuse a state dict with a NaN, an inf or a value beyond :data:`MAX_ABS_WEIGHT` (one pass, no copy)."""
     bad = []
