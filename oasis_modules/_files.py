@@ -181,6 +181,11 @@ def load_npy(path: Path) -> np.ndarray:
     """``np.load`` without pickle support; an empty, truncated or corrupt file is a ``ValueError`` naming it."""
     if path.stat().st_size == 0:
         raise ValueError(f"map file {str(path)!r} is empty (0 bytes); expected a .npy array.")
+    with open(path, "rb") as f:
+        magic = f.read(4)
+    if magic == b"PK\x03\x04":  # np.load would open it as an NpzFile and the caller see "shape (1,)"
+        raise ValueError(f"{str(path)!r} is a .npz archive (a zip of arrays), not a .npy array: rename it .npz, or "
+                         "save the map alone with np.save.")  # fmt: skip
     try:
         return np.load(path, allow_pickle=False)
     except ValueError as err:

@@ -98,3 +98,12 @@ def test_a_regime_copied_without_its_base_is_refused_naming_the_base(tmp_path, c
     assert err.count("\n") == 1 and f"config {str(mine)!r} extends 'kitti.yaml', which is not in its folder" in err
     (tmp_path / "kitti.yaml").write_text((CONFIG_DIR / "kitti.yaml").read_text())
     assert _parsed(["--config", str(mine)])["data"]["root"] == "data/kitti_depth"  # with its base beside it
+
+
+@pytest.mark.parametrize(("text", "shown"), [("", "nothing (an empty file)"), ("- 1\n- 2\n", "a list")])
+def test_an_empty_or_non_mapping_config_is_named(tmp_path, capsys, text, shown):
+    path = tmp_path / "odd.yaml"
+    path.write_text(text)
+    assert main(["fit", "--config", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"config {str(path)!r} holds {shown}; expected a YAML mapping of options" in err

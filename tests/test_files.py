@@ -108,3 +108,68 @@ def test_the_prediction_writer_does_not_replace_a_map_that_appeared_meanwhile(tm
     with pytest.raises(FileExistsError, match="not replaced"):
         writer.write_on_batch_end(None, None, {"depth": torch.ones(1, 1, 4, 4), "key": ["f"]}, None, {}, 0, 0)
     assert (tmp_path / "f.png").read_bytes() == b"the other run's"
+
+
+def test_a_npz_archive_named_npy_is_called_an_archive(tmp_path):
+    from oasis_modules.mde import read_map
+
+    path = tmp_path / "map.npy"
+    with open(path, "wb") as f:
+        np.savez(f, depth=np.ones((4, 4), np.float32))
+    with pytest.raises(ValueError, match=r"map\.npy' is a \.npz archive \(a zip of arrays\), not a \.npy array"):
+        read_map(path)
+
+
+@pytest.mark.parametrize("kind", ["fifo", "device", "dangling link"])
+def test_an_input_that_is_no_regular_file_is_named_as_such(frame, tmp_path, capsys, kind):
+    odd = tmp_path / "odd.png"
+    if kind == "fifo":
+        os.mkfifo(odd)
+    elif kind == "device":
+        odd.symlink_to("/dev/zero")
+    else:
+        odd.symlink_to(tmp_path / "gone.png")
+    argv = list(frame)
+    argv[argv.index("--image") + 1] = str(odd)
+    assert _status(argv) == 2
+    err = capsys.readouterr().err
+    expected = (
+        "does not exist (a link to a file that does not exist)"
+        if kind == "dangling link"
+        else ("is not a regular file (a pipe or a device)")
+    )
+    assert err.count("\n") == 1 and expected in err
+
+
+@pytest.mark.parametrize(
+    ("out", "message"),
+    [("d.jpg", "expected a file name ending in .png (a 16-bit PNG is written), got .jpg"),
+     ("d", "expected a file name ending in .png (a 16-bit PNG is written), got no suffix"),
+     ("newdir/", "'newdir/' names a folder; expected a file name ending in .png")],
+)  # fmt: skip
+def test_complete_refuses_an_out_that_is_no_png_file_name(frame, tmp_path, capsys, out, message):
+    argv = list(frame)
+    argv[argv.index("--out") + 1] = str(tmp_path / out) + ("/" if out.endswith("/") else "")
+    assert _status(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "argument --out: " in err and message.split("'")[-1] in err
+    assert not list(tmp_path.glob("d*")) and not (tmp_path / "newdir").exists()
+
+
+@pytest.mark.parametrize("device", ["meta", "mps", "cuda:7", "quantum"])
+def test_complete_and_precompute_refuse_a_device_this_process_lacks(frame, tmp_path, capsys, device):
+    import torch
+
+    if device.startswith("cuda") and torch.cuda.device_count() > 7:
+        pytest.skip("this machine has that device")
+    if device == "mps" and torch.backends.mps.is_available():
+        pytest.skip("this machine has that device")
+    assert _status([*frame, "--device", device]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"--device {device}" in err.replace(f"'{device}'", device)
+    weights = tmp_path / "w.pth"
+    weights.write_bytes(b"x")
+    argv = ["precompute-mde", "--weights", str(weights), "--images", str(tmp_path), "--out", str(tmp_path / "m")]
+    assert _status([*argv, "--device", device]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--device" in err and "Traceback" not in err

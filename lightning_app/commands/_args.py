@@ -26,6 +26,7 @@ __all__ = [
     "cli_names",
     "fail",
     "mde_input_errors",
+    "torch_device",
     "one_line",
 ]
 
@@ -84,6 +85,41 @@ def mde_input_errors() -> tuple[type[BaseException], ...]:
     return (CheckpointError, FileNotFoundError, FileExistsError, ValueError, OSError)
 
 
+def torch_device(option: str, value: str):
+    """The ``torch.device`` of an option, refused in one line where this process cannot compute on it.
+
+    Args:
+        option: the option as the user types it (``"--device"``).
+        value: its value: ``cpu``, ``cuda``, ``cuda:1``, ``mps``, ...
+
+    Returns:
+        The ``torch.device``.
+
+    Raises:
+        ValueError: for a name torch does not know, the ``meta`` device (it holds no data), or a device this torch
+            build or machine does not have (CUDA without a GPU, MPS off Apple silicon); the message names the option.
+
+    """
+    import torch
+
+    try:
+        device = torch.device(value)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"{option} {value!r} is not a torch device (cpu, cuda, cuda:1, mps, ...).") from None
+    if device.type == "meta":
+        raise ValueError(f"{option} meta holds no data (shapes only): give a device that computes, e.g. cpu or cuda.")
+    if device.type == "cpu":
+        return device
+    backend = getattr(torch.backends, device.type, None) if device.type == "mps" else getattr(torch, device.type, None)
+    available = getattr(backend, "is_available", None)
+    if available is None or not available():
+        raise ValueError(f"{option} {value} asks for {device.type.upper()}, but this torch sees no such device.")
+    count = getattr(backend, "device_count", None)
+    if device.index is not None and count is not None and device.index >= count():
+        raise ValueError(f"{option} {value}: this machine has {count()} {device.type.upper()} device(s).")
+    return device
+
+
 def fail(prog: str, err: BaseException | str) -> int:
     """Print ``err`` as one ``<prog>: error: ...`` line on stderr; return 2, the status of a user error.
 
@@ -104,8 +140,9 @@ def check_input_file(option: str, path: Path | None, what: str) -> None:
 
     Raises:
         IsADirectoryError: if ``path`` is a folder.
-        FileNotFoundError: if it does not exist. Both name ``option``, ``what`` and ``path``; ``main`` prints them
-            in one line with exit status 2.
+        FileNotFoundError: if it does not exist (a dangling link says so).
+        ValueError: if it is no regular file (a FIFO, a device). Each names ``option``, ``what`` and ``path``; ``main``
+            prints them in one line with exit status 2.
 
     """
     if path is None:
@@ -113,7 +150,10 @@ def check_input_file(option: str, path: Path | None, what: str) -> None:
     if path.is_dir():
         raise IsADirectoryError(f"{option}: expected {what}, got the folder {str(path)!r}.")
     if not path.exists():
-        raise FileNotFoundError(f"{option}: expected {what}, but {str(path)!r} does not exist.")
+        dangling = " (a link to a file that does not exist)" if path.is_symlink() else ""
+        raise FileNotFoundError(f"{option}: expected {what}, but {str(path)!r} does not exist{dangling}.")
+    if not path.is_file():  # a FIFO, a socket, a device such as /dev/zero (or a link to one): reading may never end
+        raise ValueError(f"{option}: expected {what}, but {str(path)!r} is not a regular file (a pipe or a device).")
 
 
 def check_output_path(option: str, path: Path, what: str, *, folder: bool = False) -> None:

@@ -185,7 +185,13 @@ def check_config_files(argv: Sequence[str]) -> None:
             raise ValueError(f"config {str(path)!r}: {err}; expected each key once.") from None
         except (yaml.YAMLError, UnicodeDecodeError, OSError):
             continue
-        if isinstance(content, dict) and "config" in content:
+        if not isinstance(content, dict):
+            shown = "nothing (an empty file)" if content is None else f"a {type(content).__name__}"
+            raise ValueError(
+                f"config {str(path)!r} holds {shown}; expected a YAML mapping of options (seed_everything:, model:, "
+                "data:, trainer:, ...)."
+            )
+        if "config" in content:
             raise ValueError(
                 f"config {str(path)!r} names another config (config: {content['config']!r}), which a subcommand "
                 "merges only in part (a section of this file replaces that config's whole section); give both "

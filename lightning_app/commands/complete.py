@@ -9,10 +9,17 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from lightning_app.commands._args import CommandParser, DefaultsHelpFormatter, check_input_file, check_output_path
+from lightning_app.commands._args import (
+    CommandParser,
+    DefaultsHelpFormatter,
+    check_input_file,
+    check_output_path,
+    torch_device,
+)
 from lightning_app.commands._model_options import (
     add_anchor_options,
     add_weights_options,
@@ -178,7 +185,8 @@ def _parser() -> CommandParser:
         "precompute-mde --png-scale wrote it (default: none)",
     )
     p.add_argument("--d-max", type=float, default=80.0, help="largest depth in metres")
-    p.add_argument("--out", required=True, type=Path, help="output 16-bit PNG (KITTI scale), plus <out>_preview.png")
+    out_help = "output 16-bit PNG (KITTI scale), plus <out>_preview.png"
+    p.add_argument("--out", required=True, type=_png_path, help=out_help)
     p.add_argument("--overwrite", action="store_true", help="replace an existing output")
     p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
     p.add_argument(
@@ -217,6 +225,21 @@ def _check_scales(p: CommandParser, args: argparse.Namespace) -> None:
             p.error(f"{option} must be a positive number, got {value}")
 
 
+def _png_path(text: str) -> Path:
+    """``--out``: a file name ending in ``.png`` (the bytes written are a PNG), not a folder (``out/``).
+
+    Raises:
+        argparse.ArgumentTypeError: otherwise; argparse prints it in one line naming ``--out``, exit status 2.
+
+    """
+    if text.endswith(("/", os.sep)):
+        raise argparse.ArgumentTypeError(f"{text!r} names a folder; expected a file name ending in .png (out/d.png)")
+    if Path(text).suffix.lower() != ".png" and not Path(text).is_dir():  # a folder: check_output_path names it
+        suffix = Path(text).suffix or "no suffix"
+        raise argparse.ArgumentTypeError(f"expected a file name ending in .png (a 16-bit PNG is written), got {suffix}")
+    return Path(text)
+
+
 def _check_paths(p: CommandParser, args: argparse.Namespace) -> Path:
     """Check the input files and the outputs before anything is read; return the preview's path.
 
@@ -246,14 +269,10 @@ def _device(p: CommandParser, args: argparse.Namespace) -> torch.device:
     """The torch device of ``--device`` (default: CUDA when this torch sees a GPU, else the CPU)."""
     import torch
 
-    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     try:
-        device = torch.device(device)
-    except RuntimeError:
-        p.error(f"--device {args.device!r} is not a torch device (cpu, cuda, cuda:1, ...)")
-    if device.type == "cuda" and not torch.cuda.is_available():
-        p.error(f"--device {args.device} asks for CUDA, but this torch sees no GPU")
-    return device
+        return torch_device("--device", args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    except ValueError as err:
+        p.error(str(err).rstrip("."))
 
 
 def _read_frame(p: CommandParser, args: argparse.Namespace) -> tuple[torch.Tensor, torch.Tensor]:

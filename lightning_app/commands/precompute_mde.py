@@ -33,6 +33,7 @@ from lightning_app.commands._args import (
     fail,
     mde_input_errors,
     one_line,
+    torch_device,
 )
 
 if TYPE_CHECKING:  # torch and the package are imported where they are used: ``--help`` does not wait for them
@@ -186,7 +187,7 @@ def _parser() -> CommandParser:
 
 
 def _check_options(parser: CommandParser, args: argparse.Namespace) -> str:
-    """Refuse a batch size or an input size out of range and a PNG map without its scale; return the maps' suffix."""
+    """Refuse a batch size or input size out of range, a PNG map without its scale, a device this process lacks."""
     if args.batch_size < 1:
         parser.error(f"--batch-size must be >= 1, got {args.batch_size}")
     if args.input_size < 14:
@@ -194,6 +195,10 @@ def _check_options(parser: CommandParser, args: argparse.Namespace) -> str:
     suffix = _FORMATS[args.format]
     if suffix == ".png" and (args.png_scale is None or not args.png_scale > 0):
         parser.error("--format png needs a positive --png-scale (stored uint16 = map * scale)")
+    try:
+        torch_device("--device", args.device)  # CUDA on a CPU-only torch, mps, meta: one line, not a traceback
+    except ValueError as err:
+        parser.error(str(err).rstrip("."))
     return suffix
 
 
