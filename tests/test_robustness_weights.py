@@ -627,3 +627,15 @@ def test_depth_anything_weights_with_integer_tensors_are_refused_by_load_and_con
     with pytest.raises(CheckpointError, match=pattern):
         convert_checkpoint(path, tmp_path / "out.safetensors")
     assert not (tmp_path / "out.safetensors").exists()
+
+
+@pytest.mark.parametrize("value", ["abc", "nan", "-5", "inf"])
+def test_safetensors_metadata_with_a_bad_range_is_refused_naming_the_file(vits_sd, tmp_path, value, capsys):
+    path = tmp_path / "metric.safetensors"
+    safetensors.torch.save_file(vits_sd, path, metadata={"kind": "metric", "max_depth": value})
+    pattern = rf"{re.escape(repr(str(path)))}: its safetensors metadata gives the metric range as '{re.escape(value)}'"
+    with pytest.raises(CheckpointError, match=pattern):
+        load_depth_anything_v2(path)
+    assert main(["convert-weights", str(path), str(tmp_path / "out.safetensors")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "gives the metric range as" in err and str(path) in err

@@ -444,14 +444,26 @@ def _hf_config_hints(path: Path, sd: dict[str, torch.Tensor]) -> Hints:
     return Hints(kind, None if max_depth is None else float(max_depth), "its config.json", strong=True)
 
 
-def _metadata_hints(metadata: dict[str, str]) -> Hints:
+def _metadata_hints(metadata: dict[str, str], source: str) -> Hints:
+    """The kind and range the safetensors metadata of ``source`` records; a value that cannot be one is refused."""
     kind = metadata.get("kind")
     if kind is None:
         return Hints()
     if kind not in KINDS:
-        raise CheckpointError(f"the file's metadata records an unknown kind {kind!r}.")
-    max_depth = metadata.get("max_depth")
-    return Hints(kind, float(max_depth) if max_depth else None, "its safetensors metadata", strong=True)
+        raise CheckpointError(f"{source}: its metadata records an unknown kind {kind!r}; expected one of {KINDS}.")
+    text = metadata.get("max_depth")
+    if not text:
+        return Hints(kind, None, "its safetensors metadata", strong=True)
+    try:
+        max_depth = float(text)
+    except ValueError:
+        max_depth = math.nan
+    if not (math.isfinite(max_depth) and max_depth > 0):
+        raise CheckpointError(
+            f"{source}: its safetensors metadata gives the metric range as {text!r}; expected a finite number of "
+            "metres above 0 (rewrite the file with a valid range: oasis-dc convert-weights)."
+        )
+    return Hints(kind, max_depth, "its safetensors metadata", strong=True)
 
 
 def _name_hints(path: Path) -> Hints:
@@ -489,7 +501,7 @@ def read_with_hints(path: str | os.PathLike, sha256: str | None) -> tuple[dict[s
             raise CheckpointError(f"{str(p)!r} has sha256 {found}, expected {expected}: the file differs.")
     if suffix == SAFETENSORS_SUFFIX:
         tensors, metadata = _load_safetensors(p)
-        sd, hints = _unwrap(tensors, repr(str(p))), _metadata_hints(metadata)
+        sd, hints = _unwrap(tensors, repr(str(p))), _metadata_hints(metadata, repr(str(p)))
     else:
         sd, hints = _unwrap(safe_torch_load(p), repr(str(p))), Hints()
     check_finite_weights(sd, repr(str(p)))
