@@ -109,9 +109,14 @@ def value_counts(tensors: dict[str, torch.Tensor], unit_range: str | None = None
     """
     counts = [(~torch.isfinite(t)).sum() for t in tensors.values()]
     if unit_range is not None:
-        x = tensors[unit_range].detach()
-        counts.append(((x < -UNIT_RANGE_SLACK) | (x > 1.0 + UNIT_RANGE_SLACK)).sum())
+        counts.append(outside_unit_range(tensors[unit_range]))
     return counts
+
+
+def outside_unit_range(x: torch.Tensor) -> torch.Tensor:
+    """The device-side count of the values of ``x`` outside ``[0, 1]`` by more than :data:`UNIT_RANGE_SLACK`."""
+    x = x.detach()
+    return ((x < -UNIT_RANGE_SLACK) | (x > 1.0 + UNIT_RANGE_SLACK)).sum()
 
 
 def raise_for_value_counts(tensors: dict[str, torch.Tensor], counts: list[int], unit_range: str | None = None) -> None:

@@ -116,20 +116,23 @@ def atomic_path(path: str | os.PathLike, *, overwrite: bool = True) -> Iterator[
 
 
 def _publish_new(tmp: Path, dest: Path) -> None:
-    """Give the complete file ``tmp`` the name ``dest``, which must not exist; ``tmp`` is gone afterwards."""
+    """Give the complete file ``tmp`` the name ``dest``, which must not exist; ``tmp`` is gone afterwards.
+
+    Where the file system has no hard links the name is claimed by an exclusive create and the file moved onto it,
+    so for that moment ``dest`` is an empty file: still never replaced, but not atomic for a reader.
+    """
+    taken = FileExistsError(
+        errno.EEXIST, f"{str(dest)!r} exists (written meanwhile by another run?); it is not replaced", str(dest)
+    )
     try:
         os.link(tmp, dest)  # atomic; EEXIST when dest exists, whoever made it and whenever
     except FileExistsError:
-        raise FileExistsError(
-            errno.EEXIST, f"{str(dest)!r} exists (written meanwhile by another run?); it is not replaced", str(dest)
-        ) from None
+        raise taken from None
     except OSError:  # a file system without hard links: claim the name first, then move the file onto it
         try:
             os.close(os.open(dest, os.O_CREAT | os.O_EXCL | os.O_WRONLY, FILE_MODE))
         except FileExistsError:
-            raise FileExistsError(
-                errno.EEXIST, f"{str(dest)!r} exists (written meanwhile by another run?); it is not replaced", str(dest)
-            ) from None
+            raise taken from None
         os.replace(tmp, dest)
         return
     tmp.unlink()

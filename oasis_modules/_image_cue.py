@@ -34,7 +34,7 @@ def check_image(image: object, sparse: torch.Tensor) -> torch.Tensor:
         raise ValueError(f"image must have shape ({b}, 3, {h}, {w}) (or one channel) like sparse, got "
                          f"{tuple(image.shape)}; without the image cue: image=None or use_image=False.")  # fmt: skip
     if _policy.host_reads_allowed(image.device):  # the range rule of every image the package takes (one host read)
-        outside = int(chk.value_counts({"image": image}, unit_range="image")[1])
+        outside = int(chk.outside_unit_range(image))
         if outside:
             raise chk.unit_range_error("image", image, outside)
     return image

@@ -107,3 +107,11 @@ def test_an_empty_or_non_mapping_config_is_named(tmp_path, capsys, text, shown):
     assert main(["fit", "--config", str(path)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and f"config {str(path)!r} holds {shown}; expected a YAML mapping of options" in err
+
+
+def test_configs_that_extend_each_other_in_a_loop_are_refused(tmp_path, capsys):
+    (tmp_path / "a.yaml").write_text("# extends: b.yaml\ntrainer:\n  max_steps: 1\n")
+    (tmp_path / "b.yaml").write_text("# extends: a.yaml\ntrainer:\n  max_steps: 2\n")
+    assert main(["fit", "--config", str(tmp_path / "a.yaml")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "extends itself through" in err and "a.yaml" in err
